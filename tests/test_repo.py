@@ -1,0 +1,21 @@
+"""Repository hygiene: the CI script runs exactly the README's test command."""
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_ci_runs_readme_test_command():
+    ci = (ROOT / ".ci" / "run").read_text()
+    m = re.search(r"^TEST_CMD='(.*)'$", ci, re.M)
+    assert m, ".ci/run must define TEST_CMD"
+    readme = (ROOT / "README.md").read_text()
+    quick = readme.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```(?:bash|sh)?\n(.*?)```", quick, re.S)
+    cmds = [line.strip() for b in blocks for line in b.strip().splitlines() if line.strip()]
+    assert len(cmds) == 2, f"the quick start must hold exactly two commands, found {cmds}"
+    assert cmds[1] == m.group(1)
+
+
+def test_split_files_are_not_copied_into_repo():
+    assert not list(ROOT.glob("**/eigen_zhou/train_files.txt"))
