@@ -39,6 +39,7 @@ __all__ = [
     "transform_points",
     "rigid_flow",
     "rotational_flow",
+    "derotate_flow",
     "warp",
     "triangulate_depth",
     "flow_divergence",
@@ -175,6 +176,27 @@ def rotational_flow(K: Tensor, R: Tensor, height: int, width: int, min_depth: fl
     z = x[:, 2:3]
     valid = z > min_depth
     z_safe = torch.where(valid, z, torch.full_like(z, min_depth))
+    return x[:, :2] / z_safe - pix, valid
+
+
+def derotate_flow(flow: Tensor, K: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
+    """Exact translational flow: map each source pixel through the inverse rotation homography.
+
+    From ``X_s = R X_t + t`` follows ``R^T X_s = X_t + R^T t``: the source camera rotated back
+    by ``R^T`` sees a pure translation ``t' = R^T t``. Its pixels are ``K R^T K^{-1} p~_s``, so
+    this returns ``(F^Tra, valid)`` with ``F^Tra = pi(K R^T K^{-1} (p~_t + [F;0])) - p_t``, to be
+    used with ``t' = R^T t`` in ``dpc_terms``. Eq. (9)'s ``F^O - F^Rot`` equals it only to first
+    order in the rotation angle.
+    """
+    flow, K, R = _f32(flow), _f32(K), _f32(R)
+    B, _, H, W = flow.shape
+    Hinv = K @ R.transpose(1, 2) @ torch.linalg.inv(K)
+    pix = pixel_grid(B, H, W, device=flow.device, dtype=flow.dtype)
+    ps = torch.cat([pix + flow, torch.ones_like(pix[:, :1])], 1).reshape(B, 3, -1)
+    x = (Hinv @ ps).reshape(B, 3, H, W)
+    z = x[:, 2:3]
+    valid = z > 1e-6
+    z_safe = torch.where(valid, z, torch.full_like(z, 1e-6))
     return x[:, :2] / z_safe - pix, valid
 
 

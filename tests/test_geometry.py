@@ -345,3 +345,18 @@ def test_flip_consistency_rigid_flow(gen):
     m = valid_f.expand_as(flow_f)
     assert m.float().mean() > 0.9
     torch.testing.assert_close(flow_f[m], expected[m], atol=1e-9, rtol=0)
+
+
+def test_derotate_flow_gives_pure_translation_flow(gen):
+    B, H, W = 2, 20, 30
+    K = _K(B, H, W, gen)
+    D = 3 + 30 * torch.rand(B, 1, H, W, generator=gen, dtype=torch.float64)
+    T = _forward_pose(B, gen)
+    flow, _ = g.rigid_flow(D, K, T)
+    ftra, valid = g.derotate_flow(flow, K, T[:, :3, :3])
+    R = T[:, :3, :3]
+    Tt = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
+    Tt[:, :3, 3:] = R.transpose(1, 2) @ T[:, :3, 3:]
+    expected, _ = g.rigid_flow(D, K, Tt)
+    assert valid.all()
+    torch.testing.assert_close(ftra, expected, atol=1e-8, rtol=0)

@@ -1,0 +1,231 @@
+"""The DCPI-Depth objective as one pure function of network outputs (no networks inside).
+
+``dcpi_objective`` combines
+
+* the PCG stream (eq. 2): per-scale min-reprojection photometric loss with auto-masking and
+  edge-aware smoothness (Monodepth2), with disparities upsampled to full resolution;
+* the CPG stream on the pair (t, t+1): CGDC (eq. 7) between D^C and D^G triangulated from the
+  FlowNet's F^O and the pose (eqs. 3-6), and DPC (eq. 15) from F^Tra = F^O - F^Rot
+  (eqs. 9-14);
+* BSCA (eq. 16) between the rigid flow F^R (eq. 1) and F^O;
+* the optional pseudo-depth normal loss (SC-DepthV3).
+
+Total: ``L_pcg + lambda (L_c + w_d L_d + w_b L_b) + w_n L_n``.
+
+Gradient routing (which of depth, pose, flow each CPG loss may update) is explicit in
+``LossConfig``. The defaults follow the paper: the FlowNet is updated only by L_b (F^O is
+detached in L_c and L_d), F^Rot is detached in L_d, and L_b updates the FlowNet and the rigid
+flow (depth and pose).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from dcpi import geometry as geo
+from dcpi.losses.common import masked_mean, valid_fraction
+from dcpi.losses.cpg import bsca_loss, cgdc_loss, dpc_loss
+from dcpi.losses.normal import normal_loss
+from dcpi.losses.photometric import edge_aware_smoothness, min_reprojection_loss, photometric_error
+
+GradTarget = Literal["depth", "pose", "flow"]
+
+
+@dataclass
+class LossConfig:
+    """Hyper-parameters of the objective. Defaults are the paper's / the official release's."""
+
+    ssim_alpha: float = 0.85
+    automask: bool = True
+    smoothness_weight: float = 1e-3  # divided by 2^scale
+    mask_out_of_bounds: bool = False  # Monodepth2 keeps them (border padding)
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    cgdc: bool = True
+    dpc: bool = True
+    bsca: bool = True
+    cpg_weight: float = 1.0  # lambda
+    dpc_weight: float = 0.2
+    bsca_weight: float = 0.2
+    cgdc_outlier: float | None = 2.0
+    dpc_outlier: float | None = 0.2
+    bsca_outlier: float | None = 0.5
+    triangulation: Literal["lsq", "paper"] = "lsq"
+    derotation: Literal["subtract", "homography"] = "subtract"  # eq. (9) as printed, or exact
+    min_parallax: float = 0.1
+    normal_weight: float = 0.0
+    cgdc_grad: list[str] = field(default_factory=lambda: ["depth", "pose"])
+    dpc_grad: list[str] = field(default_factory=lambda: ["depth", "pose"])
+    bsca_grad: list[str] = field(default_factory=lambda: ["depth", "pose", "flow"])
+
+    def __post_init__(self) -> None:
+        for name in ("cgdc_grad", "dpc_grad", "bsca_grad"):
+            bad = set(getattr(self, name)) - {"depth", "pose", "flow"}
+            if bad:
+                raise ValueError(f"LossConfig.{name}: unknown gradient targets {sorted(bad)}; "
+                                 "expected a subset of ['depth', 'pose', 'flow']")
+
+
+def cpg_schedule(epoch: int, max_epochs: int | None, warmup_epochs: int = 1,
+                 dpc_start_fraction: float = 2.0 / 3.0) -> tuple[bool, bool]:
+    """(cpg_on, dpc_on) for a 0-based ``epoch``: CPG losses (L_c, L_d, L_b) are off during the
+    first ``warmup_epochs``; DPC comes on from epoch ``int(dpc_start_fraction * max_epochs)``
+    (epoch 20 of 30, as in the official release). ``max_epochs=None`` (step-based runs) keeps
+    DPC on after the warm-up."""
+    cpg_on = epoch >= warmup_epochs
+    dpc_start = 0 if max_epochs is None or max_epochs < 0 else int(dpc_start_fraction * max_epochs)
+    return cpg_on, cpg_on and epoch >= dpc_start
+
+
+def _route(x: Tensor, who: str, allowed: list[str]) -> Tensor:
+    return x if who in allowed else x.detach()
+
+
+def _zero(ref: Tensor) -> Tensor:
+    return ref.new_zeros(())
+
+
+def dcpi_objective(
+    frames: Tensor,
+    frame_ids: list[int],
+    disps: dict[int, Tensor],
+    poses: dict[int, Tensor],
+    K: Tensor,
+    cfg: LossConfig,
+    flow: Tensor | None = None,
+    cpg_on: bool = True,
+    dpc_on: bool = True,
+    pseudo_depth: Tensor | None = None,
+) -> dict[str, object]:
+    """Compute every loss term.
+
+    Args:
+        frames: (B,F,3,H,W) un-augmented frames in [0,1], ordered as ``frame_ids``; the target
+            is the frame whose id is 0.
+        disps: {scale: (B,1,H/2^s,W/2^s)} sigmoid disparities of the DepthNet.
+        poses: {frame_id: T_{t->s} (B,4,4)} for every non-zero frame id.
+        K: (B,3,3) intrinsics at (H,W).
+        flow: F^O_{t->t+1} (B,2,H,W) from the FlowNet (needed when a CPG loss is active).
+        cpg_on / dpc_on: the schedule (``cpg_schedule``); a loss is active only if its switch
+            in ``cfg`` and the schedule both allow it.
+
+    Returns a dict with ``loss`` (total), ``terms`` {name: scalar}, ``masks`` {name: bool map},
+    ``fractions`` {name: valid fraction} and ``maps`` (depth, depth_geo, flow_rigid, ...) for
+    logging.
+    """
+    from dcpi.models.common import disp_to_depth
+
+    B, _, _, H, W = frames.shape
+    tgt_idx = frame_ids.index(0)
+    target = frames[:, tgt_idx]
+    sources = {fid: frames[:, i] for i, fid in enumerate(frame_ids) if fid != 0}
+    terms: dict[str, Tensor] = {}
+    masks: dict[str, Tensor] = {}
+    maps: dict[str, Tensor] = {}
+
+    # ---- PCG stream: photometric (eq. 2) + smoothness, every scale at full resolution ----
+    identity = None
+    if cfg.automask:
+        identity = [photometric_error(src, target, cfg.ssim_alpha) for src in sources.values()]
+    photo = _zero(target)
+    smooth = _zero(target)
+    depth0 = None
+    for s in sorted(disps):
+        disp = disps[s]
+        disp_up = disp if disp.shape[-2:] == (H, W) else F.interpolate(disp, (H, W), mode="bilinear", align_corners=False)
+        _, depth = disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
+        if s == 0:
+            depth0 = depth
+        errors = []
+        oob = None
+        for fid, src in sources.items():
+            rflow, rvalid = geo.rigid_flow(depth, K, poses[fid])
+            warped, inb = geo.warp(src, rflow)
+            err = photometric_error(warped, target, cfg.ssim_alpha)
+            if cfg.mask_out_of_bounds:
+                # out-of-view pixels cannot win the minimum
+                err = torch.where(inb & rvalid, err, torch.full_like(err, 1e3))
+                oob = (inb & rvalid) if oob is None else (oob | (inb & rvalid))
+            errors.append(err)
+        loss_s, _, automask = min_reprojection_loss(errors, identity)
+        if oob is not None:
+            automask = automask & oob
+            loss_s = masked_mean(torch.cat(errors, 1).min(1, keepdim=True)[0], automask)
+        if s == 0:
+            masks["automask"] = automask
+        photo = photo + loss_s
+        img_s = target if disp.shape[-2:] == (H, W) else F.interpolate(target, disp.shape[-2:], mode="area")
+        smooth = smooth + cfg.smoothness_weight / (2**s) * edge_aware_smoothness(disp, img_s)
+    n = len(disps)
+    terms["photometric"] = photo / n
+    terms["smoothness"] = smooth / n
+    maps["depth"] = depth0
+
+    # ---- CPG stream + BSCA on the pair (t, t+1) ----
+    use_c = cfg.cgdc and cpg_on
+    use_d = cfg.dpc and cpg_on and dpc_on
+    use_b = cfg.bsca and cpg_on
+    zero = _zero(target)
+    terms["cgdc"] = terms["dpc"] = terms["bsca"] = zero
+    if use_c or use_d or use_b:
+        if 1 not in poses:
+            raise ValueError("the CPG stream needs frame id +1 in frame_ids (pair t, t+1)")
+        if flow is None:
+            raise ValueError("the CPG stream needs the FlowNet's flow F^O_{t->t+1}")
+        T = poses[1]
+        if use_c:
+            D = _route(depth0, "depth", cfg.cgdc_grad)
+            Tc = _route(T, "pose", cfg.cgdc_grad)
+            Fo = _route(flow, "flow", cfg.cgdc_grad)
+            depth_geo, tri_valid = geo.triangulate_depth(Fo, K, Tc, method=cfg.triangulation,
+                                                         min_parallax=cfg.min_parallax)
+            r = cgdc_loss(depth_geo, D, tri_valid, cfg.cgdc_outlier)
+            terms["cgdc"] = r.loss
+            masks["triangulation"] = tri_valid
+            masks["cgdc"] = r.mask
+            maps["depth_geo"] = depth_geo.detach()
+        if use_d:
+            D = _route(depth0, "depth", cfg.dpc_grad)
+            Td = _route(T, "pose", cfg.dpc_grad)
+            Fo = _route(flow, "flow", cfg.dpc_grad)
+            # F^Rot (eq. 10) is detached: eq. (9) only removes the rotational part of the prior
+            R = T[:, :3, :3].detach()
+            if cfg.derotation == "subtract":
+                frot, rot_valid = geo.rotational_flow(K, R, H, W)
+                ftra, t_tra = Fo - frot, Td[:, :3, 3]
+            else:
+                ftra, rot_valid = geo.derotate_flow(Fo, K, R)
+                t_tra = (R.transpose(1, 2) @ Td[:, :3, 3:]).squeeze(-1)
+            c_f, c_d, dvalid = geo.dpc_terms(D, ftra, K, t_tra)
+            r = dpc_loss(c_f, c_d, dvalid & rot_valid, cfg.dpc_outlier)
+            terms["dpc"] = r.loss
+            masks["dpc"] = r.mask
+        if use_b:
+            D = _route(depth0, "depth", cfg.bsca_grad)
+            Tb = _route(T, "pose", cfg.bsca_grad)
+            Fo = _route(flow, "flow", cfg.bsca_grad)
+            frig, rvalid = geo.rigid_flow(D, K, Tb)
+            r = bsca_loss(frig, Fo, rvalid, cfg.bsca_outlier)
+            terms["bsca"] = r.loss
+            masks["bsca"] = r.mask
+            maps["flow_rigid"] = frig.detach()
+        maps["flow_opt"] = flow.detach()
+
+    terms["normal"] = zero
+    if cfg.normal_weight > 0 and pseudo_depth is not None:
+        terms["normal"], masks["normal"] = normal_loss(depth0, pseudo_depth, K)
+
+    total = (terms["photometric"] + terms["smoothness"]
+             + cfg.cpg_weight * (terms["cgdc"] + cfg.dpc_weight * terms["dpc"] + cfg.bsca_weight * terms["bsca"])
+             + cfg.normal_weight * terms["normal"])
+    return {
+        "loss": total,
+        "terms": terms,
+        "masks": masks,
+        "fractions": {k: valid_fraction(v) for k, v in masks.items()},
+        "maps": maps,
+    }

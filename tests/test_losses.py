@@ -1,0 +1,212 @@
+"""Loss tests against analytic ground truth (tests/analytic.py renders a textured plane)."""
+import dataclasses
+
+import pytest
+import torch
+
+from dcpi import geometry as geo
+from dcpi.losses import (LossConfig, bsca_loss, cgdc_loss, cpg_schedule, dcpi_objective, dpc_loss, masked_mean,
+                         min_reprojection_loss, photometric_error, ssim_dissimilarity)
+from tests.analytic import make_scene
+
+
+def depth_to_disp(depth, min_depth=0.1, max_depth=100.0):
+    """Inverse of disp_to_depth, to feed GT depth where a DepthNet output is expected."""
+    lo, hi = 1 / max_depth, 1 / min_depth
+    return ((1 / depth) - lo) / (hi - lo)
+
+
+def gt_inputs(scene, scales=1):
+    disp = depth_to_disp(scene["depth"])
+    disps = {s: torch.nn.functional.interpolate(disp, scale_factor=1 / 2**s, mode="bilinear") if s else disp
+             for s in range(scales)}
+    flow, _ = geo.rigid_flow(scene["depth"], scene["K"], scene["poses"][1])
+    return disps, flow
+
+
+def run(scene, cfg, disps, flow, **kw):
+    return dcpi_objective(scene["frames"], scene["frame_ids"], disps, scene["poses"], scene["K"], cfg, flow=flow, **kw)
+
+
+def test_masked_mean_empty_is_zero_and_finite():
+    x = torch.randn(2, 1, 4, 4, requires_grad=True)
+    m = torch.zeros(2, 1, 4, 4, dtype=torch.bool)
+    out = masked_mean(x, m)
+    assert out.item() == 0.0
+    out.backward()
+    assert torch.isfinite(x.grad).all() and (x.grad == 0).all()
+    m[0, 0, 1, 1] = True
+    assert masked_mean(x, m).item() == pytest.approx(x[0, 0, 1, 1].item())
+
+
+def test_ssim_identity_and_range():
+    x = torch.rand(2, 3, 16, 16)
+    assert ssim_dissimilarity(x, x).abs().max() < 1e-5
+    y = torch.rand(2, 3, 16, 16)
+    d = ssim_dissimilarity(x, y)
+    assert (d >= 0).all() and (d <= 1).all() and d.mean() > 0.1
+    e = photometric_error(x, y)
+    assert e.shape == (2, 1, 16, 16)
+    torch.testing.assert_close(e, 0.85 * d.mean(1, keepdim=True) + 0.15 * (x - y).abs().mean(1, keepdim=True))
+
+
+def test_min_reprojection_automask():
+    rep = [torch.tensor([[[[0.1, 0.5]]]]), torch.tensor([[[[0.3, 0.4]]]])]
+    idt = [torch.tensor([[[[0.2, 0.3]]]]), torch.tensor([[[[0.9, 0.9]]]])]
+    loss, mn, mask = min_reprojection_loss(rep, idt)
+    assert mask.tolist() == [[[[True, False]]]]
+    assert loss.item() == pytest.approx(0.1)
+    loss, _, mask = min_reprojection_loss(rep, None)
+    assert mask.all() and loss.item() == pytest.approx(0.25)
+
+
+def test_gt_substitution_photometric_floor_and_cpg_zero():
+    scene = make_scene()
+    disps, flow = gt_inputs(scene)
+    cfg = LossConfig(automask=False)
+    out = run(scene, cfg, disps, flow)
+    terms = out["terms"]
+    # floor: bilinear resampling error of a smooth texture; a wrong depth is far above it
+    assert terms["photometric"] < 0.01
+    wrong = {0: depth_to_disp(scene["depth"] * 0.5)}
+    assert run(scene, cfg, wrong, flow)["terms"]["photometric"] > 3 * terms["photometric"]
+    assert terms["cgdc"] < 1e-4
+    assert terms["bsca"] < 1e-4
+    assert out["fractions"]["cgdc"] > 0.95 and out["fractions"]["bsca"] > 0.95
+
+
+
+def test_dpc_near_zero_on_gt_and_derotation():
+    """With R = I eq. (9) is exact and L_d is at its discretisation floor. With R != I the
+    printed subtraction F^O - F^Rot is only a first-order de-rotation; the exact homography
+    de-rotation (``derotation="homography"``) restores the floor."""
+    cfg = LossConfig(automask=False)
+    s = make_scene(rot=(0.0, 0.0, 0.0))
+    d, f = gt_inputs(s)
+    out = run(s, cfg, d, f)
+    assert out["terms"]["dpc"] < 0.01 and out["fractions"]["dpc"] > 0.9
+    s = make_scene(rot=(0.0, 0.01, 0.0))
+    d, f = gt_inputs(s)
+    sub = run(s, cfg, d, f)["terms"]["dpc"]
+    exact = run(s, dataclasses.replace(cfg, derotation="homography"), d, f)
+    assert exact["terms"]["dpc"] < 0.01 and exact["fractions"]["dpc"] > 0.9
+    assert sub > 5 * exact["terms"]["dpc"]
+
+
+@pytest.mark.parametrize("switch", ["cgdc", "dpc", "bsca", "normal"])
+def test_switch_off_gives_exact_zero(switch):
+    scene = make_scene()
+    disps, flow = gt_inputs(scene)
+    flow = flow * 1.03  # make every CPG loss non-zero (but below the outlier thresholds) when on
+    disps = {0: disps[0] * 1.02}
+    pseudo = scene["depth"] * (1 + 0.2 * torch.rand_like(scene["depth"]))
+    on = LossConfig(normal_weight=0.1)
+    out_on = run(scene, on, disps, flow, pseudo_depth=pseudo)
+    assert out_on["terms"][switch] > 0
+    off = dataclasses.replace(on, **({switch: False} if switch != "normal" else {"normal_weight": 0.0}))
+    out_off = run(scene, off, disps, flow, pseudo_depth=pseudo)
+    assert out_off["terms"][switch].item() == 0.0
+
+
+def test_schedule_disables_cpg_in_warmup_and_dpc_until_two_thirds():
+    assert cpg_schedule(0, 30) == (False, False)
+    assert cpg_schedule(1, 30) == (True, False)
+    assert cpg_schedule(19, 30) == (True, False)
+    assert cpg_schedule(20, 30) == (True, True)
+    scene = make_scene()
+    disps, flow = gt_inputs(scene)
+    out = run(scene, LossConfig(), {0: disps[0] * 1.2}, flow + 0.3, cpg_on=False, dpc_on=False)
+    assert all(out["terms"][k].item() == 0.0 for k in ("cgdc", "dpc", "bsca"))
+    out = run(scene, LossConfig(), {0: disps[0] * 1.2}, flow + 0.3, cpg_on=True, dpc_on=False)
+    assert out["terms"]["dpc"].item() == 0.0 and out["terms"]["cgdc"] > 0
+
+
+@pytest.mark.parametrize("case", ["t_zero", "flow_zero", "empty"])
+def test_degenerate_inputs_finite_losses_and_gradients(case):
+    scene = make_scene()
+    disps, flow = gt_inputs(scene)
+    if case == "t_zero":
+        for k in scene["poses"]:
+            scene["poses"][k][:, :3, 3] = 0
+    if case == "flow_zero":
+        for k in scene["poses"]:
+            scene["poses"][k] = torch.eye(4).expand(2, 4, 4).clone()
+        flow = torch.zeros_like(flow)
+    disp = disps[0].clone().requires_grad_()
+    flow = flow.clone().requires_grad_()
+    poses = {k: v.clone().requires_grad_() for k, v in scene["poses"].items()}
+    cfg = LossConfig()
+    if case == "empty":
+        cfg = LossConfig(cgdc_outlier=0.0, dpc_outlier=0.0, bsca_outlier=0.0)
+    out = dcpi_objective(scene["frames"], scene["frame_ids"], {0: disp}, poses, scene["K"], cfg, flow=flow)
+    assert torch.isfinite(out["loss"])
+    out["loss"].backward()
+    for tnsr in [disp, flow, *poses.values()]:
+        assert tnsr.grad is None or torch.isfinite(tnsr.grad).all()
+    if case == "empty":
+        assert all(out["terms"][k].item() == 0.0 for k in ("cgdc", "dpc", "bsca"))
+
+
+def test_gradient_routing_defaults_follow_the_paper():
+    """F^O gets gradient only from L_b; with bsca off it gets none."""
+    scene = make_scene()
+    disps, flow = gt_inputs(scene)
+    flow = (flow + 0.2).requires_grad_()
+    disp = (disps[0] * 1.05).requires_grad_()
+    cfg = LossConfig(bsca=False)
+    out = dcpi_objective(scene["frames"], scene["frame_ids"], {0: disp}, scene["poses"], scene["K"], cfg, flow=flow)
+    out["loss"].backward()
+    assert flow.grad is None and disp.grad.abs().sum() > 0
+    flow.grad = None
+    out = dcpi_objective(scene["frames"], scene["frame_ids"], {0: disp}, scene["poses"], scene["K"], LossConfig(), flow=flow)
+    out["terms"]["bsca"].backward()
+    assert flow.grad.abs().sum() > 0
+    flow.grad = None
+    out = dcpi_objective(scene["frames"], scene["frame_ids"], {0: disp}, scene["poses"], scene["K"], LossConfig(), flow=flow)
+    (out["terms"]["cgdc"] + out["terms"]["dpc"]).backward()
+    assert flow.grad is None
+
+
+def test_relative_error_definitions():
+    dg = torch.tensor([[[[2.0, 9.0, 1.0]]]])
+    dc = torch.tensor([[[[1.0, 2.0, 1.0]]]])
+    valid = torch.ones_like(dg, dtype=torch.bool)
+    r = cgdc_loss(dg, dc, valid, outlier=2.0)
+    assert r.mask.tolist() == [[[[True, False, True]]]]  # 3.5 >= 2 is an outlier
+    assert r.loss.item() == pytest.approx(0.5)
+    r = dpc_loss(torch.tensor([[[[1.1, 0.0]]]]), torch.tensor([[[[1.0, 0.0]]]]), valid[..., :2], outlier=0.2)
+    assert r.mask.tolist() == [[[[True, False]]]] and r.loss.item() == pytest.approx(0.1)
+    fo = torch.tensor([[[[2.0]], [[2.0]]]])
+    fr = torch.tensor([[[[2.5]], [[2.0]]]])
+    r = bsca_loss(fr, fo, valid[..., :1], outlier=0.5)
+    assert r.loss.item() == pytest.approx(0.125)
+
+
+def _flip_scene(scene):
+    W = scene["frames"].shape[-1]
+    S = torch.diag(torch.tensor([-1.0, 1, 1, 1]))
+    return {
+        "frames": scene["frames"].flip(-1),
+        "K": geo.flip_intrinsics(scene["K"], W),
+        "depth": scene["depth"].flip(-1),
+        "poses": {k: S @ v @ S for k, v in scene["poses"].items()},
+        "frame_ids": scene["frame_ids"],
+    }
+
+
+def test_loss_invariant_under_horizontal_flip():
+    """Flipping the images, K (cx -> W-1-cx), the depth, the flow (u -> -u) and mirroring the
+    motion leaves every loss term unchanged."""
+    scene = make_scene(H=64, W=96)
+    disps, flow = gt_inputs(scene, scales=3)
+    disps = {s: d * (1 + 0.1 * torch.sin(torch.arange(d.shape[-1]) / 3.0)) for s, d in disps.items()}
+    flow = flow + 0.3 * torch.cos(torch.arange(flow.shape[-2])[:, None] / 5.0)
+    pseudo = scene["depth"] * (1 + 0.1 * torch.cos(torch.arange(96) / 7.0))
+    cfg = LossConfig(normal_weight=0.1)
+    a = run(scene, cfg, disps, flow, pseudo_depth=pseudo)
+    fs = _flip_scene(scene)
+    fflow = flow.flip(-1) * torch.tensor([-1.0, 1.0])[None, :, None, None]
+    b = run(fs, cfg, {s: d.flip(-1) for s, d in disps.items()}, fflow, pseudo_depth=pseudo.flip(-1))
+    for k in a["terms"]:
+        assert a["terms"][k] > 0 or k == "normal"
+        torch.testing.assert_close(a["terms"][k], b["terms"][k], rtol=2e-4, atol=1e-6, msg=k)
