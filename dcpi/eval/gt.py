@@ -1,0 +1,48 @@
+"""Ground-truth helpers: rasterising point-list GT (nuScenes, Waymo) into depth maps."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .metrics import to_numpy
+
+
+def points_to_depth_map(points: Any, height: int, width: int) -> np.ndarray:
+    """Rasterise projected LiDAR points into a (height, width) float32 depth map, 0 = no point.
+
+    Args:
+        points: (N, 3) array/tensor of ``(x, y, depth)``; ``x`` = column, ``y`` = row, in pixels
+            with pixel centres at integer coordinates (the ``dcpi.geometry`` convention).
+        height, width: output size.
+
+    Pixel coordinates are rounded half-up (``floor(x + 0.5)``). Points outside the image,
+    with non-finite coordinates or with depth <= 0 / non-finite are dropped. Several points
+    in one pixel keep the nearest (smallest) depth.
+
+    Note: DCPI's official script instead truncates (``astype(int)``) and scores every point,
+    duplicates included; see the report in docs/fidelity.md.
+    """
+    pts = to_numpy(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3) as (x, y, depth), got {tuple(pts.shape)}")
+    height, width = int(height), int(width)
+    out = np.full((height, width), np.inf, dtype=np.float64)
+    if pts.shape[0]:
+        x, y, d = pts[:, 0], pts[:, 1], pts[:, 2]
+        ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(d) & (d > 0)
+        xi = np.floor(x[ok] + 0.5).astype(np.int64)
+        yi = np.floor(y[ok] + 0.5).astype(np.int64)
+        d = d[ok]
+        inside = (xi >= 0) & (xi < width) & (yi >= 0) & (yi < height)
+        np.minimum.at(out, (yi[inside], xi[inside]), d[inside])
+    out[np.isinf(out)] = 0.0
+    return out.astype(np.float32)
+
+
+def is_point_list(arr: np.ndarray, gt_resolution=None) -> bool:
+    """Heuristic: an (N, 3) array is a point list unless it matches ``gt_resolution`` as a map."""
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        return False
+    return gt_resolution is None or tuple(arr.shape) != tuple(gt_resolution)

@@ -1,0 +1,252 @@
+"""Evaluation protocols: depth caps, crops, scaling, reported metrics, per test set.
+
+An :class:`EvalProtocol` fully describes how a prediction is scored against GT; the registry
+(:func:`get_protocol`) holds the defaults of the DCPI-Depth paper's test sets.
+
+Pipeline applied per image (see :func:`dcpi.eval.evaluate.evaluate_sample`):
+
+1. If ``pred_covers_crop`` (Make3D): crop the GT (and masks) first; the prediction covers only
+   the crop.
+2. Resize the prediction to the GT resolution with ``cv2.resize`` (``resize_interp``, default
+   bilinear) **in disparity space** (``resize_space="disp"``, Monodepth2's way: resize disparity,
+   then invert). Depth inputs are inverted to disparity, resized and inverted back, so a depth
+   array and its reciprocal score identically.
+3. Valid mask = ``min_depth < gt < max_depth`` and ``eval_mask`` (if given) and the crop
+   (``garg``: the Garg/Eigen crop, Monodepth2 coordinates).
+4. ``pred_cap`` (if set): clamp the *unscaled* prediction from above (DCPI caps DIML at 10 m).
+5. Scaling: ``median`` (per image, ratio = median(gt) / median(pred) on the valid pixels),
+   ``fixed`` (multiply by ``fixed_scale``) or ``none`` (metric depth).
+6. Clamp the scaled prediction to ``[min_depth, max_depth]`` (Monodepth2; ``clamp_pred``).
+7. Metrics per image (``dcpi.eval.metrics``), averaged over images.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .metrics import METRIC_NAMES
+
+DEFAULT_METRICS: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+#: Make3D columns as printed in Monodepth2 / Lite-Mono / DCPI Table VII (the 4th column, labelled
+#: "log10" or "RMSE log" there, is the RMS of log10 differences; see dcpi.eval.metrics).
+MAKE3D_METRICS: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log10")
+
+CROPS = (None, "garg", "make3d_center")
+SCALINGS = ("median", "none", "fixed")
+
+# Garg et al. (ECCV 2016) crop as fractions of the GT size (Monodepth2 evaluate_depth.py).
+GARG_CROP_FRACTIONS = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
+
+#: Make3D test images are 1704 (W) x 2272 (H); the laser GT grid (55 x 305) spans the full image.
+MAKE3D_IMAGE_HW = (2272, 1704)
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """How predictions are scored on one test set.
+
+    Attributes:
+        name: registry key.
+        min_depth, max_depth: GT validity range (open interval) and clamp range of scaled preds.
+        crop: ``None``, ``"garg"`` or ``"make3d_center"``.
+        pred_cap: optional upper cap on the unscaled prediction (DIML: 10 m).
+        scaling: ``"median"`` | ``"none"`` | ``"fixed"``.
+        fixed_scale: factor for ``scaling == "fixed"`` (e.g. 5.4 for stereo-trained Monodepth2).
+        metrics: metric keys reported (in column order).
+        gt_resolution: (H, W) of point-list GT (nuScenes, Waymo) used to rasterise it.
+        clamp_pred: clamp scaled predictions to [min_depth, max_depth] (Monodepth2 does).
+        resize_space: ``"disp"`` (Monodepth2) or ``"depth"``: quantity interpolated when resizing.
+        resize_interp: ``"bilinear"`` or ``"nearest"``.
+        pred_covers_crop: the network input is the crop (Make3D), so the GT is cropped before
+            the prediction is resized onto it.
+        crop_image_hw: (H, W) of the physical image the GT grid spans (Make3D: 2272 x 1704); used
+            by the 2:1 centre crop when GT pixels are not square. ``None`` = square GT pixels.
+        description: free text for reports.
+    """
+
+    name: str
+    min_depth: float = 1e-3
+    max_depth: float = 80.0
+    crop: Optional[str] = None
+    pred_cap: Optional[float] = None
+    scaling: str = "median"
+    fixed_scale: float = 1.0
+    metrics: Tuple[str, ...] = DEFAULT_METRICS
+    gt_resolution: Optional[Tuple[int, int]] = None
+    clamp_pred: bool = True
+    resize_space: str = "disp"
+    resize_interp: str = "bilinear"
+    pred_covers_crop: bool = False
+    crop_image_hw: Optional[Tuple[int, int]] = None
+    description: str = ""
+
+    def __post_init__(self):
+        if self.crop not in CROPS:
+            raise ValueError(f"EvalProtocol.crop must be one of {CROPS}, got {self.crop!r}")
+        if self.scaling not in SCALINGS:
+            raise ValueError(f"EvalProtocol.scaling must be one of {SCALINGS}, got {self.scaling!r}")
+        if not (0 <= self.min_depth < self.max_depth):
+            raise ValueError(f"need 0 <= min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+        if self.resize_space not in ("disp", "depth"):
+            raise ValueError(f"resize_space must be 'disp' or 'depth', got {self.resize_space!r}")
+        if self.resize_interp not in ("bilinear", "nearest"):
+            raise ValueError(f"resize_interp must be 'bilinear' or 'nearest', got {self.resize_interp!r}")
+        if self.scaling == "fixed" and not self.fixed_scale > 0:
+            raise ValueError(f"fixed_scale must be > 0, got {self.fixed_scale}")
+        if self.pred_cap is not None and not self.pred_cap > 0:
+            raise ValueError(f"pred_cap must be > 0, got {self.pred_cap}")
+        metrics = tuple(self.metrics)
+        unknown = [m for m in metrics if m not in METRIC_NAMES]
+        if unknown or not metrics:
+            raise ValueError(f"unknown metrics {unknown}; known: {METRIC_NAMES}")
+        object.__setattr__(self, "metrics", metrics)
+        for key in ("gt_resolution", "crop_image_hw"):
+            val = getattr(self, key)
+            if val is not None:
+                val = tuple(int(v) for v in val)
+                if len(val) != 2 or min(val) <= 0:
+                    raise ValueError(f"{key} must be (H, W) with positive entries, got {val}")
+                object.__setattr__(self, key, val)
+
+    def replace(self, **changes) -> "EvalProtocol":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["metrics"] = list(self.metrics)
+        for key in ("gt_resolution", "crop_image_hw"):
+            if d[key] is not None:
+                d[key] = list(d[key])
+        return d
+
+
+# --------------------------------------------------------------------------------------------
+# Crops
+# --------------------------------------------------------------------------------------------
+def garg_crop_box(height: int, width: int) -> Tuple[int, int, int, int]:
+    """Garg crop ``(top, bottom, left, right)`` for slicing ``[top:bottom, left:right]``.
+
+    Same arithmetic as Monodepth2 (fractions times size, truncated with ``astype(int32)``):
+    375 x 1242 gives ``(153, 371, 44, 1197)``.
+    """
+    f = GARG_CROP_FRACTIONS
+    box = np.array([f[0] * height, f[1] * height, f[2] * width, f[3] * width]).astype(np.int32)
+    return tuple(int(v) for v in box)  # type: ignore[return-value]
+
+
+def make3d_crop_box(
+    height: int, width: int, image_hw: Optional[Sequence[int]] = None
+) -> Tuple[int, int, int, int]:
+    """Centre crop to a 2:1 (W:H) frame, as ``(top, bottom, left, right)``.
+
+    The GT grid (``height x width``) is assumed to span a physical image of ``image_hw``
+    (``None``: the GT grid itself, i.e. square pixels). For a frame taller than 2:1 a centred
+    band of ``round(height * (W_img / 2) / H_img)`` rows is kept (all columns); for a wider frame
+    a band of columns. This reproduces the Monodepth2 (issue #392) / DCPI Make3D crop: the image
+    1704 x 2272 -> rows 710:1562, the raw 55 x 305 laser grid -> rows 17:38.
+    """
+    img_h, img_w = (height, width) if image_hw is None else (float(image_hw[0]), float(image_hw[1]))
+    if img_w / img_h <= 2.0:
+        n = int(math.floor(height * (img_w / 2.0) / img_h + 0.5))
+        n = max(1, min(height, n))
+        top = (height - n) // 2
+        return top, top + n, 0, width
+    n = int(math.floor(width * (2.0 * img_h) / img_w + 0.5))
+    n = max(1, min(width, n))
+    left = (width - n) // 2
+    return 0, height, left, left + n
+
+
+def crop_box(protocol: EvalProtocol, height: int, width: int) -> Optional[Tuple[int, int, int, int]]:
+    """The protocol's crop on a ``height x width`` GT map, or ``None`` for no crop."""
+    if protocol.crop is None:
+        return None
+    if protocol.crop == "garg":
+        return garg_crop_box(height, width)
+    return make3d_crop_box(height, width, protocol.crop_image_hw)
+
+
+def crop_mask(protocol: EvalProtocol, height: int, width: int) -> np.ndarray:
+    """Boolean (height, width) mask of the protocol's crop (all True without a crop)."""
+    mask = np.zeros((height, width), dtype=bool)
+    box = crop_box(protocol, height, width)
+    if box is None:
+        mask[:] = True
+    else:
+        t, b, l, r = box
+        mask[t:b, l:r] = True
+    return mask
+
+
+# --------------------------------------------------------------------------------------------
+# Registry
+# --------------------------------------------------------------------------------------------
+_REGISTRY: Dict[str, EvalProtocol] = {}
+
+
+def register_protocol(protocol: EvalProtocol, overwrite: bool = False) -> EvalProtocol:
+    if protocol.name in _REGISTRY and not overwrite:
+        raise KeyError(f"protocol {protocol.name!r} is already registered")
+    _REGISTRY[protocol.name] = protocol
+    return protocol
+
+
+def list_protocols() -> Tuple[str, ...]:
+    return tuple(sorted(_REGISTRY))
+
+
+def get_protocol(name: "str | EvalProtocol", **overrides) -> EvalProtocol:
+    """Registered protocol by name (an :class:`EvalProtocol` passes through), with overrides.
+
+    >>> get_protocol("kitti_eigen", scaling="none").scaling
+    'none'
+    """
+    if isinstance(name, EvalProtocol):
+        proto = name
+    else:
+        try:
+            proto = _REGISTRY[name]
+        except KeyError:
+            raise KeyError(f"unknown evaluation protocol {name!r}; known: {', '.join(list_protocols())}") from None
+    return proto.replace(**overrides) if overrides else proto
+
+
+register_protocol(EvalProtocol(
+    name="kitti_eigen", min_depth=1e-3, max_depth=80.0, crop="garg",
+    description="KITTI Eigen test split (697 images, raw LiDAR GT); Garg crop; depth in (1e-3, 80)",
+))
+register_protocol(EvalProtocol(
+    name="kitti_eigen_benchmark", min_depth=1e-3, max_depth=80.0, crop="garg",
+    description="KITTI Eigen split with improved (benchmark) GT (652 images); Garg crop; (1e-3, 80)",
+))
+register_protocol(EvalProtocol(
+    name="ddad", min_depth=1e-3, max_depth=200.0,
+    description="DDAD validation (sparse LiDAR GT); depth in (1e-3, 200)",
+))
+register_protocol(EvalProtocol(
+    name="nuscenes", min_depth=1e-3, max_depth=75.0, gt_resolution=(900, 1600),
+    description="nuScenes (point-list LiDAR GT at 1600x900); depth in (1e-3, 75)",
+))
+register_protocol(EvalProtocol(
+    name="waymo", min_depth=1e-3, max_depth=75.0, gt_resolution=(1280, 1920),
+    description="Waymo (point-list LiDAR GT at 1920x1280); depth in (1e-3, 75)",
+))
+register_protocol(EvalProtocol(
+    name="make3d", min_depth=1e-3, max_depth=70.0, crop="make3d_center", metrics=MAKE3D_METRICS,
+    pred_covers_crop=True, crop_image_hw=MAKE3D_IMAGE_HW,
+    description="Make3D Test134 (zero-shot); 2:1 centre crop of image and GT; GT < 70 m",
+))
+register_protocol(EvalProtocol(
+    name="diml", min_depth=1e-3, max_depth=10.0, pred_cap=10.0,
+    description="DIML indoor; unscaled predictions capped at 10 m; depth in (1e-3, 10)",
+))
+register_protocol(EvalProtocol(
+    name="synthetic", min_depth=1e-3, max_depth=80.0,
+    description="synthetic test set; sky (150 m) left out via eval_mask; depth in (1e-3, 80)",
+))
