@@ -1,0 +1,234 @@
+"""Optical-flow networks that provide DCPI-Depth's dense correspondence prior.
+
+Every FlowNet has ``forward(img_t, img_s) -> F_{t->s}`` (B,2,H,W), in pixels at the input
+resolution, with ``p_s = p_t + F(p_t)``; channel 0 is the horizontal (u, column) displacement,
+channel 1 the vertical (v, row) one; images are (B,3,H,W) in [0,1].  The boolean property
+``trainable`` tells whether the network can be optimised (for the bidirectional stereo-
+consistency adaptation, BSCA).  A network that is not trainable has ``requires_grad=False`` on
+all parameters, stays in eval mode whatever ``.train()`` is called with, and runs under
+``torch.no_grad()``; :meth:`FlowNet.set_trainable` switches it.
+
+``raft_large`` / ``raft_small`` -- torchvision's RAFT (Teed & Deng, ECCV 2020)
+    Weights by enum name (``weights``), default ``C_T_SKHT_K_V2`` for raft_large (the KITTI
+    fine-tuned model) and ``C_T_V2`` for raft_small (the only ones it has are C_T_V1 / C_T_V2);
+    ``weights=None`` or ``"none"`` gives a random init (no download), ``weights_path`` a local
+    torchvision-format state dict.  Images are mapped [0,1] -> [-1,1] as torchvision expects,
+    replicate-padded (symmetrically) to a multiple of 8 and the flow is cropped back.  Inputs
+    under 128 px in H or W are rejected (torchvision's RAFT gives NaN there: its 4-level
+    correlation pyramid at 1/8 resolution collapses).  ``num_flow_updates`` defaults to 24, the
+    number of GRU iterations of the official RAFT KITTI evaluation (torchvision's own default is
+    12).  When trainable, BatchNorm layers stay frozen by default (``freeze_bn``), as RAFT's own
+    fine-tuning does.  The last flow prediction is returned.
+
+``opencv_dis`` -- OpenCV's DIS optical flow (Kroeger et al., "Fast optical flow using dense
+inverse search", ECCV 2016)
+    Computed on the CPU per sample on 8-bit grey images (``cv2.COLOR_RGB2GRAY``), no gradient,
+    no weights; ``preset`` is "ultrafast", "fast" or "medium".  This is the CPU default: it makes
+    the correspondence prior (and BSCA, with ``refine=True``) usable without pretrained weights.
+    With ``refine=True`` a small trainable CNN predicts a residual added to the DIS prior, from
+    ``[img_t, img_s warped by the prior, their difference, prior / 32]``; its last conv is
+    zero-initialised so at the start the output equals the prior exactly.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from .weights import LoadReport, download_or_explain, load_checkpoint
+
+__all__ = ["FlowNet", "RAFTFlowNet", "DISFlowNet", "RAFT_DEFAULT_WEIGHTS", "DIS_PRESETS"]
+
+RAFT_DEFAULT_WEIGHTS = {"raft_large": "C_T_SKHT_K_V2", "raft_small": "C_T_V2"}
+DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+_RAFT_MIN_SIZE = 128
+
+
+def _check_pair(img_t: Tensor, img_s: Tensor, name: str) -> None:
+    if img_t.dim() != 4 or img_t.shape[1] != 3 or img_t.shape != img_s.shape:
+        raise ValueError(f"{name} expects two (B,3,H,W) images of equal shape, got "
+                         f"{tuple(img_t.shape)} and {tuple(img_s.shape)}")
+
+
+class FlowNet(nn.Module):
+    """Base class; subclasses implement ``_flow(img_t, img_s)``."""
+
+    def __init__(self, trainable: bool = False) -> None:
+        super().__init__()
+        self._trainable = bool(trainable)
+        self.load_report: Optional[LoadReport] = None
+
+    @property
+    def trainable(self) -> bool:
+        """Whether the network has parameters that may be optimised (BSCA)."""
+        return self._trainable and any(True for _ in self.parameters())
+
+    def set_trainable(self, flag: bool) -> "FlowNet":
+        self._trainable = bool(flag)
+        self._apply_trainable()
+        return self
+
+    def _apply_trainable(self) -> None:
+        for p in self.parameters():
+            p.requires_grad_(self._trainable)
+        self.train(self.training)
+
+    def train(self, mode: bool = True) -> "FlowNet":
+        super().train(mode and self._trainable)
+        return self
+
+    def forward(self, img_t: Tensor, img_s: Tensor) -> Tensor:
+        _check_pair(img_t, img_s, type(self).__name__)
+        if self.trainable and torch.is_grad_enabled():
+            return self._flow(img_t, img_s)
+        with torch.no_grad():
+            return self._flow(img_t, img_s)
+
+    def _flow(self, img_t: Tensor, img_s: Tensor) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class RAFTFlowNet(FlowNet):
+    """torchvision RAFT wrapper (see the module docstring).
+
+    Args:
+        variant: "raft_large" or "raft_small".
+        weights: a torchvision weight-enum name ("C_T_SKHT_K_V2", ...), "default" for the
+            variant's default, or None / "none" for random initialisation.
+        weights_path: a local torchvision-format RAFT state dict (then ``weights`` is ignored).
+        num_flow_updates: GRU iterations (24 = official RAFT KITTI setting).
+        trainable: allow gradients (BSCA); False freezes it (eval mode, no grad).
+        freeze_bn: keep BatchNorm layers in eval mode even when training.
+    """
+
+    def __init__(self, variant: str = "raft_large", weights: Optional[str] = "default",
+                 weights_path: Optional[str] = None, num_flow_updates: int = 24, trainable: bool = False,
+                 freeze_bn: bool = True) -> None:
+        super().__init__(trainable)
+        from torchvision.models import optical_flow as of
+
+        builders = {"raft_large": (of.raft_large, of.Raft_Large_Weights),
+                    "raft_small": (of.raft_small, of.Raft_Small_Weights)}
+        if variant not in builders:
+            raise ValueError(f"unknown RAFT variant {variant!r}; valid: {sorted(builders)}")
+        if num_flow_updates < 1:
+            raise ValueError(f"num_flow_updates must be >= 1, got {num_flow_updates}")
+        build, enum = builders[variant]
+        self.variant = variant
+        self.num_flow_updates = int(num_flow_updates)
+        self.freeze_bn = freeze_bn
+        valid = [n for n in enum.__members__ if n != "DEFAULT"]
+        name = None if weights is None or str(weights).lower() == "none" else str(weights)
+        if name is not None and name.lower() == "default":
+            name = RAFT_DEFAULT_WEIGHTS[variant]
+        if name is not None and name not in valid:
+            raise ValueError(f"unknown weights {weights!r} for {variant}; valid: {valid}, 'default' or None")
+        self.weights_name = None if weights_path is not None else name
+        if weights_path is None and name is not None:
+            w = enum[name]
+            self.model = download_or_explain(lambda: build(weights=w, progress=False), f"torchvision {variant} {name}")
+        else:
+            self.model = build(weights=None)
+        if weights_path is not None:
+            self.load_report = load_checkpoint(self.model, weights_path, prefixes=("",))
+        self._apply_trainable()
+
+    def train(self, mode: bool = True) -> "RAFTFlowNet":
+        super().train(mode)
+        if self.freeze_bn:
+            for m in self.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        return self
+
+    def _flow(self, img_t: Tensor, img_s: Tensor) -> Tensor:
+        h, w = img_t.shape[-2:]
+        if h < _RAFT_MIN_SIZE or w < _RAFT_MIN_SIZE:
+            raise ValueError(f"RAFT needs images of at least {_RAFT_MIN_SIZE}x{_RAFT_MIN_SIZE} pixels "
+                             f"(torchvision's RAFT returns NaN below that), got {h}x{w}")
+        ph, pw = (-h) % 8, (-w) % 8
+        pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)  # left, right, top, bottom
+
+        def prep(x: Tensor) -> Tensor:
+            x = x.float() * 2.0 - 1.0
+            return F.pad(x, pad, mode="replicate") if (ph or pw) else x
+
+        flows = self.model(prep(img_t), prep(img_s), num_flow_updates=self.num_flow_updates)
+        flow = flows[-1]
+        return flow[:, :, pad[2]:pad[2] + h, pad[0]:pad[0] + w]
+
+
+class FlowRefiner(nn.Module):
+    """Small residual CNN on top of a flow prior; zero-initialised output layer."""
+
+    def __init__(self, hidden: int = 32, flow_scale: float = 32.0) -> None:
+        super().__init__()
+        self.flow_scale = flow_scale
+        self.body = nn.Sequential(
+            nn.Conv2d(11, hidden, 3, padding=1), nn.LeakyReLU(0.1, inplace=True),
+            nn.Conv2d(hidden, hidden, 3, padding=2, dilation=2), nn.LeakyReLU(0.1, inplace=True),
+            nn.Conv2d(hidden, hidden, 3, padding=4, dilation=4), nn.LeakyReLU(0.1, inplace=True),
+            nn.Conv2d(hidden, hidden, 3, padding=1), nn.LeakyReLU(0.1, inplace=True),
+        )
+        self.head = nn.Conv2d(hidden, 2, 3, padding=1)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, img_t: Tensor, img_s: Tensor, prior: Tensor) -> Tensor:
+        from dcpi.geometry import warp
+
+        warped, _ = warp(img_s, prior)
+        x = torch.cat([img_t, warped, img_t - warped, prior / self.flow_scale], 1)
+        return prior + self.head(self.body(x))
+
+
+class DISFlowNet(FlowNet):
+    """OpenCV DIS optical flow, optionally with a trainable residual refiner.
+
+    Args:
+        preset: "ultrafast", "fast" or "medium".
+        refine: add the trainable residual CNN (then ``trainable`` is True).
+        weights_path: a local checkpoint for the refiner.
+    """
+
+    def __init__(self, preset: str = "medium", refine: bool = False, weights_path: Optional[str] = None) -> None:
+        super().__init__(trainable=refine)
+        if preset not in DIS_PRESETS:
+            raise ValueError(f"unknown DIS preset {preset!r}; valid: {list(DIS_PRESETS)}")
+        self.preset = preset
+        self.refiner = FlowRefiner() if refine else None
+        if weights_path is not None:
+            if self.refiner is None:
+                raise ValueError("weights_path is only meaningful with refine=True (DIS itself has no weights)")
+            self.load_report = load_checkpoint(self, weights_path, prefixes=("", "refiner."))
+        self._apply_trainable()
+
+    @staticmethod
+    def _gray_u8(img: Tensor) -> np.ndarray:
+        a = (img.detach().float().clamp(0, 1) * 255.0).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
+        return cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY)
+
+    @torch.no_grad()
+    def prior(self, img_t: Tensor, img_s: Tensor) -> Tensor:
+        """The DIS flow F_{t->s} (B,2,H,W), float32 on the input's device, no gradient."""
+        _check_pair(img_t, img_s, type(self).__name__)
+        dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.preset])
+        out = []
+        for b in range(img_t.shape[0]):
+            flow = dis.calc(self._gray_u8(img_t[b]), self._gray_u8(img_s[b]), None)
+            out.append(torch.from_numpy(flow).permute(2, 0, 1))
+        return torch.stack(out, 0).to(device=img_t.device, dtype=torch.float32)
+
+    def _flow(self, img_t: Tensor, img_s: Tensor) -> Tensor:
+        prior = self.prior(img_t, img_s)
+        if self.refiner is None:
+            return prior
+        return self.refiner(img_t.float(), img_s.float(), prior)

@@ -1,0 +1,110 @@
+"""Monodepth2's pose network (Godard et al., ICCV 2019), as used by DCPI-Depth.
+
+Network
+    A ResNet-18 (torchvision, no classifier) whose first conv takes the two frames stacked along
+    the channels (6 channels), normalised inside as ``(x - 0.45) / 0.225``.  With ImageNet
+    weights (``pretrained=True``, or a 3-channel ResNet checkpoint through ``weights_path``) the
+    conv1 kernel is duplicated along the input channels and halved, as in Monodepth2.  The pose
+    decoder: 1x1 conv 512 -> 256 + ReLU, two 3x3 convs 256 -> 256 (zero padding) + ReLU, 1x1 conv
+    256 -> 6, mean over the spatial positions, times 0.01.  The 6-vector is
+    ``[axis-angle (3), translation (3)]``.
+
+Convention (precise)
+    ``forward(img_a, img_b)`` takes a pair *in temporal order* (``a`` earlier than ``b``) and
+    returns the raw (B,6) vector; it is interpreted as ``T_{a->b} = pose_vec2mat(vec)``, the
+    rigid transform mapping camera-a coordinates to camera-b coordinates
+    (``X_b = R X_a + t``).  :meth:`PoseNet.pose` returns ``T_{t->s}`` (target-camera coordinates
+    to source-camera coordinates, ``dcpi.geometry``'s convention) for a source frame at offset
+    ``frame_id`` from the target, always feeding the frames in temporal order:
+
+    * ``frame_id > 0`` (source after target): ``T_{t->s} = pose_vec2mat(net(target, source))``;
+    * ``frame_id < 0`` (source before target): ``T_{t->s} = invert_pose(pose_vec2mat(net(source, target)))``.
+
+    This is Monodepth2's scheme (``invert=(frame_id < 0)``).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from .resnet import build_resnet
+from .weights import LoadReport, load_checkpoint
+
+__all__ = ["PoseNet", "PoseDecoder"]
+
+
+class PoseDecoder(nn.Module):
+    """Monodepth2's pose decoder for one pair: (B,512,h,w) -> (B,6)."""
+
+    def __init__(self, in_channels: int = 512) -> None:
+        super().__init__()
+        self.squeeze = nn.Conv2d(in_channels, 256, 1)
+        self.pose0 = nn.Conv2d(256, 256, 3, padding=1)
+        self.pose1 = nn.Conv2d(256, 256, 3, padding=1)
+        self.pose2 = nn.Conv2d(256, 6, 1)
+
+    def forward(self, f: Tensor) -> Tensor:
+        x = F.relu(self.squeeze(f))
+        x = F.relu(self.pose0(x))
+        x = F.relu(self.pose1(x))
+        return 0.01 * self.pose2(x).mean(dim=(2, 3))
+
+
+def _adapt_conv1(key: str, value: Tensor, target: Tensor) -> Optional[Tensor]:
+    """3-channel ImageNet conv1 -> 6 channels: duplicated along the input channels and halved."""
+    if key.endswith("conv1.weight") and value.dim() == 4 and value.shape[1] * 2 == target.shape[1]:
+        return torch.cat([value, value], 1) / 2
+    return None
+
+
+class PoseNet(nn.Module):
+    """Two-frame ResNet-18 pose network (see the module docstring for the convention).
+
+    Args:
+        pretrained: ImageNet ResNet-18 weights (torchvision ``IMAGENET1K_V1``), conv1 duplicated
+            and halved.
+        weights_path: a local checkpoint: a whole PoseNet, or a (3-channel) ResNet-18 state dict.
+        num_layers: ResNet depth of the encoder (18 in the paper).
+    """
+
+    def __init__(self, pretrained: bool = False, weights_path: Optional[str] = None, num_layers: int = 18) -> None:
+        super().__init__()
+        self.load_report: Optional[LoadReport] = None
+        resnet, channels = build_resnet(num_layers, pretrained=pretrained)
+        w3 = resnet.conv1.weight.detach()
+        resnet.conv1 = nn.Conv2d(6, 64, kernel_size=7, stride=2, padding=3, bias=False)
+        if pretrained:
+            with torch.no_grad():
+                resnet.conv1.weight.copy_(torch.cat([w3, w3], 1) / 2)
+        self.encoder = resnet
+        self.decoder = PoseDecoder(channels[-1])
+        if weights_path is not None:
+            self.load_weights(weights_path)
+
+    def load_weights(self, path: str) -> LoadReport:
+        self.load_report = load_checkpoint(self, path, prefixes=("", "encoder."), adapt=_adapt_conv1)
+        return self.load_report
+
+    def forward(self, img_a: Tensor, img_b: Tensor) -> Tensor:
+        """Raw pose vector (B,6) for the pair (a, b) in temporal order; means ``T_{a->b}``."""
+        if img_a.shape != img_b.shape or img_a.dim() != 4 or img_a.shape[1] != 3:
+            raise ValueError(f"PoseNet expects two (B,3,H,W) images of equal shape, got "
+                             f"{tuple(img_a.shape)} and {tuple(img_b.shape)}")
+        x = (torch.cat([img_a, img_b], 1) - 0.45) / 0.225
+        e = self.encoder
+        x = e.relu(e.bn1(e.conv1(x)))
+        x = e.layer4(e.layer3(e.layer2(e.layer1(e.maxpool(x)))))
+        return self.decoder(x)
+
+    def pose(self, img_target: Tensor, img_source: Tensor, frame_id: int) -> Tensor:
+        """``T_{t->s}`` (B,4,4): maps target-camera coordinates to source-camera coordinates."""
+        from dcpi.geometry import invert_pose, pose_vec2mat
+
+        if frame_id > 0:
+            return pose_vec2mat(self(img_target, img_source))
+        if frame_id < 0:
+            return invert_pose(pose_vec2mat(self(img_source, img_target)))
+        raise ValueError("frame_id must be non-zero (the offset of the source frame from the target)")

@@ -1,0 +1,142 @@
+"""Monodepth2's ResNet depth network (Godard et al., ICCV 2019), used by DCPI-Depth's ResNet rows.
+
+Encoder
+    A torchvision ResNet (18/34/50/101/152) without its classifier (``fc`` replaced by an
+    identity, the global pool unused).  Images in [0,1] are normalised inside as
+    ``(x - 0.45) / 0.225`` (Monodepth2's constants).  Five features at H/2 (after the stem conv),
+    H/4 (layer1, after the max-pool), H/8, H/16, H/32, with channels [64,64,128,256,512] for
+    ResNet-18/34 and [64,256,512,1024,2048] for ResNet-50 and deeper.  Parameter names are
+    torchvision's under ``encoder.`` -- so a torchvision ImageNet state dict and Monodepth2's
+    ``encoder.pth`` load through ``weights_path`` as they are.
+Decoder
+    Monodepth2's: channels [16,32,64,128,256]; at each level i = 4..0 a ConvBlock (reflection
+    pad, 3x3 conv, ELU), nearest x2 upsampling, concatenation with the encoder skip of the same
+    resolution (none at level 0), a second ConvBlock; a 3x3 conv + sigmoid head at levels 0..3.
+    Disparity at scale s has resolution H/2^s.
+Size
+    ResNet-18: 11,176,512 (encoder) + 3,152,724 (decoder) = 14,329,236 parameters, the
+    Monodepth2 figure.
+ImageNet weights
+    ``pretrained=True`` loads ``ResNet{N}_Weights.IMAGENET1K_V1`` (the weights Monodepth2 used).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torchvision
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from .common import ConvBlock, Conv3x3, DepthNet
+from .weights import download_or_explain, load_state_dict_into
+
+__all__ = ["ResNetDepthNet", "ResNet18DepthNet", "ResNet50DepthNet", "MonodepthDecoder", "build_resnet"]
+
+_RESNETS = {
+    18: ("resnet18", "ResNet18_Weights"),
+    34: ("resnet34", "ResNet34_Weights"),
+    50: ("resnet50", "ResNet50_Weights"),
+    101: ("resnet101", "ResNet101_Weights"),
+    152: ("resnet152", "ResNet152_Weights"),
+}
+
+
+def build_resnet(num_layers: int, pretrained: bool = False) -> tuple[nn.Module, list[int]]:
+    """torchvision ResNet without classifier, optionally with ImageNet (IMAGENET1K_V1) weights.
+
+    Returns the network and its five feature channel counts.
+    """
+    if num_layers not in _RESNETS:
+        raise ValueError(f"num_layers must be one of {sorted(_RESNETS)}, got {num_layers}")
+    fn_name, weights_name = _RESNETS[num_layers]
+    net: nn.Module = getattr(torchvision.models, fn_name)(weights=None)
+    if pretrained:
+        enum = getattr(torchvision.models, weights_name).IMAGENET1K_V1
+        sd = download_or_explain(lambda: enum.get_state_dict(progress=False), f"torchvision {fn_name} ({enum})")
+        sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
+        load_state_dict_into(net, sd, source=f"torchvision {weights_name}.IMAGENET1K_V1", prefixes=("",))
+    net.fc = nn.Identity()
+    channels = [64, 64, 128, 256, 512] if num_layers < 50 else [64, 256, 512, 1024, 2048]
+    return net, channels
+
+
+def resnet_features(net: nn.Module, x: Tensor) -> list[Tensor]:
+    """The five Monodepth2 features of a torchvision ResNet (x already normalised)."""
+    x = net.relu(net.bn1(net.conv1(x)))
+    f0 = x
+    f1 = net.layer1(net.maxpool(x))
+    f2 = net.layer2(f1)
+    f3 = net.layer3(f2)
+    f4 = net.layer4(f3)
+    return [f0, f1, f2, f3, f4]
+
+
+class MonodepthDecoder(nn.Module):
+    """Monodepth2's depth decoder (nearest upsampling, skips, sigmoid heads at 4 scales)."""
+
+    def __init__(self, num_ch_enc: list[int], num_ch_dec: Optional[list[int]] = None, num_scales: int = 4) -> None:
+        super().__init__()
+        dec = list(num_ch_dec) if num_ch_dec is not None else [16, 32, 64, 128, 256]
+        if len(num_ch_enc) != 5 or len(dec) != 5:
+            raise ValueError("MonodepthDecoder needs 5 encoder and 5 decoder channel counts")
+        self.num_scales = num_scales
+        self.upconv0 = nn.ModuleList()
+        self.upconv1 = nn.ModuleList()
+        for i in range(5):  # index i = level i (built low -> high, used high -> low)
+            c_in = num_ch_enc[-1] if i == 4 else dec[i + 1]
+            self.upconv0.append(ConvBlock(c_in, dec[i]))
+            c_in = dec[i] + (num_ch_enc[i - 1] if i > 0 else 0)
+            self.upconv1.append(ConvBlock(c_in, dec[i]))
+        self.dispconv = nn.ModuleList([Conv3x3(dec[s], 1) for s in range(num_scales)])
+
+    def forward(self, features: list[Tensor]) -> dict[int, Tensor]:
+        out: dict[int, Tensor] = {}
+        x = features[-1]
+        for i in range(4, -1, -1):
+            x = self.upconv0[i](x)
+            x = F.interpolate(x, scale_factor=2, mode="nearest")
+            if i > 0:
+                x = torch.cat([x, features[i - 1]], 1)
+            x = self.upconv1[i](x)
+            if i < self.num_scales:
+                out[i] = torch.sigmoid(self.dispconv[i](x))
+        return dict(sorted(out.items()))
+
+
+class ResNetDepthNet(DepthNet):
+    """Monodepth2 depth network with a ResNet-``num_layers`` encoder.
+
+    Args:
+        num_layers: 18, 34, 50, 101 or 152.
+        pretrained: load torchvision's ImageNet weights (``IMAGENET1K_V1``) into the encoder.
+        weights_path: a local checkpoint (whole net or encoder) loaded after that; the
+            :class:`~dcpi.models.weights.LoadReport` is stored in ``self.load_report``.
+    """
+
+    num_scales = 4
+
+    def __init__(self, num_layers: int = 18, pretrained: bool = False, weights_path: Optional[str] = None) -> None:
+        super().__init__()
+        self.num_layers = num_layers
+        self.encoder, self.num_ch_enc = build_resnet(num_layers, pretrained)
+        self.decoder = MonodepthDecoder(self.num_ch_enc)
+        if weights_path is not None:
+            self.load_weights(weights_path)
+
+    def _forward(self, x: Tensor) -> dict[int, Tensor]:
+        return self.decoder(resnet_features(self.encoder, (x - 0.45) / 0.225))
+
+
+class ResNet18DepthNet(ResNetDepthNet):
+    """``resnet18``: Monodepth2 with a ResNet-18 encoder (14.3 M parameters)."""
+
+    def __init__(self, pretrained: bool = False, weights_path: Optional[str] = None) -> None:
+        super().__init__(num_layers=18, pretrained=pretrained, weights_path=weights_path)
+
+
+class ResNet50DepthNet(ResNetDepthNet):
+    """``resnet50``: Monodepth2 with a ResNet-50 encoder."""
+
+    def __init__(self, pretrained: bool = False, weights_path: Optional[str] = None) -> None:
+        super().__init__(num_layers=50, pretrained=pretrained, weights_path=weights_path)
