@@ -336,7 +336,7 @@ def dpc_terms(
     flow_tra: Tensor,
     K: Tensor,
     t: Tensor,
-    min_t3: float = 1e-3,
+    min_t3: float = 1e-5,
     min_depth: float = 1e-3,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Differential properties C^F and C^D of eq. (14), for *our* T convention.

@@ -1,0 +1,104 @@
+"""DCPIDepth LightningModule: wiring, switches, optimisation, every backbone and flow net."""
+import pytest
+import torch
+
+from dcpi.models import DISFlowNet, PoseNet, create_depth_net, create_flow_net, list_depth_nets
+from dcpi.module import DCPIDepth
+from tests.analytic import make_scene
+
+
+def batch_from_scene(scene):
+    B = scene["frames"].shape[0]
+    return {
+        "frames": scene["frames"],
+        "frames_aug": scene["frames"].clone(),
+        "K": scene["K"],
+        "frame_ids": torch.tensor([scene["frame_ids"]] * B),
+    }
+
+
+def make_module(depth="resnet18", flow="opencv_dis", **kw):
+    flow_kwargs = {"refine": True} if flow == "opencv_dis" else {"weights": None, "num_flow_updates": 2}
+    return DCPIDepth(
+        depth_net=create_depth_net(depth),
+        pose_net=PoseNet(),
+        flow_net=create_flow_net(flow, **flow_kwargs),
+        log_images_every_n_steps=0,
+        **kw,
+    )
+
+
+def test_bsca_switch_freezes_the_flow_net():
+    m = make_module(bsca=False)
+    assert all(not p.requires_grad for p in m.flow_net.parameters())
+    m.train()
+    assert not m.flow_net.training
+    groups = m.configure_optimizers()["optimizer"].param_groups
+    assert [g["name"] for g in groups] == ["depth", "pose"]
+    m = make_module(bsca=True)
+    assert all(p.requires_grad for p in m.flow_net.parameters())
+    groups = m.configure_optimizers()["optimizer"].param_groups
+    assert [g["name"] for g in groups] == ["depth", "pose", "flow"]
+    assert groups[0]["lr"] == pytest.approx(1e-4) and groups[0]["weight_decay"] == pytest.approx(1e-2)
+
+
+def test_cpg_losses_need_a_flow_net():
+    with pytest.raises(ValueError, match="flow_net"):
+        DCPIDepth(create_depth_net("resnet18"), PoseNet(), None)
+    DCPIDepth(create_depth_net("resnet18"), PoseNet(), None, cgdc=False, dpc=False, bsca=False)
+
+
+def test_optimisation_steps_reduce_each_enabled_loss():
+    torch.manual_seed(0)
+    scene = make_scene(B=2, H=64, W=96, t=(0.05, 0.0, -0.5), rot=(0.0, 0.0, 0.0))
+    batch = batch_from_scene(scene)
+    # a freshly initialised DepthNet predicts a nearly flat depth, so |C^D| ~ 0 and every pixel
+    # is a DPC outlier (>= 0.2); the mask is widened here so that L_d is measurable at step 0
+    m = make_module(dpc_outlier=None)
+    m.train()
+    opt = torch.optim.Adam([p for p in m.parameters() if p.requires_grad], lr=3e-4)
+    first = None
+    for _ in range(8):
+        out = m.compute_losses(batch, cpg_on=True, dpc_on=True)
+        if first is None:
+            first = {k: v.item() for k, v in out["terms"].items()}
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    last = {k: v.item() for k, v in m.compute_losses(batch, True, True)["terms"].items()}
+    for k in ("photometric", "cgdc", "dpc", "bsca"):
+        assert first[k] > 0, k
+        assert last[k] < first[k], (k, first[k], last[k])
+
+
+@pytest.mark.parametrize("depth", list_depth_nets())
+def test_training_step_every_backbone(depth):
+    scene = make_scene(B=1, H=64, W=128)
+    m = make_module(depth=depth)
+    m.train()
+    out = m.compute_losses(batch_from_scene(scene), cpg_on=True, dpc_on=True)
+    assert torch.isfinite(out["loss"])
+    out["loss"].backward()
+    grads = [p.grad for p in m.depth_net.parameters() if p.requires_grad]
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+
+
+@pytest.mark.parametrize("flow", ["opencv_dis", "raft_small", "raft_large"])
+def test_training_step_every_flow_net(flow):
+    scene = make_scene(B=1, H=128, W=128)
+    # randomly initialised RAFT returns arbitrary flow: every pixel would be an L_b outlier
+    m = make_module(flow=flow, bsca_outlier=None)
+    m.train()
+    out = m.compute_losses(batch_from_scene(scene), cpg_on=True, dpc_on=True)
+    assert torch.isfinite(out["loss"]) and out["terms"]["bsca"] > 0
+    out["loss"].backward()
+    fgrads = [p.grad for p in m.flow_net.parameters() if p.requires_grad]
+    assert fgrads and any(g is not None and g.abs().sum() > 0 for g in fgrads)
+
+
+def test_warmup_skips_the_flow_net(monkeypatch):
+    m = make_module()
+    calls = []
+    monkeypatch.setattr(DISFlowNet, "forward", lambda self, a, b: calls.append(1) or torch.zeros(a.shape[0], 2, *a.shape[-2:]))
+    out = m.compute_losses(batch_from_scene(make_scene(B=1)), cpg_on=False, dpc_on=False)
+    assert not calls and out["terms"]["cgdc"].item() == 0.0
