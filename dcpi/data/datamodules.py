@@ -1,0 +1,472 @@
+"""LightningDataModules for every dataset (train / val / test / predict loaders).
+
+Constructor arguments use only simple types so that ``LightningCLI`` can read them from a
+config. All loaders use torch's default collate over the batch contract of ``docs/batch.md``.
+
+* train: shuffled, ``drop_last=True`` (as Monodepth2), augmentation on.
+* val: the validation snippets (no augmentation, ``frames_aug == frames``); no val loader if the
+  dataset has no validation list.
+* test / predict: the test split with GT at its own resolution. ``test_batch_size`` defaults
+  to 1 because GT sizes may differ between images (KITTI dates, DDAD); larger batches work when
+  all GT maps have one size.
+
+Determinism: augmentation parameters come from torch's RNG, which the DataLoader seeds per
+worker from the main process generator (``seed_everything`` fixes it); ``seed`` additionally
+gives the train loader its own generator (shuffle order and worker seeds independent of the
+global RNG). The worker init function limits OpenCV to one thread per worker and seeds numpy
+and ``random`` from ``torch.initial_seed()``.
+"""
+from __future__ import annotations
+
+import logging
+import random
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from .folder import FolderDataset
+from .kitti import KittiRawDataset
+from .make3d import MAKE3D_GT_SIZE, Make3DDataset
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "worker_init_fn",
+    "KittiDataModule",
+    "FolderDataModule",
+    "DDADDataModule",
+    "NuScenesDataModule",
+    "WaymoDataModule",
+    "DIMLDataModule",
+    "SyntheticDataModule",
+    "Make3DDataModule",
+]
+
+
+def worker_init_fn(worker_id: int) -> None:
+    """One OpenCV thread per worker; numpy / random seeded from the worker's torch seed."""
+    cv2.setNumThreads(1)
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+class _DataModuleBase(L.LightningDataModule):
+    """Loader plumbing shared by the DataModules (not meant to be used directly).
+
+    Class attributes read by the rest of the framework:
+    ``eval_protocol`` names the test protocol in ``dcpi.eval`` (``DCPIDepth`` uses it unless its
+    own ``eval_protocol`` is set); ``val_has_depth_gt`` says whether validation batches carry
+    ``depth_gt`` (``DCPICheckpoint`` then monitors ``val/abs_rel``).
+    """
+
+    eval_protocol: Optional[str] = None
+    val_has_depth_gt: bool = False
+
+    train_set: Optional[Dataset]
+    val_set: Optional[Dataset]
+    test_set: Optional[Dataset]
+
+    def __init__(
+        self,
+        batch_size: int,
+        val_batch_size: Optional[int],
+        test_batch_size: int,
+        num_workers: int,
+        seed: Optional[int],
+        pin_memory: bool,
+    ):
+        super().__init__()
+        self.batch_size = int(batch_size)
+        self.val_batch_size = int(val_batch_size) if val_batch_size is not None else self.batch_size
+        self.test_batch_size = int(test_batch_size)
+        self.num_workers = int(num_workers)
+        self.seed = seed
+        self.pin_memory = bool(pin_memory)
+        self.train_set = self.val_set = self.test_set = None
+
+    # subclasses build the datasets
+    def _make(self, split: str) -> Optional[Dataset]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def setup(self, stage: Optional[str] = None) -> None:
+        if stage in (None, "fit"):
+            if self.train_set is None:
+                self.train_set = self._make("train")
+        if stage in (None, "fit", "validate"):
+            if self.val_set is None:
+                self.val_set = self._make("val")
+        if stage in (None, "test", "predict"):
+            if self.test_set is None:
+                self.test_set = self._make("test")
+
+    def _loader(self, ds: Dataset, batch_size: int, shuffle: bool, drop_last: bool) -> DataLoader:
+        gen = torch.Generator().manual_seed(int(self.seed)) if (shuffle and self.seed is not None) else None
+        return DataLoader(
+            ds,
+            batch_size=batch_size,
+            shuffle=shuffle,
+            drop_last=drop_last,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory and torch.cuda.is_available(),
+            persistent_workers=self.num_workers > 0,
+            worker_init_fn=worker_init_fn,
+            generator=gen,
+        )
+
+    def _need(self, attr: str, stage: str) -> Dataset:
+        ds = getattr(self, attr)
+        if ds is None:
+            self.setup(stage)
+            ds = getattr(self, attr)
+        if ds is None:
+            raise RuntimeError(f"{type(self).__name__} has no {attr.replace('_set', '')} dataset")
+        return ds
+
+    def train_dataloader(self) -> DataLoader:
+        ds = self._need("train_set", "fit")
+        return self._loader(ds, self.batch_size, shuffle=True, drop_last=len(ds) >= self.batch_size)
+
+    def val_dataloader(self):
+        if self.val_set is None:
+            self.setup("validate")
+        if self.val_set is None:
+            return []
+        return self._loader(self.val_set, self.val_batch_size, shuffle=False, drop_last=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self._need("test_set", "test"), self.test_batch_size, shuffle=False, drop_last=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader(self._need("test_set", "predict"), self.test_batch_size, shuffle=False, drop_last=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# KITTI raw
+# ---------------------------------------------------------------------------------------------
+class KittiDataModule(_DataModuleBase):
+    """KITTI raw (Monodepth2 layout).
+
+    Args:
+        data_root: KITTI raw root.
+        split_dir: folder with ``train_files.txt`` / ``val_files.txt`` (e.g. ``splits/eigen_zhou``).
+        test_split_dir: folder with ``test_files.txt`` (e.g. ``splits/eigen`` or
+            ``splits/eigen_benchmark``); default ``split_dir`` if it has one.
+        test_gt: ``"auto"`` | ``"velodyne"`` | ``"benchmark"`` | ``"npz"`` (see
+            :class:`~dcpi.data.kitti.KittiRawDataset`).
+        gt_depths_path: exported ``gt_depths.npz`` (``python -m dcpi.data.kitti export-gt``).
+    """
+
+    eval_protocol = "kitti_eigen"
+
+    def __init__(
+        self,
+        data_root: str,
+        split_dir: str,
+        height: int = 192,
+        width: int = 640,
+        frame_ids: list[int] = [0, -1, 1],  # noqa: B006 - read-only, LightningCLI-friendly
+        stride: int = 1,
+        num_scales: int = 4,
+        batch_size: int = 12,
+        val_batch_size: Optional[int] = None,
+        test_batch_size: int = 1,
+        num_workers: int = 4,
+        test_split_dir: Optional[str] = None,
+        test_gt: str = "auto",
+        gt_depths_path: Optional[str] = None,
+        img_ext: str = "auto",
+        flip_p: float = 0.5,
+        jitter_p: float = 0.5,
+        allow_missing_neighbors: bool = False,
+        seed: Optional[int] = None,
+        pin_memory: bool = True,
+    ):
+        super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory)
+        self.save_hyperparameters()
+        self.data_root = data_root
+        self.height, self.width = int(height), int(width)
+        self.split_dir = Path(split_dir)
+        self.test_split_dir = Path(test_split_dir) if test_split_dir else None
+        self.ds_kwargs = dict(
+            height=height, width=width, frame_ids=list(frame_ids), stride=stride, num_scales=num_scales,
+            img_ext=img_ext, flip_p=flip_p, jitter_p=jitter_p, allow_missing_neighbors=allow_missing_neighbors,
+        )
+        self.test_gt = test_gt
+        bench = test_gt == "benchmark" or "eigen_benchmark" in str(test_split_dir or split_dir)
+        self.eval_protocol = "kitti_eigen_benchmark" if bench else "kitti_eigen"
+        self.gt_depths_path = gt_depths_path
+
+    def _make(self, split: str) -> Optional[Dataset]:
+        if split == "train":
+            return KittiRawDataset(self.data_root, str(self.split_dir / "train_files.txt"), "train", **self.ds_kwargs)
+        if split == "val":
+            f = self.split_dir / "val_files.txt"
+            if not f.is_file():
+                log.info("no %s: validation disabled", f)
+                return None
+            return KittiRawDataset(self.data_root, str(f), "val", **self.ds_kwargs)
+        d = self.test_split_dir or self.split_dir
+        return KittiRawDataset(
+            self.data_root, str(d / "test_files.txt"), "test", gt=self.test_gt, gt_depths_path=self.gt_depths_path,
+            **self.ds_kwargs,
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Preprocessed folder format
+# ---------------------------------------------------------------------------------------------
+class FolderDataModule(_DataModuleBase):
+    """The preprocessed folder format (SC-Depth / official DCPI); see :mod:`dcpi.data.folder`.
+
+    Args:
+        data_root: dataset root (``training/``, ``testing/``, ``train.txt``, ``val.txt``).
+        train_split, val_split, test_split: optional split files (otherwise the scene lists /
+            all of ``testing/color``); validation is disabled if neither ``val_split`` nor a
+            ``val.txt`` exists.
+        gt_format: ``"npy"`` | ``"sparse_npz"`` | ``"points"``.
+        gt_size: (H, W) of the GT (required for ``"points"``).
+        pseudo_depth: per-scene pseudo-depth folder name (e.g. ``"leres_depth"``).
+        load_gt_extras: GT depth / flow / pose / dynamic mask for train/val (synthetic set).
+        test_intrinsics: normalised ``[fx/W, fy/H, cx/W, cy/H]`` for test images without cam files.
+    """
+
+    def __init__(
+        self,
+        data_root: str,
+        height: int = 192,
+        width: int = 640,
+        frame_ids: list[int] = [0, -1, 1],  # noqa: B006
+        stride: int = 1,
+        num_scales: int = 4,
+        batch_size: int = 12,
+        val_batch_size: Optional[int] = None,
+        test_batch_size: int = 1,
+        num_workers: int = 4,
+        train_split: Optional[str] = None,
+        val_split: Optional[str] = None,
+        test_split: Optional[str] = None,
+        gt_format: str = "npy",
+        gt_size: Optional[tuple[int, int]] = None,
+        pseudo_depth: Optional[str] = None,
+        use_frame_index: bool = True,
+        load_gt_extras: bool = False,
+        load_test_masks: bool = True,
+        test_intrinsics: Optional[list[float]] = None,
+        flip_p: float = 0.5,
+        jitter_p: float = 0.5,
+        allow_missing_neighbors: bool = False,
+        seed: Optional[int] = None,
+        pin_memory: bool = True,
+    ):
+        super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory)
+        self.save_hyperparameters()
+        self.data_root = data_root
+        self.height, self.width = height, width
+        self.train_split, self.val_split, self.test_split = train_split, val_split, test_split
+        self.ds_kwargs = dict(
+            frame_ids=list(frame_ids), stride=stride, num_scales=num_scales, gt_format=gt_format,
+            gt_size=tuple(gt_size) if gt_size is not None else None, pseudo_depth=pseudo_depth,
+            use_frame_index=use_frame_index, load_gt_extras=load_gt_extras, load_test_masks=load_test_masks,
+            test_intrinsics=test_intrinsics, flip_p=flip_p, jitter_p=jitter_p,
+            allow_missing_neighbors=allow_missing_neighbors,
+        )
+        self.val_has_depth_gt = bool(load_gt_extras)
+
+    def _size(self) -> tuple[int, int]:
+        return int(self.height), int(self.width)
+
+    def _make(self, split: str) -> Optional[Dataset]:
+        root = Path(self.data_root)
+        split_file = {"train": self.train_split, "val": self.val_split, "test": self.test_split}[split]
+        if split == "val" and split_file is None:
+            lists = [p for p in (root / "val.txt", root / "training" / "val.txt") if p.is_file()]
+            if not lists or not lists[0].read_text().strip():
+                log.info("no (or an empty) val.txt in %s: validation disabled", root)
+                return None
+        h, w = self._size()
+        return FolderDataset(self.data_root, split, h, w, split_file=split_file, **self.ds_kwargs)
+
+
+class DDADDataModule(FolderDataModule):
+    """DDAD (preprocessed): 384x640, sparse ``.npz`` test GT at its own resolution."""
+
+    eval_protocol = "ddad"
+
+    def __init__(
+        self,
+        data_root: str,
+        height: int = 384,
+        width: int = 640,
+        gt_format: str = "sparse_npz",
+        gt_size: Optional[tuple[int, int]] = None,
+        **kwargs,
+    ):
+        super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
+
+
+class NuScenesDataModule(FolderDataModule):
+    """nuScenes (preprocessed): 288x512, point-list test GT at 1600x900 (gt_size = (900, 1600))."""
+
+    eval_protocol = "nuscenes"
+
+    def __init__(
+        self,
+        data_root: str,
+        height: int = 288,
+        width: int = 512,
+        gt_format: str = "points",
+        gt_size: Optional[tuple[int, int]] = (900, 1600),
+        **kwargs,
+    ):
+        super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
+
+
+class WaymoDataModule(FolderDataModule):
+    """Waymo (preprocessed): 320x480, point-list test GT at 1920x1280 (gt_size = (1280, 1920))."""
+
+    eval_protocol = "waymo"
+
+    def __init__(
+        self,
+        data_root: str,
+        height: int = 320,
+        width: int = 480,
+        gt_format: str = "points",
+        gt_size: Optional[tuple[int, int]] = (1280, 1920),
+        **kwargs,
+    ):
+        super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
+
+
+class DIMLDataModule(FolderDataModule):
+    """DIML (zero-shot test set): dense ``.npy`` GT, network input 192x640 (the KITTI models')."""
+
+    eval_protocol = "diml"
+
+    def __init__(
+        self,
+        data_root: str,
+        height: int = 192,
+        width: int = 640,
+        gt_format: str = "npy",
+        gt_size: Optional[tuple[int, int]] = None,
+        **kwargs,
+    ):
+        super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
+
+
+class SyntheticDataModule(FolderDataModule):
+    """The synthetic set (folder format with GT extras); generated on first use.
+
+    ``prepare_data`` calls ``dcpi.data.synthetic.generate(out=data_root, scenes, frames, height,
+    width, seed, ...)`` if ``data_root`` does not exist (or is an empty folder). Arguments left
+    as None take the generator's ``DEFAULT_*`` constants; ``height`` / ``width`` left as None
+    also mean "train at the stored resolution" (read from the first training image), so that no
+    GT extra is resampled. Train/val samples carry ``depth_gt`` (sky = 150 m, as stored),
+    ``flow_gt``, ``pose_gt`` and ``dynamic_mask``; test samples ``eval_mask`` (non-sky) and
+    ``dynamic_mask`` (moving vehicles).
+    """
+
+    eval_protocol = "synthetic"
+
+    def __init__(
+        self,
+        data_root: str = "data_cache/synthetic",
+        height: Optional[int] = None,
+        width: Optional[int] = None,
+        scenes: Optional[int] = None,
+        val_scenes: Optional[int] = None,
+        test_scenes: Optional[int] = None,
+        frames: Optional[int] = None,
+        gen_seed: int = 0,
+        load_gt_extras: bool = True,
+        **kwargs,
+    ):
+        super().__init__(data_root, height=height, width=width, load_gt_extras=load_gt_extras, **kwargs)
+        self.save_hyperparameters()
+        self.scenes, self.val_scenes, self.test_scenes = scenes, val_scenes, test_scenes
+        self.frames, self.gen_seed = frames, gen_seed
+
+    def prepare_data(self) -> None:
+        import inspect
+
+        from dcpi.data import synthetic  # lazy: the generator is only needed once
+
+        root = Path(self.data_root)
+        marker = root / getattr(synthetic, "_INCOMPLETE", ".synthetic_incomplete")
+        if root.exists() and (not root.is_dir() or any(root.iterdir())) and not marker.exists():
+            return
+
+        accepted = inspect.signature(synthetic.generate).parameters
+        kw: dict = {}
+        for name in ("scenes", "val_scenes", "test_scenes", "frames", "height", "width"):
+            val = getattr(self, name)
+            if val is None:
+                val = getattr(synthetic, f"DEFAULT_{name.upper()}", None)
+            if val is not None and name in accepted:
+                kw[name] = int(val)
+        if "progress" in accepted:
+            kw["progress"] = True  # first use on a fresh machine: show the generator's progress bar
+        log.info("generating the synthetic set in %s (%s)", root, kw)
+        synthetic.generate(out=str(root), seed=int(self.gen_seed), **kw)
+
+    def setup(self, stage: Optional[str] = None) -> None:
+        self.prepare_data()  # no-op when the set exists
+        super().setup(stage)
+
+    def _size(self) -> tuple[int, int]:
+        if self.height is not None and self.width is not None:
+            return int(self.height), int(self.width)
+        from .folder import _images_in, find_scene_list
+        from .io import DatasetError, read_image
+        from .splits import read_scene_list
+
+        root = Path(self.data_root)
+        scene = read_scene_list(find_scene_list(root, "train.txt"))[0]
+        d = root / "training" / scene
+        names = _images_in(d)
+        if not names:
+            raise DatasetError(f"no images in {d}")
+        h, w = read_image(d / names[0]).shape[:2]
+        self.height = int(self.height) if self.height is not None else h
+        self.width = int(self.width) if self.width is not None else w
+        return self.height, self.width
+
+
+# ---------------------------------------------------------------------------------------------
+# Make3D
+# ---------------------------------------------------------------------------------------------
+class Make3DDataModule(_DataModuleBase):
+    """Make3D Test134 (zero-shot evaluation only: test / predict loaders)."""
+
+    eval_protocol = "make3d"
+
+    def __init__(
+        self,
+        data_root: str,
+        split_file: Optional[str] = None,
+        height: int = 192,
+        width: int = 640,
+        crop: bool = True,
+        test_batch_size: int = 1,
+        num_workers: int = 4,
+        pin_memory: bool = True,
+    ):
+        super().__init__(1, None, test_batch_size, num_workers, None, pin_memory)
+        self.save_hyperparameters()
+        self.data_root, self.split_file = data_root, split_file
+        self.height, self.width, self.crop = height, width, crop
+
+    def _make(self, split: str) -> Optional[Dataset]:
+        if split != "test":
+            return None
+        return Make3DDataset(self.data_root, self.split_file, self.height, self.width, self.crop, MAKE3D_GT_SIZE)
+
+    def train_dataloader(self):
+        raise RuntimeError("Make3DDataModule is a test set (zero-shot evaluation); it has no training data")

@@ -1,0 +1,362 @@
+"""The preprocessed folder format (SC-Depth / official DCPI layout).
+
+Covers DDAD, nuScenes, Waymo, preprocessed KITTI, DIML and the synthetic set::
+
+    <root>/train.txt, val.txt              scene lists (also accepted in <root>/training/)
+    <root>/training/<scene>/*.jpg|png      frames, sorted by name
+    <root>/training/<scene>/cam.txt        3x3 K in pixels of the stored images
+    <root>/training/<scene>/frame_index.txt   optional: positions of the frames to keep (SC-Depth)
+    <root>/training/<scene>/leres_depth/<stem>.png   optional pseudo depth (``pseudo_depth`` arg)
+    <root>/training/<scene>/depth|flow|pose|dynamic/<stem>.*   optional GT extras (synthetic)
+    <root>/testing/color/*.jpg|png         test images
+    <root>/testing/depth/<stem>.npy|npz    test GT: dense .npy, sparse scipy .npz or (N,3) points
+    <root>/testing/mask/<stem>.png         optional dynamic mask   -> ``dynamic_mask``
+    <root>/testing/sky/<stem>.png          optional sky mask       -> ``eval_mask = ~sky``
+    <root>/testing/cam/<stem>.txt          optional per-image K (else testing/cam.txt)
+
+Snippets. Without a split file (SC-Depth), the frames of a scene are its sorted images
+(restricted to ``frame_index.txt`` if present) and neighbours are *positions* in that list;
+targets are the frames whose neighbours all exist (the ends of a sequence are skipped). With
+a split file (official DCPI, ``<scene> <frame> <side>`` lines), frames are looked up by the
+integer value of their file stem and neighbours are ``frame + offset``; a missing neighbour
+is an error at index build time (``allow_missing_neighbors`` restores the official fallback to
+the centre frame).
+
+GT extras (``load_gt_extras``, used by the synthetic set) are read per target frame ``t``:
+``depth/<t>.npy`` (H,W) -> ``depth_gt``; ``flow/<t>.npy`` (2,H,W) flow t -> t+1 in pixels ->
+``flow_gt``; ``pose/<t>.txt`` 4x4 ``T`` (target -> frame t+1 camera) -> ``pose_gt``;
+``dynamic/<t>.png`` -> ``dynamic_mask``. Flow and pose are loaded only when ``stride == 1`` and
+``+1`` is among ``frame_ids`` (they describe the pair (t, t+1)). If the stored resolution differs
+from the requested one, depth and masks are resized with centre-aligned nearest neighbour and
+flow is resampled the same way with its vectors scaled by the resize factors.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from pathlib import Path
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+
+from .base import SequenceDataset, TestItem, TrainItem, check_missing
+from .io import (
+    IMAGE_EXTS,
+    DatasetError,
+    list_dir,
+    listing,
+    read_dense_npy,
+    read_image,
+    read_intrinsics_txt,
+    read_mask,
+    read_points_npy,
+    read_pose_txt,
+    read_sparse_npz,
+    rasterize_points,
+)
+from .splits import read_scene_list, read_split_file
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FolderDataset", "GT_FORMATS", "find_scene_list"]
+
+GT_FORMATS = ("npy", "sparse_npz", "points")
+_GT_EXT = {"npy": ".npy", "sparse_npz": ".npz", "points": ".npy"}
+
+
+def find_scene_list(root: Path, name: str) -> Path:
+    """``<root>/<name>`` or, SC-Depth style, ``<root>/training/<name>``."""
+    for p in (root / name, root / "training" / name):
+        if p.is_file():
+            return p
+    raise DatasetError(f"missing scene list {root / name} (also looked for {root / 'training' / name})")
+
+
+def _images_in(d: Path) -> list[str]:
+    return sorted(n for n in list_dir(d) if os.path.splitext(n)[1].lower() in IMAGE_EXTS)
+
+
+def _stem_index(names: Sequence[str], where: Path) -> dict[int, str]:
+    out: dict[int, str] = {}
+    for n in names:
+        stem = os.path.splitext(n)[0]
+        try:
+            k = int(stem)
+        except ValueError:
+            raise DatasetError(f"frame file {where / n} has a non-numeric name; split files need numbered frames") from None
+        if k in out:
+            raise DatasetError(f"two frames with number {k} in {where}: {out[k]} and {n}")
+        out[k] = n
+    return out
+
+
+class FolderDataset(SequenceDataset):
+    """Dataset for the preprocessed folder layout (see the module docstring).
+
+    Args:
+        data_root: dataset root (holding ``training/`` and/or ``testing/``).
+        split: ``"train"``, ``"val"`` (snippets from ``training/``) or ``"test"`` (``testing/``).
+        height, width, frame_ids, stride, num_scales, augment, flip_p, jitter_p: see
+            :class:`~dcpi.data.base.SequenceDataset`.
+        split_file: optional split file. train/val: ``<scene> <frame> [side]`` lines relative to
+            ``training/``; test: ``<folder> <frame> [side]`` lines relative to ``testing/``
+            (e.g. ``color 000123 l``). Without it: the scene list (train.txt / val.txt) for
+            train/val, all of ``testing/color`` for test.
+        gt_format: test GT format: ``"npy"`` (dense (H,W)), ``"sparse_npz"`` (scipy sparse, DDAD)
+            or ``"points"`` ((N,3) ``x, y, depth`` at ``gt_size``, nuScenes / Waymo).
+        gt_size: (H, W) of the GT. Required for ``"points"`` (the rasterised map size); for dense
+            formats, if given, every GT map must have exactly this size (else only its aspect
+            ratio is checked against the image).
+        pseudo_depth: name of the per-scene pseudo-depth folder (e.g. ``"leres_depth"``), or None.
+        use_frame_index: honour ``frame_index.txt`` in scene-list mode.
+        load_gt_extras: load ``depth_gt`` / ``flow_gt`` / ``pose_gt`` / ``dynamic_mask`` for train/val.
+        load_test_masks: load ``testing/mask`` (dynamic) and ``testing/sky`` (-> eval_mask) if present.
+        test_intrinsics: normalised ``[fx/W, fy/H, cx/W, cy/H]`` used for test images without a
+            cam file (the official code's convention); None: a nominal K with a warning.
+        allow_missing_neighbors: see the module docstring.
+    """
+
+    def __init__(
+        self,
+        data_root: str,
+        split: str = "train",
+        height: int = 192,
+        width: int = 640,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        stride: int = 1,
+        num_scales: int = 4,
+        split_file: Optional[str] = None,
+        gt_format: str = "npy",
+        gt_size: Optional[Sequence[int]] = None,
+        pseudo_depth: Optional[str] = None,
+        use_frame_index: bool = True,
+        load_gt_extras: bool = False,
+        load_test_masks: bool = True,
+        test_intrinsics: Optional[Sequence[float]] = None,
+        augment: Optional[bool] = None,
+        flip_p: float = 0.5,
+        jitter_p: float = 0.5,
+        allow_missing_neighbors: bool = False,
+    ):
+        super().__init__(split, height, width, frame_ids, stride, num_scales, augment, flip_p, jitter_p)
+        if gt_format not in GT_FORMATS:
+            raise ValueError(f"gt_format must be one of {GT_FORMATS}, got {gt_format!r}")
+        if gt_size is not None:
+            gt_size = tuple(int(v) for v in gt_size)
+            if len(gt_size) != 2 or min(gt_size) < 1:
+                raise ValueError(f"gt_size must be (H, W), got {gt_size}")
+        if gt_format == "points" and gt_size is None and split == "test":
+            raise ValueError("gt_format='points' needs gt_size=(H, W) of the full-resolution image")
+        if test_intrinsics is not None and len(test_intrinsics) != 4:
+            raise ValueError(f"test_intrinsics must be [fx/W, fy/H, cx/W, cy/H], got {test_intrinsics}")
+        self.root = Path(data_root)
+        if not self.root.is_dir():
+            raise DatasetError(f"missing dataset root {self.root}")
+        self.split_file = Path(split_file) if split_file else None
+        self.gt_format = gt_format
+        self.gt_size = gt_size
+        self.pseudo_depth = pseudo_depth
+        self.use_frame_index = use_frame_index
+        self.load_gt_extras = load_gt_extras
+        self.load_test_masks = load_test_masks
+        self.test_intrinsics = list(test_intrinsics) if test_intrinsics is not None else None
+        self.allow_missing_neighbors = allow_missing_neighbors
+        self._warned_nominal_K = False
+        if split == "test":
+            self._build_test_index()
+        else:
+            self._build_train_index()
+
+    # -- train / val ---------------------------------------------------------------------------
+    def _scene(self, name: str, cache: dict) -> dict:
+        if name in cache:
+            return cache[name]
+        d = self.root / "training" / name
+        if not d.is_dir():
+            raise DatasetError(f"missing scene folder {d}")
+        names = _images_in(d)
+        K = read_intrinsics_txt(d / "cam.txt")
+        info = {"dir": d, "names": names, "K": K}
+        cache[name] = info
+        return info
+
+    def _build_train_index(self) -> None:
+        cache: dict = {}
+        samples: list = []  # (scene_dir, [names...], K)
+        missing, missing_nb = [], []
+        if self.split_file is None:
+            list_path = find_scene_list(self.root, "train.txt" if self.split == "train" else "val.txt")
+            self.scene_list = list_path
+            lo, hi = min(self.offsets), max(self.offsets)
+            for name in read_scene_list(list_path):
+                sc = self._scene(name, cache)
+                names = sc["names"]
+                fi = sc["dir"] / "frame_index.txt"
+                if self.use_frame_index and fi.is_file():
+                    try:
+                        keep = [int(float(t)) for t in fi.read_text().split()]
+                    except ValueError:
+                        raise DatasetError(f"malformed frame index file {fi}: non-integer entry") from None
+                    bad = [k for k in keep if not 0 <= k < len(names)]
+                    if bad:
+                        raise DatasetError(f"frame index file {fi} lists position(s) {bad[:5]} outside 0..{len(names) - 1}")
+                    names = [names[k] for k in keep]
+                n = len(names)
+                if n < hi - lo + 1:
+                    log.info("scene %s has %d frames, fewer than a snippet needs; skipped", sc["dir"], n)
+                    continue
+                for i in range(-lo, n - hi):
+                    samples.append((sc["dir"], [names[i + o] for o in self.offsets], sc["K"]))
+            if not samples:
+                raise DatasetError(f"no training snippets from scene list {list_path} (empty scenes or too few frames)")
+        else:
+            lines = read_split_file(self.split_file)
+            stems: dict = {}
+            for ln in lines:
+                if ln.frame is None:
+                    raise DatasetError(f"split file {self.split_file}, line {ln.lineno}: no frame number")
+                sc = self._scene(ln.folder, cache)
+                if ln.folder not in stems:
+                    stems[ln.folder] = _stem_index(sc["names"], sc["dir"])
+                idx = stems[ln.folder]
+                # name missing files like the scene's existing ones (zero padding, extension)
+                stem0, ext = os.path.splitext(sc["names"][0]) if sc["names"] else (ln.frame_str or "", ".jpg")
+                width = len(stem0)
+                picked = []
+                for o in self.offsets:
+                    nm = idx.get(ln.frame + o)
+                    if nm is None:
+                        want = sc["dir"] / f"{ln.frame + o:0{width}d}{ext}"
+                        if o == 0:
+                            missing.append(f"{want} (line {ln.lineno})")
+                        else:
+                            missing_nb.append(f"{want} (offset {o} of line {ln.lineno})")
+                    picked.append(nm)
+                if picked[0] is not None and None in picked and self.allow_missing_neighbors:
+                    picked = [p if p is not None else picked[0] for p in picked]
+                samples.append((sc["dir"], picked, sc["K"]))
+            check_missing(f"split file {self.split_file}", missing, missing_nb, self.allow_missing_neighbors)
+        self.samples = samples
+        self._want_pair_gt = self.stride == 1 and 1 in self.frame_ids
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def _load_train(self, index: int) -> TrainItem:
+        d, names, K = self.samples[index]
+        paths = [d / n for n in names]
+        item = TrainItem(images=[read_image(p) for p in paths], K=K, paths=[str(p) for p in paths])
+        stem = os.path.splitext(names[0])[0]
+        if self.pseudo_depth:
+            pd = d / self.pseudo_depth / f"{stem}.png"
+            arr = cv2.imread(os.fspath(pd), cv2.IMREAD_UNCHANGED)
+            if arr is None:
+                raise DatasetError(f"missing or corrupt pseudo-depth file {pd}")
+            if arr.ndim == 3:
+                arr = arr[..., 0]
+            item.pseudo_depth = arr.astype(np.float32)
+        if self.load_gt_extras:
+            self._load_extras(item, d, stem)
+        return item
+
+    def _load_extras(self, item: TrainItem, d: Path, stem: str) -> None:
+        src_hw = item.images[0].shape[:2]
+        p = d / "depth" / f"{stem}.npy"
+        if p.is_file():
+            item.depth_gt = read_dense_npy(p, ref_hw=src_hw)
+        p = d / "dynamic" / f"{stem}.png"
+        if p.is_file():
+            item.dynamic_mask = read_mask(p)
+        if self._want_pair_gt:
+            p = d / "flow" / f"{stem}.npy"
+            if p.is_file():
+                try:
+                    f = np.load(p, allow_pickle=False)
+                except (ValueError, OSError) as e:
+                    raise DatasetError(f"cannot read flow file {p}: {e}") from None
+                if f.ndim != 3 or f.shape[0] != 2:
+                    raise DatasetError(f"flow file {p} must have shape (2,H,W), got {f.shape}")
+                item.flow_gt = f.astype(np.float32)
+            p = d / "pose" / f"{stem}.txt"
+            if p.is_file():
+                item.pose_gt = read_pose_txt(p)
+
+    # -- test ----------------------------------------------------------------------------------
+    def _build_test_index(self) -> None:
+        test = self.root / "testing"
+        if self.split_file is None:
+            color = test / "color"
+            entries = [(color, n) for n in _images_in(color)]
+            if not entries:
+                raise DatasetError(f"empty test set: no images in {color}")
+        else:
+            lines = read_split_file(self.split_file)
+            entries, missing, idx_cache = [], [], {}
+            for ln in lines:
+                d = test / ln.folder
+                if ln.folder not in idx_cache:
+                    idx_cache[ln.folder] = _stem_index(_images_in(d), d)
+                nm = idx_cache[ln.folder].get(ln.frame) if ln.frame is not None else None
+                if nm is None:
+                    missing.append(f"{d / (ln.frame_str or '?')}.* ({self.split_file}:{ln.lineno})")
+                entries.append((d, nm))
+            if missing:
+                raise DatasetError(listing(f"{len(missing)} missing test image(s) for split file {self.split_file}", missing))
+        depth_dir = test / "depth"
+        ext = _GT_EXT[self.gt_format]
+        depth_names = set(list_dir(depth_dir))
+        sub = {k: (set(list_dir(test / k)) if (test / k).is_dir() else None) for k in ("mask", "sky", "cam")}
+        missing = []
+        samples = []
+        for d, nm in entries:
+            stem = os.path.splitext(nm)[0]
+            if stem + ext not in depth_names:
+                missing.append(str(depth_dir / (stem + ext)))
+            rec = {"image": d / nm, "depth": depth_dir / (stem + ext), "stem": stem}
+            for k in ("mask", "sky"):
+                if self.load_test_masks and sub[k] is not None and stem + ".png" in sub[k]:
+                    rec[k] = test / k / (stem + ".png")
+            if sub["cam"] is not None and stem + ".txt" in sub["cam"]:
+                rec["cam"] = test / "cam" / (stem + ".txt")
+            samples.append(rec)
+        if missing:
+            raise DatasetError(listing(f"{len(missing)} missing test GT file(s) in {depth_dir}", missing))
+        self.samples = samples
+        self._test_cam = test / "cam.txt" if (test / "cam.txt").is_file() else None
+
+    def _test_K(self, rec: dict, hw: tuple) -> np.ndarray:
+        if "cam" in rec:
+            return read_intrinsics_txt(rec["cam"])
+        if self._test_cam is not None:
+            return read_intrinsics_txt(self._test_cam)
+        h, w = hw
+        if self.test_intrinsics is not None:
+            fx, fy, cx, cy = self.test_intrinsics
+            return np.array([[fx * w, 0, cx * w], [0, fy * h, cy * h], [0, 0, 1]], np.float32)
+        if not self._warned_nominal_K:
+            warnings.warn(
+                f"no intrinsics for the test images of {self.root} (testing/cam/, testing/cam.txt or "
+                "test_intrinsics); using a nominal K (f = image width, centred principal point)",
+                stacklevel=2,
+            )
+            self._warned_nominal_K = True
+        return np.array([[w, 0, (w - 1) / 2], [0, w, (h - 1) / 2], [0, 0, 1]], np.float32)
+
+    def _load_test(self, index: int) -> TestItem:
+        rec = self.samples[index]
+        image = read_image(rec["image"])
+        hw = image.shape[:2]
+        if self.gt_format == "npy":
+            depth = read_dense_npy(rec["depth"], self.gt_size, hw)
+        elif self.gt_format == "sparse_npz":
+            depth = read_sparse_npz(rec["depth"], self.gt_size, hw)
+        else:
+            depth = rasterize_points(read_points_npy(rec["depth"]), *self.gt_size)
+        item = TestItem(image=image, K=self._test_K(rec, hw), depth_gt=depth, path=str(rec["image"]))
+        if "mask" in rec:
+            item.dynamic_mask = read_mask(rec["mask"])
+        if "sky" in rec:
+            item.eval_mask = ~read_mask(rec["sky"])
+        return item
