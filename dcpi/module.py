@@ -93,7 +93,7 @@ class DCPIDepth(L.LightningModule):
         num_vis: int = 8,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters(ignore=["depth_net", "pose_net", "flow_net"])
+        self.save_hyperparameters()
         self.depth_net = depth_net
         self.pose_net = pose_net
         self.flow_net = flow_net

@@ -1,0 +1,3 @@
+class_path: dcpi.models.DIFFNet
+init_args:
+  pretrained: true

@@ -1,0 +1,3 @@
+class_path: dcpi.models.ResNet50DepthNet
+init_args:
+  pretrained: true

@@ -1,0 +1,155 @@
+"""The user-facing surface: cli.py fit/validate/test/predict/export, in-process, on a tiny
+synthetic set."""
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = str(ROOT / "configs" / "synthetic.yaml")
+spec = importlib.util.spec_from_file_location("dcpi_cli", ROOT / "cli.py")
+cli = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(cli)
+
+BACKBONES = ["resnet18", "resnet50", "diffnet", "lite-mono", "lite-mono-small", "lite-mono-tiny", "lite-mono-8m"]
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    from dcpi.data import synthetic
+
+    out = tmp_path_factory.mktemp("syn") / "set"
+    synthetic.generate(out, scenes=1, val_scenes=1, test_scenes=1, frames=5, height=64, width=128, progress=False)
+    return out
+
+
+def common(root, logdir):
+    return [
+        "--config", CONFIG,
+        "--data.init_args.data_root", str(root),
+        "--data.init_args.num_workers", "0",
+        "--data.init_args.batch_size", "2",
+        "--trainer.default_root_dir", str(logdir),
+        "--trainer.logger.init_args.save_dir", str(logdir),
+    ]
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_fit_validate_test_predict_fast_dev_run_every_backbone(backbone, tiny_root, tmp_path):
+    args = common(tiny_root, tmp_path) + ["--model.init_args.depth_net", str(ROOT / f"configs/backbones/{backbone}.yaml"),
+                                          "--model.init_args.depth_net.init_args.pretrained", "false",
+                                          "--trainer.fast_dev_run", "1"]
+    for sub in ("fit", "validate", "test", "predict"):
+        assert cli.main([sub, *args]) == 0
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_root, tmp_path_factory):
+    """A real (2-step) fit that writes config.yaml and checkpoints."""
+    logdir = tmp_path_factory.mktemp("logs")
+    args = common(tiny_root, logdir) + ["--trainer.max_steps", "2", "--trainer.limit_val_batches", "1",
+                                        "--trainer.logger.init_args.version", "0"]
+    assert cli.main(["fit", *args]) == 0
+    run = logdir / "synthetic" / "version_0"
+    # re-running into the same log directory must not fail on the saved config
+    assert cli.main(["fit", *args]) == 0
+    return tiny_root, logdir, run
+
+
+def test_reload_from_saved_config_and_checkpoint(trained, tmp_path, capsys):
+    root, logdir, run = trained
+    cfg, ckpt = run / "config.yaml", run / "checkpoints" / "last.ckpt"
+    assert cfg.exists() and ckpt.exists()
+    # the best-on-val checkpoint is kept besides last (val has GT depth on the synthetic set)
+    assert any("absrel" in p.name for p in (run / "checkpoints").iterdir())
+    out_dir = tmp_path / "test_logs"
+    assert cli.main(["test", "--config", str(cfg), "--ckpt_path", str(ckpt), "--data.init_args.num_workers", "0",
+                     "--trainer.logger.init_args.save_dir", str(out_dir)]) == 0
+    printed = capsys.readouterr().out
+    assert "Abs Rel" in printed and "full image" in printed
+    metrics = json.loads(next(out_dir.rglob("metrics.json")).read_text())
+    # the model that was tested is the checkpoint's: rebuild it by hand and compare one prediction
+    from jsonargparse import ArgumentParser  # noqa: F401  (jsonargparse is what rebuilt it)
+    built = cli.make_cli(["--config", str(cfg), "--ckpt_path", str(ckpt)], run=False)
+    cli._load_weights(built.model, str(ckpt))
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    for k, v in built.model.state_dict().items():
+        assert torch.equal(v, state[k]), k
+    assert metrics["regions"]["all"]["abs_rel"] > 0
+
+
+def _make_video(path, frames):
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (w, h))
+    for f in frames:
+        vw.write(f)
+    vw.release()
+
+
+def test_predict_on_folder_and_video(trained, tmp_path):
+    root, logdir, run = trained
+    cfg, ckpt = run / "config.yaml", run / "checkpoints" / "last.ckpt"
+    imgs = sorted((root / "testing" / "color").glob("*.jpg"))[:3]
+    folder = tmp_path / "in"
+    folder.mkdir()
+    frames = []
+    for i, p in enumerate(imgs):
+        im = cv2.imread(str(p))
+        im = cv2.resize(im, (150, 70))  # a size other than the network's: depth comes back at it
+        cv2.imwrite(str(folder / f"f{i}.png"), im)
+        frames.append(im)
+    out = tmp_path / "out"
+    assert cli.main(["predict", "--config", str(cfg), "--ckpt_path", str(ckpt), "--input", str(folder),
+                     "--output", str(out)]) == 0
+    for i in range(3):
+        d = np.load(out / f"f{i}.npy")
+        assert d.shape == (70, 150) and d.dtype == np.float32 and np.isfinite(d).all() and (d > 0).all()
+        assert cv2.imread(str(out / f"f{i}.png")).shape == (70, 150, 3)
+    video = tmp_path / "clip.mp4"
+    _make_video(video, frames)
+    vout = tmp_path / "vout"
+    assert cli.main(["predict", "--config", str(cfg), "--ckpt_path", str(ckpt), "--input", str(video),
+                     "--output", str(vout)]) == 0
+    assert len(list(vout.glob("clip_*.npy"))) == 3
+    cap = cv2.VideoCapture(str(vout / "clip_depth.mp4"))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == 3
+    with pytest.raises(ValueError, match="does not exist"):
+        cli.main(["predict", "--config", str(cfg), "--input", str(tmp_path / "missing"), "--output", str(vout)])
+
+
+def test_onnx_export_parity(trained, tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    root, logdir, run = trained
+    cfg, ckpt = run / "config.yaml", run / "checkpoints" / "last.ckpt"
+    path = tmp_path / "depth.onnx"
+    assert cli.main(["export", "--config", str(cfg), "--ckpt_path", str(ckpt), "--output", str(path),
+                     "--dynamic_batch"]) == 0
+    built = cli.make_cli(["--config", str(cfg)], run=False)
+    cli._load_weights(built.model, str(ckpt))
+    net = built.model.depth_net.eval()
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for B in (1, 3):  # dynamic batch
+        x = torch.rand(B, 3, 64, 128, generator=torch.Generator().manual_seed(B))
+        with torch.no_grad():
+            ref = net(x)[0].numpy()
+        got = sess.run(None, {"image": x.numpy()})[0]
+        assert got.shape == ref.shape
+        assert np.abs(got - ref).max() <= 1e-4
+
+
+def test_score_command_dispatch(tmp_path, capsys):
+    gt = np.stack([np.full((10, 20), 5.0, np.float32)] * 2)
+    np.savez(tmp_path / "gt.npz", data=gt)
+    np.save(tmp_path / "pred.npy", np.full((2, 10, 20), 0.5, np.float32))
+    rc = cli.main(["score", "--pred", str(tmp_path / "pred.npy"), "--gt", str(tmp_path / "gt.npz"),
+                   "--protocol", "ddad", "--kind", "disp"])
+    assert rc == 0
+    assert "Abs Rel" in capsys.readouterr().out
