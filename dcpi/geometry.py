@@ -21,6 +21,7 @@ the mask is False, so that both the value and its gradient stay finite.
 """
 from __future__ import annotations
 
+import functools
 from typing import Literal
 
 import kornia.geometry.conversions as KC
@@ -50,6 +51,19 @@ __all__ = [
 _EPS = 1e-6
 
 
+def _no_autocast(fn):
+    """Run ``fn`` with autocast disabled on the device of its first tensor argument: autocast
+    would otherwise run every ``@`` (matmul) in fp16/bf16 even on float32 inputs."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        dev = next((a.device.type for a in (*args, *kwargs.values()) if isinstance(a, Tensor)), "cpu")
+        with torch.autocast(dev, enabled=False):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
 def _f32(x: Tensor) -> Tensor:
     """Geometry runs in float32 even under autocast (fp16 loses sub-pixel precision)."""
     return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
@@ -65,6 +79,7 @@ def pixel_grid(batch: int, height: int, width: int, *, device=None, dtype=torch.
     return torch.stack([u, v], 0).unsqueeze(0).expand(batch, 2, height, width)
 
 
+@_no_autocast
 def pose_vec2mat(vec: Tensor) -> Tensor:
     """(B,6) ``[axis-angle (3), translation (3)]`` -> T (B,4,4) with ``X_s = R X_t + t``.
 
@@ -79,6 +94,7 @@ def pose_vec2mat(vec: Tensor) -> Tensor:
     return T
 
 
+@_no_autocast
 def invert_pose(T: Tensor) -> Tensor:
     """Inverse of a rigid transform (B,4,4): ``[R^T, -R^T t]`` (exact, no general inverse)."""
     T = _f32(T)
@@ -114,6 +130,7 @@ def flip_intrinsics(K: Tensor, width: int) -> Tensor:
     return K
 
 
+@_no_autocast
 def backproject(depth: Tensor, K: Tensor) -> Tensor:
     """Depth (B,1,H,W) -> camera points (B,3,H,W): ``X = D K^{-1} p~``."""
     depth, K = _f32(depth), _f32(K)
@@ -125,6 +142,7 @@ def backproject(depth: Tensor, K: Tensor) -> Tensor:
     return (rays * depth.reshape(B, 1, -1)).reshape(B, 3, H, W)
 
 
+@_no_autocast
 def transform_points(points: Tensor, T: Tensor) -> Tensor:
     """Apply T (B,4,4) to points (B,3,H,W): ``R X + t``."""
     points, T = _f32(points), _f32(T)
@@ -133,6 +151,7 @@ def transform_points(points: Tensor, T: Tensor) -> Tensor:
     return X.reshape(B, 3, H, W)
 
 
+@_no_autocast
 def project(points: Tensor, K: Tensor, min_depth: float = 1e-3) -> tuple[Tensor, Tensor]:
     """Camera points (B,3,H,W) -> (pixels (B,2,H,W), valid (B,1,H,W)).
 
@@ -148,6 +167,7 @@ def project(points: Tensor, K: Tensor, min_depth: float = 1e-3) -> tuple[Tensor,
     return x[:, :2] / z_safe, valid
 
 
+@_no_autocast
 def rigid_flow(depth: Tensor, K: Tensor, T: Tensor, min_depth: float = 1e-3) -> tuple[Tensor, Tensor]:
     """Rigid flow F^R_{t->s} of eq. (1): ``p~_t + [F;0] ~ K [R|t] [D K^{-1} p~_t; 1]``.
 
@@ -160,6 +180,7 @@ def rigid_flow(depth: Tensor, K: Tensor, T: Tensor, min_depth: float = 1e-3) -> 
     return pix - pixel_grid(B, H, W, device=depth.device, dtype=pix.dtype), valid
 
 
+@_no_autocast
 def rotational_flow(K: Tensor, R: Tensor, height: int, width: int, min_depth: float = 1e-6) -> tuple[Tensor, Tensor]:
     """Rotational flow F^Rot_{t->s} of eq. (10), used by eq. (9) ``F^Tra = F^O - F^Rot``.
 
@@ -179,6 +200,7 @@ def rotational_flow(K: Tensor, R: Tensor, height: int, width: int, min_depth: fl
     return x[:, :2] / z_safe - pix, valid
 
 
+@_no_autocast
 def derotate_flow(flow: Tensor, K: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
     """Exact translational flow: map each source pixel through the inverse rotation homography.
 
@@ -200,6 +222,7 @@ def derotate_flow(flow: Tensor, K: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
     return x[:, :2] / z_safe - pix, valid
 
 
+@_no_autocast
 def warp(image: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     """Sample ``image`` (B,C,H,W) at ``p + flow(p)``: returns (warped, in_bounds (B,1,H,W)).
 
@@ -224,6 +247,7 @@ def warp(image: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     return out, inb.unsqueeze(1)
 
 
+@_no_autocast
 def triangulate_depth(
     flow: Tensor,
     K: Tensor,
@@ -309,6 +333,7 @@ def interior_mask(batch: int, height: int, width: int, device=None) -> Tensor:
     return m
 
 
+@_no_autocast
 def flow_divergence(flow: Tensor) -> Tensor:
     """div F of eq. (8), as printed: ``F_u(u+1,v) - F_u(u-1,v) + F_v(u,v+1) - F_v(u,v-1)``.
 
@@ -321,6 +346,7 @@ def flow_divergence(flow: Tensor) -> Tensor:
     return du + dv
 
 
+@_no_autocast
 def depth_gradient(depth: Tensor) -> Tensor:
     """Depth gradient with eq. (8)'s stencil: (B,1,H,W) -> (B,2,H,W) ``[dD/du, dD/dv]`` (x2).
 
@@ -331,6 +357,7 @@ def depth_gradient(depth: Tensor) -> Tensor:
     return torch.cat([du, dv], 1)
 
 
+@_no_autocast
 def dpc_terms(
     depth: Tensor,
     flow_tra: Tensor,

@@ -117,6 +117,17 @@ def dcpi_objective(
     ``fractions`` {name: valid fraction} and ``maps`` (depth, depth_geo, flow_rigid, ...) for
     logging.
     """
+    # Every loss runs in float32 even under autocast (the networks' outputs may be fp16/bf16).
+    with torch.autocast(frames.device.type, enabled=False):
+        return _dcpi_objective_f32(
+            frames.float(), frame_ids, {s: d.float() for s, d in disps.items()},
+            {k: T.float() for k, T in poses.items()}, K.float(), cfg,
+            flow=None if flow is None else flow.float(), cpg_on=cpg_on, dpc_on=dpc_on,
+            pseudo_depth=None if pseudo_depth is None else pseudo_depth.float())
+
+
+def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_on=True, dpc_on=True,
+                        pseudo_depth=None):
     from dcpi.models.common import disp_to_depth
 
     B, _, _, H, W = frames.shape
