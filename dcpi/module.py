@@ -93,7 +93,14 @@ class DCPIDepth(L.LightningModule):
         num_vis: int = 8,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters()
+        # Built by LightningCLI, the hyper-parameters are the *config* (class_path/init_args of the
+        # three networks), which is what lets `test`/`predict` rebuild the model from a checkpoint.
+        # Built directly in Python, the networks are objects: keep them out of the hparams (their
+        # weights are in the state dict already).
+        from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
+
+        by_cli = _given_hyperparameters.get() is not None
+        self.save_hyperparameters(ignore=None if by_cli else ["depth_net", "pose_net", "flow_net"])
         self.depth_net = depth_net
         self.pose_net = pose_net
         self.flow_net = flow_net

@@ -1,0 +1,59 @@
+# DDAD (preprocessed folder layout of SC-Depth / the official DCPI): Lite-Mono at 384x640,
+# sparse .npz test GT, 200 m cap. The official recipe adds the pseudo-depth normal loss (0.01).
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 16-mixed
+  max_epochs: 90
+  log_every_n_steps: 50
+  default_root_dir: logs/ddad
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: logs
+      name: ddad
+model:
+  class_path: dcpi.module.DCPIDepth
+  init_args:
+    depth_net:
+      class_path: dcpi.models.LiteMono
+      init_args:
+        variant: lite-mono
+        pretrained: false
+        weights_path: null  # Lite-Mono ImageNet weights are a separate download: set the file here
+    pose_net:
+      class_path: dcpi.models.PoseNet
+      init_args:
+        pretrained: true
+    flow_net:
+      class_path: dcpi.models.RAFTFlowNet
+      init_args:
+        variant: raft_large
+        # KITTI-2015 fine-tuned torchvision weights (the paper's prior); offline, download
+        # Raft_Large_Weights.C_T_SKHT_K_V2 once and set weights_path to the file instead
+        weights: C_T_SKHT_K_V2
+        weights_path: null
+        num_flow_updates: 24
+    frame_ids: [0, -1, 1]
+    cgdc: true
+    dpc: true
+    bsca: true
+    cpg_weight: 1.0
+    lr: 1.0e-4
+    weight_decay: 1.0e-2
+    lr_min: 5.0e-6
+    lr_cycle_epochs: 31
+    lr_cycle_decay: 0.9
+    cpg_warmup_epochs: 1
+    dpc_start_fraction: 0.6666666666666666
+    normal_weight: 0.01
+data:
+  class_path: dcpi.data.DDADDataModule
+  init_args:
+    data_root: data/ddad
+    height: 384
+    width: 640
+    batch_size: 4
+    num_workers: 8
+    pseudo_depth: leres_depth

@@ -1,0 +1,56 @@
+# Waymo front camera (preprocessed layout): Lite-Mono at 320x480, point-list GT at 1920x1280, 75 m.
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 16-mixed
+  max_epochs: 10
+  log_every_n_steps: 50
+  default_root_dir: logs/waymo
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: logs
+      name: waymo
+model:
+  class_path: dcpi.module.DCPIDepth
+  init_args:
+    depth_net:
+      class_path: dcpi.models.LiteMono
+      init_args:
+        variant: lite-mono
+        pretrained: false
+        weights_path: null  # Lite-Mono ImageNet weights are a separate download: set the file here
+    pose_net:
+      class_path: dcpi.models.PoseNet
+      init_args:
+        pretrained: true
+    flow_net:
+      class_path: dcpi.models.RAFTFlowNet
+      init_args:
+        variant: raft_large
+        # KITTI-2015 fine-tuned torchvision weights (the paper's prior); offline, download
+        # Raft_Large_Weights.C_T_SKHT_K_V2 once and set weights_path to the file instead
+        weights: C_T_SKHT_K_V2
+        weights_path: null
+        num_flow_updates: 24
+    frame_ids: [0, -1, 1]
+    cgdc: true
+    dpc: true
+    bsca: true
+    cpg_weight: 1.0
+    lr: 1.0e-4
+    weight_decay: 1.0e-2
+    lr_min: 5.0e-6
+    lr_cycle_epochs: 31
+    lr_cycle_decay: 0.9
+    cpg_warmup_epochs: 1
+    dpc_start_fraction: 0.6666666666666666
+data:
+  class_path: dcpi.data.WaymoDataModule
+  init_args:
+    data_root: data/waymo
+    height: 320
+    width: 480
+    batch_size: 6
+    num_workers: 8
