@@ -50,6 +50,23 @@ class DCPICLI(LightningCLI):
             },
         })
 
+    def before_instantiate_classes(self) -> None:
+        # DDP: with BSCA on, the FlowNet is trained, but the CPG warm-up epochs do not run it, so
+        # its parameters get no gradient there and DDP must be told (find_unused_parameters).
+        # Only the plain string "ddp" is upgraded; an explicit DDPStrategy is left as given.
+        cfg = self.config.get(self.subcommand) if self.subcommand else self.config
+        trainer, model = cfg.get("trainer"), cfg.get("model")
+        if self.subcommand != "fit" or trainer is None or model is None or trainer.get("strategy") != "ddp":
+            return
+        args = model.get("init_args") or {}
+        if args.get("bsca", True) and (args.get("cpg_warmup_epochs", 1) > 0
+                                       or "flow" not in (args.get("bsca_grad") or [])):
+            trainer["strategy"] = "ddp_find_unused_parameters_true"
+            from lightning.pytorch.utilities import rank_zero_info
+
+            rank_zero_info("BSCA: the FlowNet gets no gradient in the CPG warm-up epochs (or at all without "
+                           "'flow' in bsca_grad), using strategy ddp_find_unused_parameters_true")
+
     def after_fit(self) -> None:
         if self.config.fit.get("test_after_fit") and not self.trainer.fast_dev_run:
             ckpt = "best" if getattr(self.trainer.checkpoint_callback, "best_model_path", "") else None

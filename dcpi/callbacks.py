@@ -38,3 +38,20 @@ class DCPICheckpoint(ModelCheckpoint):
             log.info("DCPICheckpoint monitors %s", self.monitor)
             # ModelCheckpoint with save_top_k > 0 needs a monitor from here on
         super().setup(trainer, pl_module, stage)
+
+    # Lightning >= 2.6 writes last.ckpt only when a top-k checkpoint is saved at the same step:
+    # after an epoch that is not a new best, last.ckpt would still hold the best state and
+    # `--ckpt_path last` would resume from there. Refresh it at every save point.
+    def on_validation_end(self, trainer, pl_module) -> None:
+        super().on_validation_end(trainer, pl_module)
+        if not self._should_save_on_train_epoch_end(trainer):
+            self._refresh_last(trainer)
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        super().on_train_epoch_end(trainer, pl_module)
+        if self._should_save_on_train_epoch_end(trainer):
+            self._refresh_last(trainer)
+
+    def _refresh_last(self, trainer) -> None:
+        if self.save_last and not self._should_skip_saving_checkpoint(trainer):
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))

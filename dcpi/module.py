@@ -245,16 +245,21 @@ class DCPIDepth(L.LightningModule):
 
             gathered = [None] * self.trainer.world_size
             dist.all_gather_object(gathered, ev.records)
-            ev.records = [r for part in gathered for r in part]
+            # the DistributedSampler pads the last shard with repeated samples: one record per
+            # dataset index (every dcpi dataset puts "index" in its test samples)
+            unique = {}
+            for r in (r for part in gathered for r in part):
+                unique.setdefault(r.index, r)
+            ev.records = [unique[i] for i in sorted(unique)]
         results = ev.compute()
         self.test_results = results
         for region, metrics in results.get("regions", {}).items():
             for k, v in metrics.items():
                 if isinstance(v, (int, float)):
                     self.log(f"test/{region}/{k}", float(v), rank_zero_only=True)
+        out_dir = self.trainer.log_dir or self.trainer.default_root_dir  # a broadcast under DDP: every rank
         if self.trainer.is_global_zero:
             print(format_report(results))
-            out_dir = self.trainer.log_dir or self.trainer.default_root_dir
             paths = ev.write(out_dir, results)
             print("reports:", ", ".join(str(p) for p in paths.values()))
 
