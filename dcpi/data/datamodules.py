@@ -48,6 +48,12 @@ __all__ = [
 ]
 
 
+def _worker_context() -> str:
+    import multiprocessing as mp
+
+    return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+
+
 def worker_init_fn(worker_id: int) -> None:
     """One OpenCV thread per worker; numpy / random seeded from the worker's torch seed."""
     cv2.setNumThreads(1)
@@ -115,6 +121,10 @@ class _DataModuleBase(L.LightningDataModule):
             num_workers=self.num_workers,
             pin_memory=self.pin_memory and torch.cuda.is_available(),
             persistent_workers=self.num_workers > 0,
+            # Workers are started by a clean server process, not forked from this one: a fork
+            # inherits OpenCV's and OpenMP's thread pools mid-state (the DIS prior runs OpenCV
+            # threads here), which deadlocked forked workers in cv2 calls.
+            multiprocessing_context=_worker_context() if self.num_workers > 0 else None,
             worker_init_fn=worker_init_fn,
             generator=gen,
         )
