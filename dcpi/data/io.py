@@ -89,13 +89,18 @@ def read_mask(path: PathLike) -> np.ndarray:
     return m > 0
 
 
-def _read_numbers(path: PathLike, what: str) -> np.ndarray:
+def _read_text(path: PathLike, what: str) -> str:
+    """The text of a small metadata file, or a DatasetError naming the file."""
     try:
-        text = Path(path).read_text()
+        return Path(path).read_text()
     except FileNotFoundError:
         raise DatasetError(f"missing {what} file {path}") from None
     except (OSError, UnicodeDecodeError) as e:
         raise DatasetError(f"cannot read {what} file {path}: {e}") from None
+
+
+def _read_numbers(path: PathLike, what: str) -> np.ndarray:
+    text = _read_text(path, what)
     try:
         vals = np.array([float(t) for t in text.replace(",", " ").split()], dtype=np.float64)
     except ValueError as e:
@@ -132,12 +137,7 @@ def read_kitti_calib(path: PathLike) -> dict:
     Values that parse as numbers become 1-D arrays; others (``calib_time: 09-Jan-2012 ...``)
     stay strings. A line without ``:`` is an error naming the file and line.
     """
-    try:
-        text = Path(path).read_text()
-    except FileNotFoundError:
-        raise DatasetError(f"missing calibration file {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DatasetError(f"cannot read calibration file {path}: {e}") from None
+    text = _read_text(path, "calibration")
     data: dict = {}
     for lineno, line in enumerate(text.splitlines(), 1):
         if not line.strip():
