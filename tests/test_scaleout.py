@@ -9,7 +9,8 @@ validation metrics. DDP runs are subprocesses, because Lightning's ``ddp`` launc
 ``sys.argv`` for the other ranks.
 
 Sizes: 4 training and 4 validation samples (one scene of 6 frames, frame ids [0,-1,1]) at
-64x128, so that 2 ranks split both sets evenly: Lightning's ``DistributedSampler`` pads a set
+64x128, so that 2 ranks split both sets evenly: a ``DistributedSampler`` (the training loader's
+``EpochSampler`` is one, and Lightning puts one under the validation loader) pads a set
 whose size is not a multiple of the world size by repeating samples, which would bias the synced
 epoch metrics.
 """
@@ -94,83 +95,6 @@ class Probe(Callback):
         self._write(trainer, {"event": "val", "step": trainer.global_step, "epoch": trainer.current_epoch,
                               "metrics": {k: _f(v) for k, v in trainer.callback_metrics.items()
                                           if k.startswith("val")}})
-
-
-# ---- a resumable training loader: the fix proposed for dcpi/data/datamodules.py, here as a
-# test-side subclass so that the exact-resume test can run before the fix lands
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
-
-from dcpi.data import SyntheticDataModule
-from dcpi.data.datamodules import worker_init_fn
-
-
-class EpochSampler(DistributedSampler):
-    """A DistributedSampler (so Lightning neither replaces nor wraps it under DDP; 1 replica
-    without a process group): shuffle order a function of (seed, epoch), even split per rank.
-    It yields (epoch, index) keys, and ``skip`` drops, once, the samples that a mid-epoch
-    checkpoint had already consumed on this rank."""
-
-    def __init__(self, dataset, seed):
-        import torch.distributed as dist
-
-        on = dist.is_available() and dist.is_initialized()
-        super().__init__(dataset, num_replicas=dist.get_world_size() if on else 1,
-                         rank=dist.get_rank() if on else 0, shuffle=True, seed=int(seed))
-        self.skip = 0
-
-    def __iter__(self):
-        keys = [(self.epoch, i) for i in super().__iter__()]
-        skip, self.skip = self.skip, 0
-        return iter(keys[skip:])
-
-
-class KeyedAugment(Dataset):
-    """ds[i] with the augmentation RNG seeded from (seed, epoch, i): the same draw whatever the
-    process (main or worker), the run or the restart; the global RNG is left untouched."""
-
-    def __init__(self, ds, seed):
-        self.ds, self.seed = ds, int(seed)
-
-    def __len__(self):
-        return len(self.ds)
-
-    def __getitem__(self, key):
-        epoch, i = key
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed((self.seed * 1_000_003 + epoch) * 1_000_003 + i)
-            return self.ds[i]
-
-
-class ResumableLoader(DataLoader):
-    """A DataLoader that Lightning checkpoints (state_dict / load_state_dict): it records the
-    batches handed out in the current epoch and skips them after a restart."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._handed_out = 0
-
-    def __iter__(self):
-        self._handed_out = self.sampler.skip // self.batch_size
-        for batch in super().__iter__():
-            self._handed_out += 1
-            yield batch
-
-    def state_dict(self):
-        return {"epoch": self.sampler.epoch, "batches": self._handed_out}
-
-    def load_state_dict(self, state):
-        self.sampler.set_epoch(state["epoch"])
-        self.sampler.skip = int(state["batches"]) * self.batch_size
-
-
-class ResumableSyntheticDataModule(SyntheticDataModule):
-    def train_dataloader(self):
-        ds = self._need("train_set", "fit")
-        seed = int(self.seed if self.seed is not None else os.environ.get("PL_GLOBAL_SEED", 0))
-        return ResumableLoader(KeyedAugment(ds, seed), batch_size=self.batch_size,
-                               sampler=EpochSampler(ds, seed), drop_last=len(ds) >= self.batch_size,
-                               num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
-                               worker_init_fn=worker_init_fn)
 
 
 if __name__ == "__main__":
@@ -373,8 +297,13 @@ def test_ddp_validation_metrics_equal_one_process(tiny_root, probe, tmp_path_fac
     # composition, as when the batch size changes on one device, not the syncing.
     per_sample = [k for k in one_b2 if k in ("val/abs_rel", "val/smoothness") or k.startswith("val/valid_")]
     assert len(per_sample) >= 6
+    # A valid fraction is a pixel count: batch 1 and batch 2 convolutions round differently, and
+    # a pixel at a tie of a mask comparison may flip (observed once: valid_automask off by 1 of the
+    # 4 x 64 x 128 = 32768 pixels). Tolerance: 2 pixels.
+    n_px = 4 * 64 * 128
     for k in per_sample:
-        assert two[k] == pytest.approx(one_b2[k], rel=1e-5, abs=1e-8), k
+        tol = dict(rel=0, abs=2 / n_px) if k.startswith("val/valid_") else dict(rel=1e-5, abs=1e-8)
+        assert two[k] == pytest.approx(one_b2[k], **tol), k
 
 
 @pytest.mark.slow
@@ -403,7 +332,7 @@ def test_ddp_test_command_matches_one_process(probe, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ 2. resume
-def _fit_args(root, d, hang_at_step=0, data_class=None):
+def _fit_args(root, d, hang_at_step=0):
     # 3 epochs of 2 steps (batch 2): warm-up in epoch 0, CGDC+BSCA from epoch 1, DPC from
     # epoch int(2/3 * 3) = 2; an extra DCPICheckpoint saves every 3 steps, i.e. in the middle of
     # epoch 1 (the default DCPICheckpoint, which saves at validation end, stays in the list:
@@ -412,15 +341,15 @@ def _fit_args(root, d, hang_at_step=0, data_class=None):
     args = ["fit", *base_args(root, d / "logs", d / "probe", batch=2, hang_at_step=hang_at_step),
             "--trainer.max_epochs", "3", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1",
             f"--trainer.callbacks+={json.dumps(every)}"]
-    return args + (["--data.class_path", data_class] if data_class else [])
+    return args
 
 
-def kill_and_resume(root, probe, tmp_path, data_class=None):
+def kill_and_resume(root, probe, tmp_path):
     """An uninterrupted reference run; a run SIGKILLed mid-epoch 1, just after its step-3
     checkpoint; its resume with ``--ckpt_path last``. Returns (reference, killed, resumed) records."""
     ref_dir, run_dir = tmp_path / "ref", tmp_path / "run"
-    check(run_probe(probe, _fit_args(root, ref_dir, data_class=data_class)))
-    proc = subprocess.Popen([sys.executable, str(probe), *_fit_args(root, run_dir, 3, data_class)],
+    check(run_probe(probe, _fit_args(root, ref_dir)))
+    proc = subprocess.Popen([sys.executable, str(probe), *_fit_args(root, run_dir, 3)],
                             cwd=str(ROOT), env=_env(probe), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + TIMEOUT
@@ -444,7 +373,12 @@ def kill_and_resume(root, probe, tmp_path, data_class=None):
     assert progress["current"]["processed"] == 1 and not progress["is_last_batch"]  # mid-epoch
     killed = records(run_dir / "probe")
     # resume: the same log directory (logger version 0), so "last" resolves to that checkpoint
-    check(run_probe(probe, [*_fit_args(root, run_dir, data_class=data_class), "--ckpt_path", "last"]))
+    proc = run_probe(probe, [*_fit_args(root, run_dir), "--ckpt_path", "last"])
+    check(proc)
+    # the training loader is stateful: Lightning restores it and does not warn
+    assert "dataloader is not resumable" not in proc.stdout + proc.stderr
+    assert last["loops"]["fit_loop"]["state_dict"]["combined_loader"] == \
+        [{"seed": 0, "epoch": 1, "batches": 1, "batch_size": 2, "world_size": 1}]
     resumed = records(run_dir / "probe")[len(killed):]
     ref = records(ref_dir / "probe")
 
@@ -474,35 +408,21 @@ FINAL = ("val/loss", "val/photometric", "val/cgdc", "val/dpc", "val/bsca", "val/
 
 
 @pytest.mark.slow
-def test_sigkill_mid_epoch_then_resume_from_last(tiny_root, probe, tmp_path):
-    """The stock SyntheticDataModule: step, epoch, batch index, weights and the loss schedule are
-    restored exactly (kill_and_resume). The data are not: the resumed epoch starts a fresh,
-    non-stateful DataLoader (Lightning warns "resuming from a checkpoint that ended before the
-    epoch ended"), whose shuffle comes from the global RNG, which the checkpoint does not hold,
-    nor the augmentation draws. On this tiny, far-from-converged run that moves the final
-    validation metrics far beyond 1% (observed: val/cgdc -26% to -5%, val/photometric -7%,
-    val/abs_rel +0.5%), so they are not compared here; the +-1% comparison is the next test,
-    with a resumable training loader."""
+def test_sigkill_mid_epoch_resume_matches_uninterrupted(tiny_root, probe, tmp_path):
+    """The stock SyntheticDataModule: besides step, epoch, batch index, weights and the loss
+    schedule (kill_and_resume), the resumed run sees the batches of the uninterrupted one (its
+    train loader is keyed by (seed, epoch, index) and checkpointed, dcpi.data.datamodules):
+    per-step losses and the final validation metrics within 1% (observed: identical)."""
     ref, resumed = kill_and_resume(tiny_root, probe, tmp_path)
-    for k in FINAL:
-        assert torch.isfinite(torch.tensor(events(resumed, "val")[-1]["metrics"][k])), k
-
-
-@pytest.mark.slow
-def test_sigkill_mid_epoch_resume_matches_uninterrupted_with_resumable_loader(tiny_root, probe, tmp_path):
-    """With a train loader whose order and augmentation are functions of (seed, epoch, index) and
-    which Lightning checkpoints (scaleout_probe.ResumableSyntheticDataModule, the fix proposed
-    for dcpi/data/datamodules.py), the resumed run sees the same batches as the uninterrupted
-    one: losses and final validation metrics within 1% (observed: identical)."""
-    ref, resumed = kill_and_resume(tiny_root, probe, tmp_path, "scaleout_probe.ResumableSyntheticDataModule")
     ref_steps = events(ref, "step")[3:]
     steps = events(resumed, "step")
     assert [s["index"] for s in steps] == [s["index"] for s in ref_steps]
     for s, r in zip(steps, ref_steps, strict=True):
         assert s["loss"] == pytest.approx(r["loss"], rel=0.01)
     for k in FINAL:
-        assert events(resumed, "val")[-1]["metrics"][k] == pytest.approx(events(ref, "val")[-1]["metrics"][k],
-                                                                        rel=0.01, abs=1e-6), k
+        got, want = events(resumed, "val")[-1]["metrics"][k], events(ref, "val")[-1]["metrics"][k]
+        assert torch.isfinite(torch.tensor(got)), k
+        assert got == pytest.approx(want, rel=0.01, abs=1e-6), k
 
 
 def test_last_ckpt_is_the_latest_state_when_the_metric_does_not_improve(tiny_root, tmp_path):

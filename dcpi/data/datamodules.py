@@ -10,15 +10,23 @@ config. All loaders use torch's default collate over the batch contract of ``doc
   to 1 because GT sizes may differ between images (KITTI dates, DDAD); larger batches work when
   all GT maps have one size.
 
-Determinism: augmentation parameters come from torch's RNG, which the DataLoader seeds per
-worker from the main process generator (``seed_everything`` fixes it); ``seed`` additionally
-gives the train loader its own generator (shuffle order and worker seeds independent of the
-global RNG). The worker init function limits OpenCV to one thread per worker and seeds numpy
-and ``random`` from ``torch.initial_seed()``.
+Determinism and resumption: the training order and each sample's augmentation draws are
+functions of (seed, epoch, index) only. The sampler is a ``DistributedSampler`` whose shuffle
+depends on (seed, epoch) (one replica outside DDP; under DDP Lightning keeps it as is), and each
+sample's augmentation runs under torch's RNG seeded from (seed, epoch, index), so the draws do
+not depend on the worker, the process or the restart. The training loader is stateful
+(``state_dict`` / ``load_state_dict``, which Lightning stores in the checkpoint): after a
+mid-epoch restart it skips the batches the interrupted run had already consumed, so a resumed
+run sees exactly the batches of an uninterrupted one. The seed is ``seed`` if given, else the
+``seed_everything`` seed (``PL_GLOBAL_SEED``), else 0 (the default of Lightning's own
+``DistributedSampler``); a resumed run keeps the seed stored in its checkpoint. The worker init
+function limits OpenCV to one thread per worker and seeds numpy and ``random`` from
+``torch.initial_seed()``.
 """
 from __future__ import annotations
 
 import logging
+import os
 import random
 from pathlib import Path
 from typing import Optional
@@ -27,7 +35,7 @@ import cv2
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from .folder import FolderDataset
 from .kitti import KittiRawDataset
@@ -60,6 +68,112 @@ def worker_init_fn(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
+
+
+def _train_seed(seed: Optional[int]) -> int:
+    if seed is not None:
+        return int(seed)
+    return int(os.environ.get("PL_GLOBAL_SEED", 0))
+
+
+class EpochSampler(DistributedSampler):
+    """The training order: a ``DistributedSampler`` (so Lightning neither replaces nor wraps it
+    under DDP; one replica when no process group is up) whose shuffle is a function of
+    (seed, epoch) only. It yields ``(epoch, index)`` keys for :class:`KeyedAugment`.
+
+    :meth:`resume_at` arms a one-off skip of the first samples of one epoch (those a mid-epoch
+    checkpoint had already consumed on this rank); it applies only if that epoch is the one
+    being iterated, so a checkpoint written at the end of an epoch skips nothing in the next.
+    ``len()`` stays the full epoch: Lightning reads it before it restores the loader state."""
+
+    def __init__(self, dataset: Dataset, seed: int) -> None:
+        import torch.distributed as dist
+
+        on = dist.is_available() and dist.is_initialized()
+        super().__init__(dataset, num_replicas=dist.get_world_size() if on else 1,
+                         rank=dist.get_rank() if on else 0, shuffle=True, seed=int(seed))
+        self._resume: Optional[tuple[int, int]] = None
+
+    def resume_at(self, epoch: int, skip: int) -> None:
+        self._resume = (int(epoch), int(skip)) if skip > 0 else None
+
+    def pending_skip(self) -> int:
+        """Samples the next pass will skip."""
+        return self._resume[1] if self._resume is not None and self._resume[0] == self.epoch else 0
+
+    def __iter__(self):
+        skip = self.pending_skip()
+        self._resume = None
+        keys = [(self.epoch, i) for i in super().__iter__()]
+        return iter(keys[skip:])
+
+
+class KeyedAugment(Dataset):
+    """``ds[i]`` with torch's RNG (which draws the augmentation parameters, see
+    ``dcpi.data.transforms``) seeded from (seed, epoch, i): the same draw in the main process or
+    any worker, in any run and after a restart. The caller's RNG state is restored afterwards."""
+
+    def __init__(self, ds: Dataset, seed: int) -> None:
+        self.ds, self.seed = ds, int(seed)
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, key: tuple[int, int]):
+        epoch, i = key
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(((self.seed * 1_000_003 + int(epoch)) * 1_000_003 + int(i)) % 2**63)
+            return self.ds[i]
+
+
+class ResumableLoader(DataLoader):
+    """The training DataLoader, checkpointed by Lightning through ``state_dict`` /
+    ``load_state_dict``: it counts the batches handed out in the epoch being iterated and, after
+    a restart in that epoch, skips them. The count is what the training steps consumed because
+    Lightning does not prefetch from a loader that has a length (``_PrefetchDataFetcher``).
+    Needs an :class:`EpochSampler` over a :class:`KeyedAugment` dataset."""
+
+    def __init__(self, dataset: KeyedAugment, *args, sampler: EpochSampler, **kwargs) -> None:
+        if not isinstance(sampler, EpochSampler) or not isinstance(dataset, KeyedAugment):
+            raise TypeError("ResumableLoader needs a KeyedAugment dataset and an EpochSampler")
+        super().__init__(dataset, *args, sampler=sampler, **kwargs)
+        self._epoch: Optional[int] = None  # the epoch whose batches _handed_out counts
+        self._handed_out = 0
+        self._saved_layout = (self.batch_size, sampler.num_replicas)
+
+    def __iter__(self):
+        # a generator: this body runs at the first next(), after Lightning's set_epoch
+        self._epoch = self.sampler.epoch
+        skip = self.sampler.pending_skip()
+        if skip and self._saved_layout != (self.batch_size, self.sampler.num_replicas):
+            # the skip is counted in batches of this rank: another batch size or world size
+            # would land at another position of the epoch
+            raise ValueError(
+                f"cannot resume mid-epoch {self._epoch} with batch size {self.batch_size} x "
+                f"{self.sampler.num_replicas} process(es): the checkpoint was written with batch size "
+                f"{self._saved_layout[0]} x {self._saved_layout[1]}; resume from an end-of-epoch checkpoint "
+                "or with the original settings")
+        self._handed_out = skip // self.batch_size
+        for batch in super().__iter__():
+            self._handed_out += 1
+            yield batch
+
+    def state_dict(self) -> dict:
+        return {"seed": self.sampler.seed, "epoch": self._epoch, "batches": self._handed_out,
+                "batch_size": self.batch_size, "world_size": self.sampler.num_replicas}
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("seed", "epoch", "batches"):
+            if key not in state:
+                raise KeyError(f"training-loader state in the checkpoint has no '{key}' (has {sorted(state)})")
+        if int(state["seed"]) != self.sampler.seed:
+            log.warning("resuming with the checkpoint's data seed %s (this run's is %s)", state["seed"], self.sampler.seed)
+        self.sampler.seed = self.dataset.seed = int(state["seed"])
+        if state["epoch"] is None or not int(state["batches"]):
+            return
+        self._saved_layout = (state.get("batch_size", self.batch_size), state.get("world_size", self.sampler.num_replicas))
+        self.sampler.set_epoch(int(state["epoch"]))
+        self.sampler.resume_at(int(state["epoch"]), int(state["batches"]) * self.batch_size)
 
 
 class _DataModuleBase(L.LightningDataModule):
@@ -111,13 +225,8 @@ class _DataModuleBase(L.LightningDataModule):
             if self.test_set is None:
                 self.test_set = self._make("test")
 
-    def _loader(self, ds: Dataset, batch_size: int, shuffle: bool, drop_last: bool) -> DataLoader:
-        gen = torch.Generator().manual_seed(int(self.seed)) if (shuffle and self.seed is not None) else None
-        return DataLoader(
-            ds,
-            batch_size=batch_size,
-            shuffle=shuffle,
-            drop_last=drop_last,
+    def _loader_kwargs(self) -> dict:
+        return dict(
             num_workers=self.num_workers,
             pin_memory=self.pin_memory and torch.cuda.is_available(),
             persistent_workers=self.num_workers > 0,
@@ -126,8 +235,11 @@ class _DataModuleBase(L.LightningDataModule):
             # threads here), which deadlocked forked workers in cv2 calls.
             multiprocessing_context=_worker_context() if self.num_workers > 0 else None,
             worker_init_fn=worker_init_fn,
-            generator=gen,
         )
+
+    def _loader(self, ds: Dataset, batch_size: int) -> DataLoader:
+        """An evaluation loader: dataset order, every sample."""
+        return DataLoader(ds, batch_size=batch_size, shuffle=False, drop_last=False, **self._loader_kwargs())
 
     def _need(self, attr: str, stage: str) -> Dataset:
         ds = getattr(self, attr)
@@ -139,21 +251,29 @@ class _DataModuleBase(L.LightningDataModule):
         return ds
 
     def train_dataloader(self) -> DataLoader:
+        # order and augmentation are functions of (seed, epoch, index) and the loader is
+        # checkpointed: a resumed run (also mid-epoch) sees the batches of an uninterrupted one
         ds = self._need("train_set", "fit")
-        return self._loader(ds, self.batch_size, shuffle=True, drop_last=len(ds) >= self.batch_size)
+        seed = _train_seed(self.seed)
+        return ResumableLoader(
+            KeyedAugment(ds, seed), batch_size=self.batch_size, sampler=EpochSampler(ds, seed),
+            drop_last=len(ds) >= self.batch_size, **self._loader_kwargs(),
+            # the DataLoader draws its worker base seed from this generator, not the global RNG
+            generator=torch.Generator().manual_seed(seed),
+        )
 
     def val_dataloader(self):
         if self.val_set is None:
             self.setup("validate")
         if self.val_set is None:
             return []
-        return self._loader(self.val_set, self.val_batch_size, shuffle=False, drop_last=False)
+        return self._loader(self.val_set, self.val_batch_size)
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader(self._need("test_set", "test"), self.test_batch_size, shuffle=False, drop_last=False)
+        return self._loader(self._need("test_set", "test"), self.test_batch_size)
 
     def predict_dataloader(self) -> DataLoader:
-        return self._loader(self._need("test_set", "predict"), self.test_batch_size, shuffle=False, drop_last=False)
+        return self._loader(self._need("test_set", "predict"), self.test_batch_size)
 
 
 # ---------------------------------------------------------------------------------------------
