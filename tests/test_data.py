@@ -841,3 +841,62 @@ def test_train_loader_resume_errors(resumable_root):
 def test_train_loader_workers_draw_what_the_main_process_draws(resumable_root):
     main = _epoch(_train_loader(resumable_root, num_workers=0), 1)
     _same(_epoch(_train_loader(resumable_root, num_workers=2), 1), main)
+
+
+def test_train_loader_seed_sources_and_order_mixing(resumable_root, monkeypatch):
+    monkeypatch.setenv("PL_GLOBAL_SEED", "11")
+    assert _train_loader(resumable_root, seed=None).sampler.seed == 11  # seed_everything's
+    assert _train_loader(resumable_root, seed=5).sampler.seed == 5  # the DataModule's own wins
+    monkeypatch.delenv("PL_GLOBAL_SEED")
+    assert _train_loader(resumable_root, seed=None).sampler.seed == 0
+    # torch's DistributedSampler seeds its shuffle with seed + epoch, so (s, e + 1) == (s + 1, e);
+    # ours mixes them
+    assert _keys(resumable_root, 3, 1) != _keys(resumable_root, 4, 0)
+    # two replicas split one epoch: disjoint halves that together cover it (padded by repetition)
+    ds = _train_loader(resumable_root).dataset.ds
+    from dcpi.data.datamodules import EpochSampler
+
+    r0, r1 = EpochSampler(ds, 3, num_replicas=2, rank=0), EpochSampler(ds, 3, num_replicas=2, rank=1)
+    k0, k1 = [i for _, i in r0], [i for _, i in r1]
+    assert len(k0) == len(k1) == (len(ds) + 1) // 2
+    assert set(k0) | set(k1) == set(range(len(ds)))
+    if len(ds) % 2 == 0:
+        assert not set(k0) & set(k1)
+
+
+def _keys(root, seed, epoch):
+    s = _train_loader(root, seed=seed).sampler
+    s.set_epoch(epoch)
+    return [i for _, i in s]
+
+
+def test_datamodule_keeps_the_checkpoint_seed_across_loader_rebuilds(resumable_root):
+    dm = SyntheticDataModule(str(resumable_root), batch_size=2, num_workers=0, seed=3)
+    dm.setup("fit")
+    dm.train_dataloader()
+    assert dm.state_dict() == {"train_seed": 3}
+    other = SyntheticDataModule(str(resumable_root), batch_size=2, num_workers=0, seed=8)
+    other.load_state_dict(dm.state_dict())  # what Lightning does on resume
+    other.setup("fit")
+    assert other.train_dataloader().sampler.seed == 3 and other.train_dataloader().sampler.seed == 3
+
+
+def test_train_loader_rebuilt_by_lightning_with_its_own_sampler(resumable_root):
+    """overfit_batches: Lightning rebuilds the loader with a SequentialSampler."""
+    from lightning.pytorch.utilities.data import _update_dataloader
+    from torch.utils.data import SequentialSampler
+
+    dl = _train_loader(resumable_root)
+    seq = _update_dataloader(dl, sampler=SequentialSampler(dl.dataset))
+    idx = torch.cat([b["index"] for b in seq]).tolist()
+    assert idx == list(range(len(dl) * 2))
+    assert seq.state_dict()["batches"] == 0
+    seq.load_state_dict(dl.state_dict())  # no position to restore: a no-op
+
+
+def test_keyed_augment_leaves_the_cuda_generators_alone(resumable_root, monkeypatch):
+    called = []
+    monkeypatch.setattr(torch.cuda, "manual_seed_all", lambda *a: called.append(a))
+    monkeypatch.setattr(torch.cuda, "manual_seed", lambda *a: called.append(a))
+    _epoch(_train_loader(resumable_root), 0, n=1)
+    assert called == []

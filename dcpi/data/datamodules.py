@@ -35,7 +35,7 @@ import cv2
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from .folder import FolderDataset
 from .kitti import KittiRawDataset
@@ -76,23 +76,49 @@ def _train_seed(seed: Optional[int]) -> int:
     return int(os.environ.get("PL_GLOBAL_SEED", 0))
 
 
+def _mix(*keys: int) -> int:
+    """A 63-bit seed from integer keys, distinct for distinct key tuples in practice (unlike
+    ``seed + epoch``, where seed s at epoch e + 1 repeats seed s + 1 at epoch e)."""
+    h = 0x243F6A8885A308D3
+    for k in keys:
+        h = ((h ^ (int(k) & 0xFFFFFFFFFFFFFFFF)) * 0x100000001B3 + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
+        h ^= h >> 29
+    return h & 0x7FFFFFFFFFFFFFFF
+
+
 class EpochSampler(DistributedSampler):
     """The training order: a ``DistributedSampler`` (so Lightning neither replaces nor wraps it
-    under DDP; one replica when no process group is up) whose shuffle is a function of
-    (seed, epoch) only. It yields ``(epoch, index)`` keys for :class:`KeyedAugment`.
+    under DDP) whose shuffle is a function of (seed, epoch) only. It yields ``(epoch, index)``
+    keys for :class:`KeyedAugment`. The replicas are ``num_replicas`` / ``rank`` if given, else
+    the process group's, else one. Like torch's sampler it pads the epoch by repeating samples
+    so that every rank gets ``ceil(N / replicas)``.
 
     :meth:`resume_at` arms a one-off skip of the first samples of one epoch (those a mid-epoch
     checkpoint had already consumed on this rank); it applies only if that epoch is the one
     being iterated, so a checkpoint written at the end of an epoch skips nothing in the next.
     ``len()`` stays the full epoch: Lightning reads it before it restores the loader state."""
 
-    def __init__(self, dataset: Dataset, seed: int) -> None:
+    def __init__(self, dataset: Dataset, seed: int, num_replicas: Optional[int] = None,
+                 rank: Optional[int] = None) -> None:
         import torch.distributed as dist
 
         on = dist.is_available() and dist.is_initialized()
-        super().__init__(dataset, num_replicas=dist.get_world_size() if on else 1,
-                         rank=dist.get_rank() if on else 0, shuffle=True, seed=int(seed))
+        if num_replicas is None:
+            num_replicas = dist.get_world_size() if on else 1
+        if rank is None:
+            rank = dist.get_rank() if on else 0
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=int(seed))
         self._resume: Optional[tuple[int, int]] = None
+
+    def _order(self) -> list[int]:
+        # torch's DistributedSampler seeds its shuffle with seed + epoch; this mixes the two
+        g = torch.Generator().manual_seed(_mix(self.seed, self.epoch))
+        idx = torch.randperm(len(self.dataset), generator=g).tolist()
+        pad = self.total_size - len(idx)
+        while pad > 0:
+            idx += idx[:pad]
+            pad = self.total_size - len(idx)
+        return idx[: self.total_size][self.rank : self.total_size : self.num_replicas]
 
     def resume_at(self, epoch: int, skip: int) -> None:
         self._resume = (int(epoch), int(skip)) if skip > 0 else None
@@ -104,14 +130,16 @@ class EpochSampler(DistributedSampler):
     def __iter__(self):
         skip = self.pending_skip()
         self._resume = None
-        keys = [(self.epoch, i) for i in super().__iter__()]
+        keys = [(self.epoch, i) for i in self._order()]
         return iter(keys[skip:])
 
 
 class KeyedAugment(Dataset):
-    """``ds[i]`` with torch's RNG (which draws the augmentation parameters, see
+    """``ds[i]`` with torch's CPU RNG (which draws the augmentation parameters, see
     ``dcpi.data.transforms``) seeded from (seed, epoch, i): the same draw in the main process or
-    any worker, in any run and after a restart. The caller's RNG state is restored afterwards."""
+    any worker, in any run and after a restart. The caller's CPU RNG state is restored
+    afterwards; GPU generators are not touched. A plain index ``i`` (from a sampler Lightning
+    put in, e.g. the sequential one of ``overfit_batches``) counts as epoch 0."""
 
     def __init__(self, ds: Dataset, seed: int) -> None:
         self.ds, self.seed = ds, int(seed)
@@ -119,10 +147,11 @@ class KeyedAugment(Dataset):
     def __len__(self) -> int:
         return len(self.ds)
 
-    def __getitem__(self, key: tuple[int, int]):
-        epoch, i = key
+    def __getitem__(self, key):
+        epoch, i = (0, key) if isinstance(key, int) else key
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(((self.seed * 1_000_003 + int(epoch)) * 1_000_003 + int(i)) % 2**63)
+            # torch.manual_seed would reseed the GPU generators too
+            torch.default_generator.manual_seed(_mix(self.seed, epoch, i))
             return self.ds[i]
 
 
@@ -131,17 +160,22 @@ class ResumableLoader(DataLoader):
     ``load_state_dict``: it counts the batches handed out in the epoch being iterated and, after
     a restart in that epoch, skips them. The count is what the training steps consumed because
     Lightning does not prefetch from a loader that has a length (``_PrefetchDataFetcher``).
-    Needs an :class:`EpochSampler` over a :class:`KeyedAugment` dataset."""
+    Built over a :class:`KeyedAugment` dataset with an :class:`EpochSampler`; when Lightning
+    rebuilds it with a sampler of its own (``overfit_batches``) it is a plain loader that keeps
+    no position."""
 
-    def __init__(self, dataset: KeyedAugment, *args, sampler: EpochSampler, **kwargs) -> None:
-        if not isinstance(sampler, EpochSampler) or not isinstance(dataset, KeyedAugment):
-            raise TypeError("ResumableLoader needs a KeyedAugment dataset and an EpochSampler")
+    def __init__(self, dataset: KeyedAugment, *args, sampler: Optional[Sampler] = None, **kwargs) -> None:
+        if not isinstance(dataset, KeyedAugment):
+            raise TypeError(f"ResumableLoader needs a KeyedAugment dataset, got {type(dataset).__name__}")
         super().__init__(dataset, *args, sampler=sampler, **kwargs)
         self._epoch: Optional[int] = None  # the epoch whose batches _handed_out counts
         self._handed_out = 0
-        self._saved_layout = (self.batch_size, sampler.num_replicas)
+        self._saved_layout = (self.batch_size, getattr(sampler, "num_replicas", 1))
 
     def __iter__(self):
+        if not isinstance(self.sampler, EpochSampler):
+            yield from super().__iter__()
+            return
         # a generator: this body runs at the first next(), after Lightning's set_epoch
         self._epoch = self.sampler.epoch
         skip = self.sampler.pending_skip()
@@ -159,6 +193,8 @@ class ResumableLoader(DataLoader):
             yield batch
 
     def state_dict(self) -> dict:
+        if not isinstance(self.sampler, EpochSampler):
+            return {"seed": self.dataset.seed, "epoch": None, "batches": 0}
         return {"seed": self.sampler.seed, "epoch": self._epoch, "batches": self._handed_out,
                 "batch_size": self.batch_size, "world_size": self.sampler.num_replicas}
 
@@ -166,9 +202,12 @@ class ResumableLoader(DataLoader):
         for key in ("seed", "epoch", "batches"):
             if key not in state:
                 raise KeyError(f"training-loader state in the checkpoint has no '{key}' (has {sorted(state)})")
-        if int(state["seed"]) != self.sampler.seed:
-            log.warning("resuming with the checkpoint's data seed %s (this run's is %s)", state["seed"], self.sampler.seed)
-        self.sampler.seed = self.dataset.seed = int(state["seed"])
+        if int(state["seed"]) != self.dataset.seed:
+            log.warning("resuming with the checkpoint's data seed %s (this run's is %s)", state["seed"], self.dataset.seed)
+        self.dataset.seed = int(state["seed"])
+        if not isinstance(self.sampler, EpochSampler):
+            return
+        self.sampler.seed = self.dataset.seed
         if state["epoch"] is None or not int(state["batches"]):
             return
         self._saved_layout = (state.get("batch_size", self.batch_size), state.get("world_size", self.sampler.num_replicas))
@@ -209,6 +248,16 @@ class _DataModuleBase(L.LightningDataModule):
         self.seed = seed
         self.pin_memory = bool(pin_memory)
         self.train_set = self.val_set = self.test_set = None
+        self._train_seed: Optional[int] = None  # the seed of the last training loader built
+        self._resumed_seed: Optional[int] = None  # the seed restored from a checkpoint
+
+    def state_dict(self) -> dict:
+        """Stored in checkpoints by Lightning: the training loader's seed."""
+        return {"train_seed": self._train_seed} if self._train_seed is not None else {}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        if state_dict.get("train_seed") is not None:
+            self._resumed_seed = int(state_dict["train_seed"])
 
     # subclasses build the datasets
     def _make(self, split: str) -> Optional[Dataset]:  # pragma: no cover - abstract
@@ -254,9 +303,14 @@ class _DataModuleBase(L.LightningDataModule):
         # order and augmentation are functions of (seed, epoch, index) and the loader is
         # checkpointed: a resumed run (also mid-epoch) sees the batches of an uninterrupted one
         ds = self._need("train_set", "fit")
-        seed = _train_seed(self.seed)
+        # a resumed run keeps the seed of its checkpoint (load_state_dict), also when Lightning
+        # rebuilds the loader (reload_dataloaders_every_n_epochs)
+        seed = self._resumed_seed if self._resumed_seed is not None else _train_seed(self.seed)
+        self._train_seed = seed
+        trainer = self.trainer  # None outside a Trainer: one replica, or the process group's
+        replicas = dict(num_replicas=trainer.world_size, rank=trainer.global_rank) if trainer is not None else {}
         return ResumableLoader(
-            KeyedAugment(ds, seed), batch_size=self.batch_size, sampler=EpochSampler(ds, seed),
+            KeyedAugment(ds, seed), batch_size=self.batch_size, sampler=EpochSampler(ds, seed, **replicas),
             drop_last=len(ds) >= self.batch_size, **self._loader_kwargs(),
             # the DataLoader draws its worker base seed from this generator, not the global RNG
             generator=torch.Generator().manual_seed(seed),
