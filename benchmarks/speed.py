@@ -10,11 +10,15 @@ For each DepthNet at one CPU-friendly resolution it times
 and prints the CPG+BSCA overhead ratio ``full step without the flow net / PCG step`` (goal
 <= 1.10), the inference ms/frame of each backbone, and the ONNX Runtime / eager PyTorch ratio.
 
-    python benchmarks/speed.py [--height 96 --width 320 --batch 2 --iters 5 --backbones resnet18 lite-mono]
+    python benchmarks/speed.py [--height 96 --width 320 --batch 2 --iters 15 --backbones resnet18 lite-mono]
+
+Times are medians over ``--iters`` rounds; the four training-side timings of a backbone are
+interleaved (one of each per round), so the ratios compare like with like.
 """
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -39,12 +43,30 @@ class _Cached(nn.Module):
 
 
 def _timeit(fn, iters: int, warmup: int = 2) -> float:
+    """Median seconds per call."""
     for _ in range(warmup):
         fn()
-    t = time.perf_counter()
+    ts = []
     for _ in range(iters):
+        t = time.perf_counter()
         fn()
-    return (time.perf_counter() - t) / iters
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def _interleaved(fns: dict, iters: int, warmup: int = 2) -> dict:
+    """Median seconds per call of each function, timed in rounds (one call of each per round), so
+    that a drift of the machine's speed affects every function alike and the ratios stay fair."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    ts = {k: [] for k in fns}
+    for _ in range(iters):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t)
+    return {k: statistics.median(v) for k, v in ts.items()}
 
 
 def make_batch(B: int, H: int, W: int) -> dict:
@@ -55,10 +77,12 @@ def make_batch(B: int, H: int, W: int) -> dict:
     return {"frames": frames, "frames_aug": frames.clone(), "K": K, "frame_ids": torch.tensor([[0, -1, 1]] * B)}
 
 
-def step_fn(model: DCPIDepth, batch: dict, cpg: bool):
+def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module):
+    model.flow_net = flow_net
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
 
     def run():
+        model.flow_net = flow_net
         out = model.compute_losses(batch, cpg_on=cpg, dpc_on=cpg)
         opt.zero_grad(set_to_none=True)
         out["loss"].backward()
@@ -72,7 +96,7 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--iters", type=int, default=15)
     ap.add_argument("--backbones", nargs="*", default=list_depth_nets())
     args = ap.parse_args(argv)
     B, H, W = args.batch, args.height, args.width
@@ -84,8 +108,6 @@ def main(argv=None) -> int:
         model = DCPIDepth(create_depth_net(name), PoseNet(), create_flow_net("opencv_dis", refine=True),
                           log_images_every_n_steps=0)
         model.train()
-        t_pcg = _timeit(step_fn(model, batch, False), args.iters)
-        t_full = _timeit(step_fn(model, batch, True), args.iters)
         flow_net = model.flow_net
         ti, si = 0, 2
 
@@ -93,12 +115,12 @@ def main(argv=None) -> int:
             f = flow_net(batch["frames"][:, ti], batch["frames"][:, si])
             f.abs().mean().backward()
 
-        t_flow = _timeit(flow_fb, args.iters)
         with torch.no_grad():
-            cached = flow_net(batch["frames"][:, ti], batch["frames"][:, si])
-        model.flow_net = _Cached(cached)
-        t_noflow = _timeit(step_fn(model, batch, True), args.iters)
+            cached = _Cached(flow_net(batch["frames"][:, ti], batch["frames"][:, si]))
+        t = _interleaved({"pcg": step_fn(model, batch, False, flow_net), "full": step_fn(model, batch, True, flow_net),
+                          "noflow": step_fn(model, batch, True, cached), "flow": flow_fb}, args.iters)
         model.flow_net = flow_net
+        t_pcg, t_full, t_noflow, t_flow = t["pcg"], t["full"], t["noflow"], t["flow"]
         net = model.depth_net.eval()
         x = torch.rand(1, 3, H, W)
         with torch.no_grad():

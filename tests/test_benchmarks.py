@@ -1,0 +1,77 @@
+"""The benchmark scripts run end to end on tiny inputs (so they do not rot between releases),
+and the ablation's CPG-input diagnostic is checked against the synthetic set's exact GT.
+Timings are not asserted: speed is measured by the scripts, not by tests."""
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory):
+    from dcpi.data import synthetic
+
+    out = tmp_path_factory.mktemp("bench") / "set"
+    synthetic.generate(out, scenes=1, val_scenes=1, test_scenes=1, frames=6, height=64, width=192, progress=False)
+    return out
+
+
+@pytest.mark.slow
+def test_ablation_script_end_to_end(tiny_set, tmp_path):
+    abl = _load("ablation")
+    out = tmp_path / "abl.md"
+    assert abl.main(["--data-root", str(tiny_set), "--steps", "2", "--epochs", "2", "--batch-size", "2",
+                     "--rows", "baseline", "full", "--diagnose", "--set", "derotation=homography",
+                     "--out", str(out)]) == 0
+    md = out.read_text()
+    for row in ("baseline", "full"):
+        for region in ("all", "static", "dynamic"):
+            assert f"| {row} | {region} |" in md
+    assert "overrides {'derotation': 'homography'}" in md
+    res = json.loads(out.with_suffix(".json").read_text())
+    # the schedule: CPG off in epoch 0, on in epoch 1 (DPC from int(2/3 * 2) = 1); the baseline's
+    # CPG terms are exactly 0 throughout
+    full, base = res["schedules"]["full"], res["schedules"]["baseline"]
+    assert [(e["cpg_on"], e["dpc_on"]) for e in full] == [(False, False), (True, True)]
+    assert full[0]["cgdc"] == 0 and full[1]["cgdc"] > 0 and full[1]["bsca"] > 0
+    assert all(e["cgdc"] == e["dpc"] == e["bsca"] == 0 for e in base)
+    # depth triangulated from the GT flow and GT pose is the GT depth (the dataset's exact GT;
+    # float32 and JPEG-free flow files): the diagnostic's control row. This tiny validation
+    # scene barely moves (|t| of 2-16 mm per frame, flows of ~0.45 px), so near the epipole the
+    # triangulation is ill-conditioned: 86% of the valid static pixels fall within 10% here
+    # (99.7% on the default set, README), but the median error stays at float rounding
+    d = res["diagnostics"]
+    assert d["gt_flow_lsq_absrel_static_median"] < 1e-3 and d["gt_flow_lsq_within10pct_static"] > 0.8
+    assert d["gt_flow_lsq_valid_fraction_static"] > 0.1
+    assert d["dis_lsq_absrel_static_median"] > d["gt_flow_lsq_absrel_static_median"]
+    # the oracle prior: the GT flow stands in for the FlowNet
+    out = tmp_path / "oracle.md"
+    assert abl.main(["--data-root", str(tiny_set), "--steps", "2", "--epochs", "2", "--batch-size", "2",
+                     "--rows", "+CGDC", "--prior", "gt", "--out", str(out)]) == 0
+    assert "GT flow as the prior (oracle)" in out.read_text()
+    sched = json.loads(out.with_suffix(".json").read_text())["schedules"]["+CGDC"]
+    assert sched[1]["cpg_on"] and sched[1]["cgdc"] > 0 and 0 < sched[1]["valid_triangulation"] <= 1
+    with pytest.raises(SystemExit, match="not_an_arg"):
+        abl.main(["--data-root", str(tiny_set), "--rows", "--set", "not_an_arg=1", "--out", str(tmp_path / "x.md")])
+
+
+@pytest.mark.slow
+def test_speed_script_end_to_end(capsys):
+    speed = _load("speed")
+    assert speed.main(["--height", "64", "--width", "192", "--batch", "1", "--iters", "1",
+                       "--backbones", "lite-mono-tiny"]) == 0
+    out = capsys.readouterr().out
+    row = [line for line in out.splitlines() if line.startswith("| lite-mono-tiny |")]
+    assert len(row) == 1
+    cells = [c.strip() for c in row[0].strip("|").split("|")]
+    assert len(cells) == 9 and all(c != "nan" for c in cells[1:]), row
