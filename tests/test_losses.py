@@ -167,6 +167,22 @@ def test_gradient_routing_defaults_follow_the_paper():
     assert flow.grad is None
 
 
+def test_pose_gradient_in_cgdc_is_on_by_default_and_can_be_detached():
+    """By default L_c reaches the pose through D^G (as in the official release); with
+    ``cgdc_grad=["depth"]`` only the depth gets its gradient (the variant of the ablation)."""
+    scene = make_scene()
+    disps, flow = gt_inputs(scene)
+    disp = (disps[0] * 1.05).requires_grad_()
+    for grad, pose_moves in ((None, True), (["depth"], False)):
+        T = scene["poses"][1].clone().requires_grad_()
+        poses = {**scene["poses"], 1: T}
+        cfg = LossConfig() if grad is None else LossConfig(cgdc_grad=grad)
+        disp.grad = None
+        out = dcpi_objective(scene["frames"], scene["frame_ids"], {0: disp}, poses, scene["K"], cfg, flow=flow + 0.2)
+        out["terms"]["cgdc"].backward()
+        assert disp.grad.abs().sum() > 0
+        assert (T.grad is not None and bool(T.grad.abs().sum() > 0)) == pose_moves, grad
+
 def test_relative_error_definitions():
     dg = torch.tensor([[[[2.0, 9.0, 1.0]]]])
     dc = torch.tensor([[[[1.0, 2.0, 1.0]]]])
