@@ -285,11 +285,22 @@ def test_ddp_validation_metrics_equal_one_process(tiny_root, probe, tmp_path_fac
         got[tag] = events(records(out / "probe"), "val")[-1]["metrics"]
     two, one, one_b2 = got["2x1"], got["1x1"], got["1x2"]
     assert two["val/cgdc"] > 0 and two["val/dpc"] > 0 and two["val/bsca"] > 0 and two["val/abs_rel"] > 0
+    # Tolerance, "2 pixels": 2 processes and 1 process run their convolutions with other thread
+    # counts, so float32 sums round differently and a pixel at a tie of a mask comparison may
+    # flip (observed once: valid_automask off by 1 of the 4 x 64 x 128 = 32768 pixels, and
+    # once val/photometric off by 2.3e-5 relative, i.e. about one auto-mask pixel of ~16k).
+    # A valid fraction may then move by 2/32768; a mean by 2e-4 relative. A metric that were
+    # not synced would be the mean of rank 0's 2 samples instead of all 4.
+    n_px = 4 * 64 * 128
+
+    def tol(k):
+        return dict(rel=0, abs=2 / n_px) if k.startswith("val/valid_") else dict(rel=2e-4, abs=1e-8)
+
     # same per-step batches (1 sample): the synced epoch means equal the 1-process ones up to
-    # float32 summation order (observed: bit-identical)
+    # that rounding (observed: bit-identical in most runs)
     assert two.keys() == one.keys() == one_b2.keys()
     for k in one:
-        assert two[k] == pytest.approx(one[k], rel=1e-5, abs=1e-8), k
+        assert two[k] == pytest.approx(one[k], **tol(k)), k
     # same global batch (2 samples per step): the per-sample means (abs_rel, smoothness, valid
     # fractions) agree as well. The masked-mean losses (photometric, cgdc, dpc, bsca) do not: a
     # batch of 2 weights its samples by their valid-pixel counts, two batches of 1 weight them
@@ -297,13 +308,9 @@ def test_ddp_validation_metrics_equal_one_process(tiny_root, probe, tmp_path_fac
     # composition, as when the batch size changes on one device, not the syncing.
     per_sample = [k for k in one_b2 if k in ("val/abs_rel", "val/smoothness") or k.startswith("val/valid_")]
     assert len(per_sample) >= 6
-    # A valid fraction is a pixel count: batch 1 and batch 2 convolutions round differently, and
-    # a pixel at a tie of a mask comparison may flip (observed once: valid_automask off by 1 of the
-    # 4 x 64 x 128 = 32768 pixels). Tolerance: 2 pixels.
-    n_px = 4 * 64 * 128
+    # batch 1 and batch 2 convolutions round differently as well: the same "2 pixels" tolerance
     for k in per_sample:
-        tol = dict(rel=0, abs=2 / n_px) if k.startswith("val/valid_") else dict(rel=1e-5, abs=1e-8)
-        assert two[k] == pytest.approx(one_b2[k], **tol), k
+        assert two[k] == pytest.approx(one_b2[k], **tol(k)), k
 
 
 @pytest.mark.slow
