@@ -42,18 +42,6 @@ class _Cached(nn.Module):
         return self.flow
 
 
-def _timeit(fn, iters: int, warmup: int = 2) -> float:
-    """Median seconds per call."""
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(iters):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
-
-
 def _interleaved(fns: dict, iters: int, warmup: int = 2) -> dict:
     """Median seconds per call of each function, timed in rounds (one call of each per round), so
     that a drift of the machine's speed affects every function alike and the ratios stay fair."""
@@ -67,6 +55,11 @@ def _interleaved(fns: dict, iters: int, warmup: int = 2) -> dict:
             fn()
             ts[k].append(time.perf_counter() - t)
     return {k: statistics.median(v) for k, v in ts.items()}
+
+
+def _timeit(fn, iters: int, warmup: int = 2) -> float:
+    """Median seconds per call of one function."""
+    return _interleaved({"fn": fn}, iters, warmup)["fn"]
 
 
 def make_batch(B: int, H: int, W: int) -> dict:

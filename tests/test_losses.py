@@ -183,6 +183,7 @@ def test_pose_gradient_in_cgdc_is_on_by_default_and_can_be_detached():
         assert disp.grad.abs().sum() > 0
         assert (T.grad is not None and bool(T.grad.abs().sum() > 0)) == pose_moves, grad
 
+
 def test_relative_error_definitions():
     dg = torch.tensor([[[[2.0, 9.0, 1.0]]]])
     dc = torch.tensor([[[[1.0, 2.0, 1.0]]]])
