@@ -35,18 +35,6 @@ model:
         weights: C_T_SKHT_K_V2
         weights_path: null
         num_flow_updates: 24
-    frame_ids: [0, -1, 1]
-    cgdc: true
-    dpc: true
-    bsca: true
-    cpg_weight: 1.0
-    lr: 1.0e-4
-    weight_decay: 1.0e-2
-    lr_min: 5.0e-6
-    lr_cycle_epochs: 31
-    lr_cycle_decay: 0.9
-    cpg_warmup_epochs: 1
-    dpc_start_fraction: 0.6666666666666666
 data:
   class_path: dcpi.data.Make3DDataModule
   init_args:

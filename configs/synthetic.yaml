@@ -33,12 +33,6 @@ model:
       init_args:
         preset: medium
         refine: true
-    frame_ids: [0, -1, 1]
-    cgdc: true
-    dpc: true
-    bsca: true
-    lr: 1.0e-4
-    weight_decay: 1.0e-2
     log_images_every_n_steps: 100
 data:
   class_path: dcpi.data.SyntheticDataModule

@@ -12,13 +12,14 @@ Which network sees which frames (Monodepth2 / paper Sect. IV-B):
 from __future__ import annotations
 
 import logging
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 import lightning as L
 import torch
 from torch import Tensor, nn
 
 from dcpi.losses import LossConfig, cpg_schedule, dcpi_objective
+from dcpi.losses.objective import GradTarget
 from dcpi.models.common import disp_to_depth
 
 log = logging.getLogger(__name__)
@@ -35,18 +36,23 @@ class DCPIDepth(L.LightningModule):
         frame_ids: frame offsets of a sample; 0 is the target, +1 is the CPG pair's source.
         cgdc, dpc, bsca: switches of L_c (eq. 7), L_d (eq. 15) and BSCA (eq. 16). With ``bsca``
             off the FlowNet is frozen (eval mode, no gradient) and L_b is not computed.
-        cpg_weight: lambda in ``L_pcg + lambda (L_c + dpc_weight L_d + bsca_weight L_b)``.
+        cpg_weight: lambda in ``L_pcg + lambda (L_c + dpc_weight L_d + bsca_weight L_b)``; 0.01
+            as in the official release (the paper states no value).
         cgdc_outlier, dpc_outlier, bsca_outlier: relative-error outlier thresholds (official
             release: 2, 0.2, 0.5); ``None`` disables a mask.
         triangulation: ``"lsq"`` (default) or ``"paper"`` (eq. 6 as printed).
         derotation: ``"subtract"`` (eq. 9 as printed) or ``"homography"`` (exact).
-        cgdc_grad, dpc_grad, bsca_grad: which of ``depth``, ``pose``, ``flow`` each loss may
-            update (paper default: FlowNet only through L_b).
+        cgdc_grad, dpc_grad, bsca_grad: which of ``depth``, ``pose`` (the full ``T``),
+            ``pose_tz`` (its ``t_z`` only, the release's L_c) and ``flow`` each loss may update
+            (paper: FlowNet only through L_b; the release's L_b is ``[flow]``).
         cpg_warmup_epochs: CPG losses are off for this many epochs (1 in the release).
-        dpc_start_fraction: DPC starts at ``int(fraction * max_epochs)``.
+        dpc_start_fraction: DPC starts at the first epoch ``e > fraction * max_epochs`` (the
+            release: epoch 21 of 30).
+        dpc_start_epoch: an explicit first DPC epoch (overrides the fraction).
         lr, pose_lr, flow_lr, weight_decay: AdamW (paper: 1e-4, wd 1e-2); ``None`` = ``lr``.
         lr_min, lr_cycle_epochs, lr_cycle_decay: cosine annealing with warm restarts
-            (timm ``CosineLRScheduler``; paper: 1e-4 -> 5e-6, 31 epochs, decay 0.9).
+            (paper: 1e-4 -> 5e-6, 31 epochs, decay 0.9); ``lr_min`` is one absolute floor.
+        pose_lr_min: the pose group's floor (the release: 1e-5); ``None`` = ``lr_min``.
         eval_protocol: protocol name for ``test`` (``dcpi.eval``); ``None`` asks the DataModule.
         log_images_every_n_steps: TensorBoard image interval (0 disables).
         num_vis: qualitative test images saved in the report grid.
@@ -63,29 +69,31 @@ class DCPIDepth(L.LightningModule):
         cgdc: bool = True,
         dpc: bool = True,
         bsca: bool = True,
-        cpg_weight: float = 1.0,
+        cpg_weight: float = 0.01,
         dpc_weight: float = 0.2,
         bsca_weight: float = 0.2,
         cgdc_outlier: Optional[float] = 2.0,
         dpc_outlier: Optional[float] = 0.2,
         bsca_outlier: Optional[float] = 0.5,
-        triangulation: str = "lsq",
-        derotation: str = "subtract",
+        triangulation: Literal["lsq", "paper"] = "lsq",
+        derotation: Literal["subtract", "homography"] = "subtract",
         min_parallax: float = 0.1,
         automask: bool = True,
         smoothness_weight: float = 1e-3,
         ssim_alpha: float = 0.85,
         normal_weight: float = 0.0,
-        cgdc_grad: list[str] = ["depth", "pose"],
-        dpc_grad: list[str] = ["depth", "pose"],
-        bsca_grad: list[str] = ["depth", "pose", "flow"],
+        cgdc_grad: list[GradTarget] = ["depth", "pose"],
+        dpc_grad: list[GradTarget] = ["depth", "pose"],
+        bsca_grad: list[GradTarget] = ["depth", "pose", "flow"],
         cpg_warmup_epochs: int = 1,
         dpc_start_fraction: float = 2.0 / 3.0,
+        dpc_start_epoch: Optional[int] = None,
         lr: float = 1e-4,
         pose_lr: Optional[float] = None,
         flow_lr: Optional[float] = None,
         weight_decay: float = 1e-2,
         lr_min: float = 5e-6,
+        pose_lr_min: Optional[float] = None,
         lr_cycle_epochs: int = 31,
         lr_cycle_decay: float = 0.9,
         eval_protocol: Optional[str] = None,
@@ -139,7 +147,7 @@ class DCPIDepth(L.LightningModule):
     def schedule(self) -> tuple[bool, bool]:
         max_epochs = self.trainer.max_epochs if self._trainer is not None else None
         return cpg_schedule(self.current_epoch, max_epochs, self.hparams.cpg_warmup_epochs,
-                            self.hparams.dpc_start_fraction)
+                            self.hparams.dpc_start_fraction, self.hparams.dpc_start_epoch)
 
     def forward(self, image: Tensor) -> Tensor:
         """Depth (B,1,H,W) in [min_depth, max_depth] of images in [0,1]."""
@@ -269,7 +277,7 @@ class DCPIDepth(L.LightningModule):
 
     # ------------------------------------------------------------------ optimisation
     def configure_optimizers(self) -> Any:
-        from timm.scheduler import CosineLRScheduler
+        from dcpi.optim import cosine_restarts
 
         hp = self.hparams
         groups = [
@@ -282,14 +290,11 @@ class DCPIDepth(L.LightningModule):
             if fp:
                 groups.append({"params": fp, "lr": hp.flow_lr if hp.flow_lr is not None else hp.lr, "name": "flow"})
         opt = torch.optim.AdamW(groups, lr=hp.lr, weight_decay=hp.weight_decay)
-        # t_initial=31 epochs, 1e-4 -> 5e-6 (lr_min scales with each group's base lr), decay 0.9
-        sched = CosineLRScheduler(opt, t_initial=hp.lr_cycle_epochs, lr_min=hp.lr_min, cycle_decay=hp.lr_cycle_decay,
-                                  cycle_limit=10_000, t_in_epochs=True)
+        # 31-epoch cosine cycles, decay 0.9; each group anneals to its own absolute floor
+        floors = [hp.pose_lr_min if g["name"] == "pose" and hp.pose_lr_min is not None else hp.lr_min
+                  for g in groups]
+        sched = cosine_restarts(opt, floors, hp.lr_cycle_epochs, hp.lr_cycle_decay)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch", "frequency": 1}}
-
-    def lr_scheduler_step(self, scheduler: Any, metric: Any) -> None:
-        # timm schedulers take the epoch index explicitly; Lightning calls this at epoch end
-        scheduler.step(epoch=self.current_epoch + 1)
 
     # ------------------------------------------------------------------ logging
     def _log_images(self, batch: dict[str, Any], out: dict[str, Any]) -> None:

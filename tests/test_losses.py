@@ -3,10 +3,11 @@ import dataclasses
 
 import pytest
 import torch
+from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
 from dcpi import geometry as geo
-from dcpi.losses import (LossConfig, bsca_loss, cgdc_loss, cpg_schedule, dcpi_objective, dpc_loss, masked_mean,
-                         min_reprojection_loss, photometric_error, ssim_dissimilarity)
+from dcpi.losses import (LossConfig, bsca_loss, cgdc_loss, cpg_schedule, dcpi_objective, dpc_loss, dpc_start_epoch,
+                         masked_mean, min_reprojection_loss, photometric_error, ssim_dissimilarity)
 from tests.analytic import make_scene
 
 
@@ -111,8 +112,16 @@ def test_switch_off_gives_exact_zero(switch):
 def test_schedule_disables_cpg_in_warmup_and_dpc_until_two_thirds():
     assert cpg_schedule(0, 30) == (False, False)
     assert cpg_schedule(1, 30) == (True, False)
-    assert cpg_schedule(19, 30) == (True, False)
-    assert cpg_schedule(20, 30) == (True, True)
+    # the release: DPC from the first epoch e > 2N/3 (0-based): 21 of 30, 7 of 10, 61 of 90
+    assert cpg_schedule(20, 30) == (True, False)
+    assert cpg_schedule(21, 30) == (True, True)
+    assert [dpc_start_epoch(n) for n in (30, 10, 90)] == [21, 7, 61]
+    assert cpg_schedule(6, 10) == (True, False) and cpg_schedule(7, 10) == (True, True)
+    assert dpc_start_epoch(30, start_epoch=3) == 3 and cpg_schedule(3, 30, start_epoch=3) == (True, True)
+    assert cpg_schedule(0, 30, warmup_epochs=0, start_epoch=0) == (True, True)
+    assert dpc_start_epoch(None) == 0
+    with pytest.raises(ValueError, match="dpc_start_epoch"):
+        dpc_start_epoch(30, start_epoch=-1)
     scene = make_scene()
     disps, flow = gt_inputs(scene)
     out = run(scene, LossConfig(), {0: disps[0] * 1.2}, flow + 0.3, cpg_on=False, dpc_on=False)
@@ -227,3 +236,97 @@ def test_loss_invariant_under_horizontal_flip():
     for k in a["terms"]:
         assert a["terms"][k] > 0 or k == "normal"
         torch.testing.assert_close(a["terms"][k], b["terms"][k], rtol=2e-4, atol=1e-6, msg=k)
+
+
+def _pose_vec_grad(scene, loss_name, **cfg_kw):
+    """Gradient of one CPG term w.r.t. the raw pose vector [axis-angle, t] of frame +1 (what a
+    PoseNet outputs), plus the term's value."""
+    disps, flow = gt_inputs(scene)
+    T1 = scene["poses"][1]
+    vec = torch.cat([rotation_matrix_to_axis_angle(T1[:, :3, :3]), T1[:, :3, 3]], 1).requires_grad_()
+    poses = {**scene["poses"], 1: geo.pose_vec2mat(vec)}
+    on = {k: k == loss_name for k in ("cgdc", "dpc", "bsca")}
+    cfg = LossConfig(**on, dpc_outlier=None, **cfg_kw)
+    W = flow.shape[-1]
+    disp = disps[0] * (1 + 0.1 * torch.sin(torch.arange(W) / 3.0))
+    out = dcpi_objective(scene["frames"], scene["frame_ids"], {0: disp}, poses, scene["K"], cfg,
+                         flow=flow + 0.3 * torch.cos(torch.arange(flow.shape[-2])[:, None] / 5.0))
+    term = out["terms"][loss_name]
+    assert term > 0
+    if term.requires_grad:
+        term.backward()
+    return (torch.zeros_like(vec) if vec.grad is None else vec.grad), term.detach()
+
+
+@pytest.mark.parametrize("loss_name,key", [("cgdc", "cgdc_grad"), ("dpc", "dpc_grad")])
+def test_pose_routing_tz_only_full_or_none(loss_name, key):
+    """``pose_tz`` (the release's L_c): gradient only into t_z, none into the rotation or t_x,
+    t_y; ``pose``: the full T; no pose entry: nothing. The loss value is the same in all three."""
+    scene = make_scene()
+    g_full, v_full = _pose_vec_grad(scene, loss_name, **{key: ["depth", "pose"]})
+    g_tz, v_tz = _pose_vec_grad(scene, loss_name, **{key: ["depth", "pose_tz"]})
+    g_none, v_none = _pose_vec_grad(scene, loss_name, **{key: ["depth"]})
+    assert v_full == v_tz == v_none
+    assert (g_tz[:, :5] == 0).all() and (g_tz[:, 5].abs() > 0).all()
+    assert g_full[:, :5].abs().sum() > 0  # the full T reaches the rotation and t_x, t_y
+    torch.testing.assert_close(g_tz[:, 5], g_full[:, 5])  # the same t_z gradient
+    assert (g_none == 0).all()
+
+
+def test_bsca_flow_only_detaches_rigid_flow():
+    """``bsca_grad=[flow]`` (the release's L_b): only the FlowNet's flow gets L_b's gradient."""
+    scene = make_scene()
+    disps, flow = gt_inputs(scene)
+    for grad, rigid_moves in ((["depth", "pose", "flow"], True), (["flow"], False)):
+        disp = (disps[0] * 1.05).requires_grad_()
+        fo = (flow + 0.2).requires_grad_()
+        T = scene["poses"][1].clone().requires_grad_()
+        cfg = LossConfig(cgdc=False, dpc=False, bsca_grad=grad)
+        out = dcpi_objective(scene["frames"], scene["frame_ids"], {0: disp}, {**scene["poses"], 1: T}, scene["K"],
+                             cfg, flow=fo)
+        out["terms"]["bsca"].backward()
+        assert fo.grad.abs().sum() > 0
+        for x in (disp, T):
+            assert (x.grad is not None and bool(x.grad.abs().sum() > 0)) == rigid_moves, grad
+
+
+def test_grad_targets_validated():
+    with pytest.raises(ValueError, match="cgdc_grad.*unknown"):
+        LossConfig(cgdc_grad=["depth", "rotation"])
+    with pytest.raises(ValueError, match="exclude"):
+        LossConfig(dpc_grad=["pose", "pose_tz"])
+
+
+def test_default_cpg_weight_is_the_release_value():
+    assert LossConfig().cpg_weight == 0.01
+
+
+def test_cosine_restarts_matches_timm_and_keeps_a_floor_per_group():
+    """Our per-group schedule equals timm's CosineLRScheduler for a shared floor (the oracle),
+    and anneals the pose group to its own floor (the release: 1e-5, depth 5e-6)."""
+    from timm.scheduler import CosineLRScheduler
+
+    from dcpi.optim import cosine_restarts
+
+    def groups():
+        return [{"params": [torch.nn.Parameter(torch.zeros(1))], "lr": 1e-4},
+                {"params": [torch.nn.Parameter(torch.zeros(1))], "lr": 2e-4}]
+
+    ours_opt, ref_opt = torch.optim.AdamW(groups()), torch.optim.AdamW(groups())
+    ours = cosine_restarts(ours_opt, [5e-6, 5e-6], 31, 0.9)
+    ref = CosineLRScheduler(ref_opt, t_initial=31, lr_min=5e-6, cycle_decay=0.9, cycle_limit=10_000, t_in_epochs=True)
+    for epoch in range(1, 70):
+        ours_opt.step()
+        ours.step()
+        ref.step(epoch)
+        for a, b in zip(ours_opt.param_groups, ref_opt.param_groups):
+            assert a["lr"] == pytest.approx(b["lr"], rel=1e-9), epoch
+    opt = torch.optim.AdamW(groups())
+    sched = cosine_restarts(opt, [5e-6, 1e-5], 31, 0.9)
+    for _ in range(30):
+        opt.step()
+        sched.step()
+    lr_depth, lr_pose = (g["lr"] for g in opt.param_groups)
+    assert 5e-6 < lr_depth < 5.5e-6 and 1e-5 < lr_pose < 1.1e-5  # last epoch of cycle 0
+    with pytest.raises(ValueError, match="2 parameter groups"):
+        cosine_restarts(opt, [5e-6], 31, 0.9)

@@ -102,3 +102,21 @@ def test_warmup_skips_the_flow_net(monkeypatch):
     monkeypatch.setattr(DISFlowNet, "forward", lambda self, a, b: calls.append(1) or torch.zeros(a.shape[0], 2, *a.shape[-2:]))
     out = m.compute_losses(batch_from_scene(make_scene(B=1)), cpg_on=False, dpc_on=False)
     assert not calls and out["terms"]["cgdc"].item() == 0.0
+
+
+def test_pose_group_anneals_to_its_own_floor():
+    """``pose_lr_min`` (the release: 1e-5) floors only the pose group; the others keep lr_min."""
+    m = make_module(pose_lr_min=1e-5, lr_cycle_epochs=4)
+    conf = m.configure_optimizers()
+    opt, sched = conf["optimizer"], conf["lr_scheduler"]["scheduler"]
+    for _ in range(3):  # the last epoch of the first cycle: every group sits just above its floor
+        opt.step()
+        sched.step()
+    lrs = {g["name"]: g["lr"] for g in opt.param_groups}
+    assert set(lrs) == {"depth", "pose", "flow"}
+    floor = {"depth": 5e-6, "pose": 1e-5, "flow": 5e-6}
+    for name, lr in lrs.items():
+        assert floor[name] < lr < floor[name] + 0.2 * (1e-4 - floor[name]), (name, lr)
+    opt.step()
+    sched.step()  # a warm restart at epoch 4: back to 0.9 x lr
+    assert {g["name"]: g["lr"] for g in opt.param_groups}["pose"] == pytest.approx(0.9e-4)

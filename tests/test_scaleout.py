@@ -185,7 +185,7 @@ SWITCHES = {
     # gradient in epoch 0, so DDP must look for unused parameters
     "all_on": ({}, "ddp_find_unused_parameters_true"),
     # no warm-up: the flow net is used from the first step, plain DDP works with BSCA on
-    "all_on_no_warmup": ({"cpg_warmup_epochs": 0, "dpc_start_fraction": 0.0}, "ddp"),
+    "all_on_no_warmup": ({"cpg_warmup_epochs": 0, "dpc_start_epoch": 0}, "ddp"),
     # BSCA off: the flow net is frozen (requires_grad False), which DDP ignores
     "bsca_off": ({"bsca": False}, "ddp"),
     "all_off": ({"cgdc": False, "dpc": False, "bsca": False}, "ddp"),

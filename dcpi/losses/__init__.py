@@ -2,11 +2,11 @@
 from dcpi.losses.common import masked_mean, valid_fraction
 from dcpi.losses.cpg import MaskedLoss, bsca_loss, cgdc_loss, dpc_loss
 from dcpi.losses.normal import normal_loss
-from dcpi.losses.objective import LossConfig, cpg_schedule, dcpi_objective
+from dcpi.losses.objective import LossConfig, cpg_schedule, dcpi_objective, dpc_start_epoch
 from dcpi.losses.photometric import edge_aware_smoothness, min_reprojection_loss, photometric_error, ssim_dissimilarity
 
 __all__ = [
     "masked_mean", "valid_fraction", "MaskedLoss", "bsca_loss", "cgdc_loss", "dpc_loss", "normal_loss",
-    "LossConfig", "cpg_schedule", "dcpi_objective", "edge_aware_smoothness", "min_reprojection_loss",
+    "LossConfig", "cpg_schedule", "dcpi_objective", "dpc_start_epoch", "edge_aware_smoothness", "min_reprojection_loss",
     "photometric_error", "ssim_dissimilarity",
 ]

@@ -13,12 +13,15 @@
 Total: ``L_pcg + lambda (L_c + w_d L_d + w_b L_b) + w_n L_n``.
 
 Gradient routing (which of depth, pose, flow each CPG loss may update) is explicit in
-``LossConfig``. The defaults follow the paper: the FlowNet is updated only by L_b (F^O is
-detached in L_c and L_d), F^Rot is detached in L_d, and L_b updates the FlowNet and the rigid
-flow (depth and pose).
+``LossConfig``: each ``*_grad`` list names the inputs a loss may update. ``"pose"`` routes the
+full 6-DoF ``T``; ``"pose_tz"`` only its forward translation ``t_z`` (the official release's L_c:
+rotation and ``t_x, t_y`` get no gradient). The defaults: the FlowNet is updated only by L_b
+(F^O is detached in L_c and L_d, as the paper says), F^Rot is detached in L_d. ``docs/fidelity.md``
+records paper vs release vs ours for each.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -32,7 +35,8 @@ from dcpi.losses.cpg import bsca_loss, cgdc_loss, dpc_loss
 from dcpi.losses.normal import normal_loss
 from dcpi.losses.photometric import edge_aware_smoothness, min_reprojection_loss, photometric_error
 
-GradTarget = Literal["depth", "pose", "flow"]
+GradTarget = Literal["depth", "pose", "pose_tz", "flow"]
+_GRAD_TARGETS = ("depth", "pose", "pose_tz", "flow")
 
 
 @dataclass
@@ -48,7 +52,7 @@ class LossConfig:
     cgdc: bool = True
     dpc: bool = True
     bsca: bool = True
-    cpg_weight: float = 1.0  # lambda
+    cpg_weight: float = 0.01  # lambda: the release's `dcpi_weights` (the paper states none)
     dpc_weight: float = 0.2
     bsca_weight: float = 0.2
     cgdc_outlier: float | None = 2.0
@@ -58,31 +62,62 @@ class LossConfig:
     derotation: Literal["subtract", "homography"] = "subtract"  # eq. (9) as printed, or exact
     min_parallax: float = 0.1
     normal_weight: float = 0.0
-    cgdc_grad: list[str] = field(default_factory=lambda: ["depth", "pose"])
-    dpc_grad: list[str] = field(default_factory=lambda: ["depth", "pose"])
-    bsca_grad: list[str] = field(default_factory=lambda: ["depth", "pose", "flow"])
+    cgdc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose"])
+    dpc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose"])
+    bsca_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose", "flow"])
 
     def __post_init__(self) -> None:
         for name in ("cgdc_grad", "dpc_grad", "bsca_grad"):
-            bad = set(getattr(self, name)) - {"depth", "pose", "flow"}
+            targets = set(getattr(self, name))
+            bad = targets - set(_GRAD_TARGETS)
             if bad:
                 raise ValueError(f"LossConfig.{name}: unknown gradient targets {sorted(bad)}; "
-                                 "expected a subset of ['depth', 'pose', 'flow']")
+                                 f"expected a subset of {list(_GRAD_TARGETS)}")
+            if {"pose", "pose_tz"} <= targets:
+                raise ValueError(f"LossConfig.{name}: 'pose' (full T) and 'pose_tz' (t_z only) exclude "
+                                 "each other; give one")
+
+
+def dpc_start_epoch(max_epochs: int | None, dpc_start_fraction: float = 2.0 / 3.0,
+                    start_epoch: int | None = None) -> int:
+    """The first 0-based epoch with DPC (eq. 15) on.
+
+    The paper says "after 2/3 of the epochs"; the release switches DPC on at the first epoch
+    ``e > fraction * max_epochs`` (epoch 21 of 30, 7 of 10, 61 of 90), which we follow.
+    ``start_epoch`` overrides the rule; ``max_epochs=None`` (step-based runs) gives 0."""
+    if start_epoch is not None:
+        if start_epoch < 0:
+            raise ValueError(f"dpc_start_epoch must be >= 0, got {start_epoch}")
+        return int(start_epoch)
+    if max_epochs is None or max_epochs < 0:
+        return 0
+    return math.floor(dpc_start_fraction * max_epochs) + 1
 
 
 def cpg_schedule(epoch: int, max_epochs: int | None, warmup_epochs: int = 1,
-                 dpc_start_fraction: float = 2.0 / 3.0) -> tuple[bool, bool]:
+                 dpc_start_fraction: float = 2.0 / 3.0, start_epoch: int | None = None) -> tuple[bool, bool]:
     """(cpg_on, dpc_on) for a 0-based ``epoch``: CPG losses (L_c, L_d, L_b) are off during the
-    first ``warmup_epochs``; DPC comes on from epoch ``int(dpc_start_fraction * max_epochs)``
-    (epoch 20 of 30, as in the official release). ``max_epochs=None`` (step-based runs) keeps
-    DPC on after the warm-up."""
+    first ``warmup_epochs`` (1 in the release); DPC comes on from :func:`dpc_start_epoch`."""
     cpg_on = epoch >= warmup_epochs
-    dpc_start = 0 if max_epochs is None or max_epochs < 0 else int(dpc_start_fraction * max_epochs)
-    return cpg_on, cpg_on and epoch >= dpc_start
+    return cpg_on, cpg_on and epoch >= dpc_start_epoch(max_epochs, dpc_start_fraction, start_epoch)
 
 
 def _route(x: Tensor, who: str, allowed: list[str]) -> Tensor:
     return x if who in allowed else x.detach()
+
+
+def _route_pose(T: Tensor, allowed: list[str]) -> Tensor:
+    """``T`` with the gradient path that ``allowed`` names: the full ``T`` (``"pose"``), its
+    forward translation ``t_z = T[:, 2, 3]`` only (``"pose_tz"``, the release's L_c), or none.
+
+    Same values in every case; only the autograd path differs."""
+    if "pose" in allowed:
+        return T
+    if "pose_tz" not in allowed:
+        return T.detach()
+    onehot = torch.zeros_like(T)
+    onehot[:, 2, 3] = 1.0
+    return T.detach() + onehot * (T - T.detach())
 
 
 def _zero(ref: Tensor) -> Tensor:
@@ -190,7 +225,7 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
         T = poses[1]
         if use_c:
             D = _route(depth0, "depth", cfg.cgdc_grad)
-            Tc = _route(T, "pose", cfg.cgdc_grad)
+            Tc = _route_pose(T, cfg.cgdc_grad)
             Fo = _route(flow, "flow", cfg.cgdc_grad)
             depth_geo, tri_valid = geo.triangulate_depth(Fo, K, Tc, method=cfg.triangulation,
                                                          min_parallax=cfg.min_parallax)
@@ -201,7 +236,7 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
             maps["depth_geo"] = depth_geo.detach()
         if use_d:
             D = _route(depth0, "depth", cfg.dpc_grad)
-            Td = _route(T, "pose", cfg.dpc_grad)
+            Td = _route_pose(T, cfg.dpc_grad)
             Fo = _route(flow, "flow", cfg.dpc_grad)
             # F^Rot (eq. 10) is detached: eq. (9) only removes the rotational part of the prior
             R = T[:, :3, :3].detach()
@@ -217,7 +252,7 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
             masks["dpc"] = r.mask
         if use_b:
             D = _route(depth0, "depth", cfg.bsca_grad)
-            Tb = _route(T, "pose", cfg.bsca_grad)
+            Tb = _route_pose(T, cfg.bsca_grad)
             Fo = _route(flow, "flow", cfg.bsca_grad)
             frig, rvalid = geo.rigid_flow(D, K, Tb)
             r = bsca_loss(frig, Fo, rvalid, cfg.bsca_outlier)
