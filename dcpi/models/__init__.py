@@ -10,7 +10,9 @@ prior to unsupervised monocular depth estimation", IEEE TIP 2025).
 * Flow networks (``create_flow_net`` / ``list_flow_nets``): ``raft_large``, ``raft_small``
   (torchvision RAFT), ``opencv_dis`` (DIS, with an optional trainable refiner).  ``forward(img_t,
   img_s) -> F_{t->s}`` in pixels.
-* :mod:`dcpi.models.weights` -- ImageNet downloads and local checkpoints, with load reports.
+* :mod:`dcpi.models.weights` -- ImageNet downloads, local checkpoints and released models
+  (``weights_path=<folder>``: ``encoder.pth`` + ``depth.pth``, ``pose_encoder.pth`` + ``pose.pth``,
+  princeton-vl RAFT files), with load reports and ``strict_load``.
 """
 from .common import DepthNet, check_input_size, count_parameters, disp_to_depth
 from .diffnet import DIFFNet
@@ -19,7 +21,7 @@ from .litemono import LITE_MONO_VARIANTS, PUBLISHED_PARAMETERS, LiteMono
 from .pose import PoseNet
 from .registry import create_depth_net, create_flow_net, list_depth_nets, list_flow_nets
 from .resnet import ResNet18DepthNet, ResNet50DepthNet, ResNetDepthNet
-from .weights import LoadReport, load_checkpoint
+from .weights import LoadReport, StrictLoadError, load_checkpoint, load_weights
 
 __all__ = [
     "DepthNet",
@@ -42,5 +44,7 @@ __all__ = [
     "create_flow_net",
     "list_flow_nets",
     "LoadReport",
+    "StrictLoadError",
     "load_checkpoint",
+    "load_weights",
 ]

@@ -9,15 +9,31 @@
   multiples of 32 (checked, ValueError naming the value).
 * :class:`Conv3x3` / :class:`ConvBlock` -- Monodepth2's decoder layer: reflection padding, 3x3 conv
   (with bias), ELU.
+
+Released models (``weights_path=<folder>``)
+    A depth network loads the folder that the official release (and Monodepth2, Lite-Mono,
+    DIFFNet) saves: ``encoder.pth`` + ``depth.pth``, or a list of the two files.  The release's
+    decoders keep their layers in one ``nn.ModuleList`` called ``decoder`` (keys ``decoder.<i>.``),
+    in the order they were created; each network lists its own decoder modules in that order
+    (``_release_decoder_order``) and the keys are renamed accordingly.  The ``height`` / ``width``
+    stored in encoder.pth become ``release_size``; the first forward pass at another input size
+    warns (once per size), since the release resizes its input to that size.
 """
 from __future__ import annotations
 
+import logging
+import re
+import warnings
 from typing import Optional
 
 import torch
 from torch import Tensor, nn
 
-from .weights import LoadReport, load_checkpoint
+from .weights import Conversion, LoadReport, WeightsPath, load_weights
+
+log = logging.getLogger("dcpi.models")
+
+_RELEASE_DECODER_KEY = re.compile(r"^(decoder|convs)\.([^.]+)\.(.+)$")
 
 __all__ = ["disp_to_depth", "DepthNet", "Conv3x3", "ConvBlock", "check_input_size", "count_parameters"]
 
@@ -81,22 +97,119 @@ class DepthNet(nn.Module):
 
     num_scales: int = 4
     input_multiple: int = 32
+    #: the files of a release folder
+    release_files: tuple[str, ...] = ("encoder.pth", "depth.pth")
 
     def __init__(self) -> None:
         super().__init__()
         self.load_report: Optional[LoadReport] = None
+        #: (height, width) stored in a release's encoder.pth (None when not loaded from one)
+        self.release_size: Optional[tuple[int, int]] = None
+        self._size_warned: set[tuple[int, int]] = set()
 
     def forward(self, x: Tensor) -> dict[int, Tensor]:
         check_input_size(x, self.input_multiple, type(self).__name__)
+        self.check_release_size(int(x.shape[-2]), int(x.shape[-1]))
         return self._forward(x)
+
+    def check_release_size(self, height: int, width: int) -> bool:
+        """False (and a warning, once per size) when ``height x width`` differs from the input
+        size stored in the release the weights came from; True otherwise."""
+        if self.release_size is None or (height, width) == tuple(self.release_size):
+            return True
+        if (height, width) not in self._size_warned:
+            self._size_warned.add((height, width))
+            h, w = self.release_size
+            warnings.warn(
+                f"{type(self).__name__}: the released weights were trained at {h}x{w} (height/width in "
+                f"encoder.pth) but the input is {height}x{width}; the release resizes its input to "
+                f"{h}x{w}. Set the data height/width to {h}/{w} to evaluate it as released.",
+                UserWarning,
+                stacklevel=3,
+            )
+        return False
 
     def _forward(self, x: Tensor) -> dict[int, Tensor]:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def load_weights(self, path: str) -> LoadReport:
-        """Load a local checkpoint (whole net, encoder only, or bare backbone); see ``weights``."""
-        self.load_report = load_checkpoint(self, path, prefixes=("", "encoder."))
-        return self.load_report
+    # ------------------------------------------------------------------ released models
+    def _release_decoder_order(self) -> list[str]:
+        """Our decoder's modules (relative to ``decoder.``) in the order of the release's
+        ``decoder`` ModuleList."""
+        raise NotImplementedError(f"{type(self).__name__} does not know the release's decoder layout")
+
+    def _release_decoder_aliases(self) -> dict[str, int]:
+        """Names under which the release registers its decoder modules a second time
+        (``convs.<name>``), mapped to their index in the ModuleList."""
+        return {}
+
+    def _release_subkey(self, rest: str) -> str:
+        """Rename the part of a decoder key below the module (e.g. ``ca.fc.0.weight``)."""
+        return rest
+
+    def _release_ignored(self, key: str) -> Optional[str]:
+        """Why the release's ``key`` is not loaded (built but unused there), or None."""
+        return None
+
+    def _convert_release(self, sd: dict[str, Tensor]) -> Conversion:
+        """Translate release keys (encoder.pth + depth.pth merged) into ours. Encoder keys pass
+        through (matched with or without the ``encoder.`` prefix); unknown keys pass through and
+        end up as unexpected."""
+        order = self._release_decoder_order()
+        aliases = self._release_decoder_aliases()
+        out: dict[str, Tensor] = {}
+        ignored: dict[str, str] = {}
+        alias_keys: list[tuple[str, str, Tensor]] = []
+        for k, v in sd.items():
+            why = self._release_ignored(k)
+            if why is not None:
+                ignored[k] = why
+                continue
+            m = _RELEASE_DECODER_KEY.match(k)
+            if m is not None and m[1] == "decoder" and m[2].isdigit() and int(m[2]) < len(order):
+                out[f"decoder.{order[int(m[2])]}.{self._release_subkey(m[3])}"] = v
+            elif m is not None and m[1] == "convs" and m[2] in aliases:
+                alias_keys.append((k, f"decoder.{aliases[m[2]]}.{m[3]}", v))
+            else:
+                out[k] = v
+        differ: list[str] = []
+        for k, canonical, v in alias_keys:
+            if canonical in sd:
+                ignored[k] = f"the same module as {canonical} (registered twice in the release)"
+                if not (sd[canonical].shape == v.shape and torch.equal(sd[canonical], v)):
+                    differ.append(k)
+            else:
+                m = _RELEASE_DECODER_KEY.match(canonical)
+                assert m is not None
+                out[f"decoder.{order[int(m[2])]}.{self._release_subkey(m[3])}"] = v
+        if differ:
+            log.warning("%d convs.* entries (e.g. %s) differ from their decoder.* twins although each pair is one "
+                        "module in the release; the decoder.* values are loaded (loading into the release's own "
+                        "network keeps those too)", len(differ), differ[0])
+        return Conversion(out, ignored)
+
+    @staticmethod
+    def _is_release_layout(sd: dict[str, Tensor]) -> bool:
+        return any((m := _RELEASE_DECODER_KEY.match(k)) is not None and (m[1] == "convs" or m[2].isdigit())
+                   for k in sd)
+
+    def _on_release_size(self, height: int, width: int) -> None:
+        """Hook: the weights came with a stored input size."""
+
+    def load_weights(self, path: WeightsPath, strict: Optional[bool] = None) -> LoadReport:
+        """Load a checkpoint file (whole net, encoder only, or bare backbone), or a release folder
+        (``encoder.pth`` + ``depth.pth``) / a list of its files; see :mod:`dcpi.models.weights`."""
+        report = load_weights(
+            self, path, strict=strict, release_files=self.release_files, convert=self._convert_release,
+            is_release_layout=self._is_release_layout, prefixes=("", "encoder."), what=type(self).__name__,
+        )
+        self.load_report = report
+        h, w = report.info.get("height"), report.info.get("width")
+        if isinstance(h, int) and isinstance(w, int) and not isinstance(h, bool):
+            self.release_size = (h, w)
+            self._size_warned.clear()
+            self._on_release_size(h, w)
+        return report
 
     @torch.no_grad()
     def predict_depth(self, x: Tensor, min_depth: float = 0.1, max_depth: float = 100.0) -> Tensor:

@@ -36,10 +36,18 @@ Size
 ImageNet weights
     ``pretrained=True`` loads timm's ``hrnet_w18.ms_in1k`` (the original HRNet release's ImageNet
     weights, which DIFFNet also used).
+Released models
+    ``weights_path=<folder with encoder.pth + depth.pth>`` (or a list of the two files).  DIFFNet's
+    HRNet keys are timm's.  Its ``HRDepthDecoder`` registers every module twice: in the
+    ``convs`` ModuleDict (``up_x9_0``, ``up_x9_1``, ``72``, ``36``, ``18``, ``9``,
+    ``dispConvScale0..3``) and in the ``decoder`` ModuleList, in that order; ``decoder.<i>`` is
+    loaded (the ``convs.*`` copies are listed as ignored; loading into the release's own network
+    keeps the ``decoder.*`` values too).  Inside a fusion module ``ca.fc.*`` is our ``fc.*`` and
+    ``conv_se`` our ``conv``.
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Union
 
 import timm
 import torch
@@ -144,20 +152,41 @@ class DIFFNet(DepthNet):
 
     Args:
         pretrained: load timm's ``hrnet_w18.ms_in1k`` ImageNet weights into the encoder.
-        weights_path: a local checkpoint (whole net, or an HRNet-W18 state dict in timm's naming).
+        weights_path: a local checkpoint (whole net, or an HRNet-W18 state dict in timm's naming),
+            or a released model: a folder with ``encoder.pth`` + ``depth.pth`` or a list of the two.
+        strict_load: True: any missing / unexpected / mismatched key is an error; None (default):
+            strict for a release folder or list, a warning for a partial load of a single file;
+            False: accept a partial load.
         fuse_upsample: upsampling inside HRNet's fuse layers: "bilinear" (DIFFNet) or "nearest"
             (timm / original HRNet).
     """
 
     num_scales = 4
+    _RELEASE_ORDER = ("up0", "up1", "fuse16", "fuse8", "fuse4", "fuse2",
+                      "dispconv.0", "dispconv.1", "dispconv.2", "dispconv.3")
+    _RELEASE_NAMES = ("up_x9_0", "up_x9_1", "72", "36", "18", "9",
+                      "dispConvScale0", "dispConvScale1", "dispConvScale2", "dispConvScale3")
 
-    def __init__(self, pretrained: bool = False, weights_path: Optional[str] = None,
-                 fuse_upsample: str = "bilinear") -> None:
+    def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
+                 strict_load: Optional[bool] = None, fuse_upsample: str = "bilinear") -> None:
         super().__init__()
         self.encoder = build_hrnet18(pretrained, fuse_upsample)
         self.decoder = HRDepthDecoder()
         if weights_path is not None:
-            self.load_weights(weights_path)
+            self.load_weights(weights_path, strict=strict_load)
+
+    def _release_decoder_order(self) -> list[str]:
+        return list(self._RELEASE_ORDER)
+
+    def _release_decoder_aliases(self) -> dict[str, int]:
+        return {name: i for i, name in enumerate(self._RELEASE_NAMES)}
+
+    def _release_subkey(self, rest: str) -> str:
+        if rest.startswith("ca.fc."):
+            return "fc." + rest[len("ca.fc."):]
+        if rest.startswith("conv_se."):
+            return "conv." + rest[len("conv_se."):]
+        return rest
 
     def _forward(self, x: Tensor) -> dict[int, Tensor]:
         return self.decoder(hrnet_multistage_features(self.encoder, x))

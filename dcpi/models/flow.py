@@ -20,6 +20,15 @@ all parameters, stays in eval mode whatever ``.train()`` is called with, and run
     12).  When trainable, BatchNorm layers stay frozen by default (``freeze_bn``), as RAFT's own
     fine-tuning does.  The last flow prediction is returned.
 
+    ``weights_path`` also takes a princeton-vl RAFT file (the layout of the original RAFT code,
+    which the official DCPI-Depth release uses for its prior, e.g. ``raft-kitti.pth``, with or
+    without DataParallel's ``module.`` prefix); it is recognised by its keys (``fnet.``, ``cnet.``,
+    ``update_block.gru.``) and translated into torchvision's names (:func:`convert_princeton_raft`),
+    strictly by default.  torchvision's RAFT is the same network (its weights were ported from
+    those files), so the flow agrees with the original code's ``raft(255*a, 255*b, iters=N,
+    test_mode=True)[1]`` for inputs whose sides are multiples of 8 (elsewhere the original pads
+    in its own way, we replicate-pad symmetrically).
+
 ``opencv_dis`` -- OpenCV's DIS optical flow (Kroeger et al., "Fast optical flow using dense
 inverse search", ECCV 2016)
     Computed on the CPU per sample on 8-bit grey images (``cv2.COLOR_RGB2GRAY``), no gradient,
@@ -31,6 +40,8 @@ inverse search", ECCV 2016)
 """
 from __future__ import annotations
 
+import logging
+import re
 from typing import Optional
 
 import cv2
@@ -39,9 +50,12 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from .weights import LoadReport, download_or_explain, load_checkpoint
+from .weights import Conversion, LoadReport, download_or_explain, load_weights
 
-__all__ = ["FlowNet", "RAFTFlowNet", "DISFlowNet", "RAFT_DEFAULT_WEIGHTS", "DIS_PRESETS"]
+__all__ = ["FlowNet", "RAFTFlowNet", "DISFlowNet", "RAFT_DEFAULT_WEIGHTS", "DIS_PRESETS", "convert_princeton_raft",
+           "is_princeton_raft"]
+
+log = logging.getLogger("dcpi.models")
 
 RAFT_DEFAULT_WEIGHTS = {"raft_large": "C_T_SKHT_K_V2", "raft_small": "C_T_V2"}
 DIS_PRESETS = {
@@ -50,6 +64,84 @@ DIS_PRESETS = {
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
 _RAFT_MIN_SIZE = 128
+
+
+# princeton-vl RAFT (large) -> torchvision raft_large key names
+_PV_ENCODERS = {"fnet.": "feature_encoder.", "cnet.": "context_encoder."}
+_PV_ENCODER_TOP = {"conv1.": "convnormrelu.0.", "norm1.": "convnormrelu.1.", "conv2.": "conv."}
+_PV_BLOCK = re.compile(r"^(layer\d+\.\d+\.)(conv1|norm1|conv2|norm2|norm3|downsample)\.(.+)$")
+_PV_BLOCK_PARTS = {"conv1": "convnormrelu1.0", "norm1": "convnormrelu1.1", "conv2": "convnormrelu2.0",
+                   "norm2": "convnormrelu2.1", "downsample": "downsample"}
+_PV_UPDATE = {
+    "update_block.encoder.convc1.": "update_block.motion_encoder.convcorr1.0.",
+    "update_block.encoder.convc2.": "update_block.motion_encoder.convcorr2.0.",
+    "update_block.encoder.convf1.": "update_block.motion_encoder.convflow1.0.",
+    "update_block.encoder.convf2.": "update_block.motion_encoder.convflow2.0.",
+    "update_block.encoder.conv.": "update_block.motion_encoder.conv.0.",
+    "update_block.flow_head.": "update_block.flow_head.",
+    "update_block.mask.0.": "mask_predictor.convrelu.0.",
+    "update_block.mask.2.": "mask_predictor.conv.",
+}
+_PV_GRU = re.compile(r"^update_block\.gru\.conv([zrq])([12])\.(.+)$")
+
+
+def is_princeton_raft(sd: dict[str, Tensor]) -> bool:
+    """Whether a state dict (``module.`` already removed) is in princeton-vl RAFT's layout."""
+    return any(k.startswith(("fnet.", "cnet.", "update_block.gru.", "update_block.encoder.")) for k in sd)
+
+
+def convert_princeton_raft(sd: dict[str, Tensor]) -> Conversion:
+    """princeton-vl RAFT (``RAFT`` of the original code, large model) -> torchvision ``raft_large``.
+
+    The original ResidualBlock registers its shortcut BatchNorm twice, as ``norm3`` and as
+    ``downsample.1``; ``downsample.1`` is loaded (it is what ``load_state_dict`` into the original
+    network keeps) and ``norm3`` is listed as ignored.  Unknown keys pass through unchanged (and
+    are reported as unexpected).
+    """
+    out: dict[str, Tensor] = {}
+    ignored: dict[str, str] = {}
+    differ: list[str] = []
+    for k, v in sd.items():
+        new: Optional[str] = None
+        for src, dst in _PV_ENCODERS.items():
+            if not k.startswith(src):
+                continue
+            rest = k[len(src):]
+            m = _PV_BLOCK.match(rest)
+            if m is not None:
+                if m[2] == "norm3":
+                    alias = f"{src}{m[1]}downsample.1.{m[3]}"
+                    ignored[k] = f"the same BatchNorm as {alias} (registered twice in RAFT's ResidualBlock)"
+                    if alias in sd and not (sd[alias].shape == v.shape and torch.equal(sd[alias], v)):
+                        differ.append(k)
+                    elif alias not in sd:
+                        out[f"{dst}{m[1]}downsample.1.{m[3]}"] = v
+                    new = ""
+                else:
+                    new = f"{dst}{m[1]}{_PV_BLOCK_PARTS[m[2]]}.{m[3]}"
+            else:
+                for a, b in _PV_ENCODER_TOP.items():
+                    if rest.startswith(a):
+                        new = dst + b + rest[len(a):]
+                        break
+            break
+        if new is None:
+            for src, dst in _PV_UPDATE.items():
+                if k.startswith(src):
+                    new = dst + k[len(src):]
+                    break
+        if new is None:
+            m = _PV_GRU.match(k)
+            if m is not None:
+                new = f"update_block.recurrent_block.convgru{m[2]}.conv{m[1]}.{m[3]}"
+        if new == "":
+            continue
+        out[new if new is not None else k] = v
+    if differ:
+        log.warning("%d norm3.* entries (e.g. %s) differ from their downsample.1.* twins although each pair is one "
+                    "BatchNorm in RAFT; the downsample.1.* values are loaded (loading into the original network "
+                    "keeps those too)", len(differ), differ[0])
+    return Conversion(out, ignored)
 
 
 def _check_pair(img_t: Tensor, img_s: Tensor, name: str) -> None:
@@ -103,15 +195,19 @@ class RAFTFlowNet(FlowNet):
         variant: "raft_large" or "raft_small".
         weights: a torchvision weight-enum name ("C_T_SKHT_K_V2", ...), "default" for the
             variant's default, or None / "none" for random initialisation.
-        weights_path: a local torchvision-format RAFT state dict (then ``weights`` is ignored).
+        weights_path: a local RAFT state dict, in torchvision's format or princeton-vl's (e.g. the
+            release's ``raft-kitti.pth``); then ``weights`` is ignored.
         num_flow_updates: GRU iterations (24 = official RAFT KITTI setting).
         trainable: allow gradients (BSCA); False freezes it (eval mode, no grad).
         freeze_bn: keep BatchNorm layers in eval mode even when training.
+        strict_load: True: any missing / unexpected / mismatched key is an error; None (default):
+            strict for a princeton-vl file, a warning for a partial load of a torchvision file;
+            False: accept a partial load.
     """
 
     def __init__(self, variant: str = "raft_large", weights: Optional[str] = "default",
                  weights_path: Optional[str] = None, num_flow_updates: int = 24, trainable: bool = False,
-                 freeze_bn: bool = True) -> None:
+                 freeze_bn: bool = True, strict_load: Optional[bool] = None) -> None:
         super().__init__(trainable)
         from torchvision.models import optical_flow as of
 
@@ -138,8 +234,17 @@ class RAFTFlowNet(FlowNet):
         else:
             self.model = build(weights=None)
         if weights_path is not None:
-            self.load_report = load_checkpoint(self.model, weights_path, prefixes=("",))
+            self.load_report = load_weights(
+                self.model, weights_path, strict=strict_load, convert=self._convert, is_release_layout=is_princeton_raft,
+                layout_is_release_form=True, prefixes=("",), what=f"RAFTFlowNet({variant})",
+            )
         self._apply_trainable()
+
+    def _convert(self, sd: dict[str, Tensor]) -> Conversion:
+        if self.variant != "raft_large":
+            raise ValueError(f"this is a princeton-vl RAFT checkpoint; its conversion is implemented for "
+                             f"variant='raft_large' (the paper's prior), not {self.variant!r}")
+        return convert_princeton_raft(sd)
 
     def train(self, mode: bool = True) -> "RAFTFlowNet":
         super().train(mode)
@@ -197,9 +302,12 @@ class DISFlowNet(FlowNet):
         preset: "ultrafast", "fast" or "medium".
         refine: add the trainable residual CNN (then ``trainable`` is True).
         weights_path: a local checkpoint for the refiner.
+        strict_load: True: any missing / unexpected / mismatched key is an error; None (default): a
+            warning for a partial load; False: accept a partial load.
     """
 
-    def __init__(self, preset: str = "medium", refine: bool = False, weights_path: Optional[str] = None) -> None:
+    def __init__(self, preset: str = "medium", refine: bool = False, weights_path: Optional[str] = None,
+                 strict_load: Optional[bool] = None) -> None:
         super().__init__(trainable=refine)
         if preset not in DIS_PRESETS:
             raise ValueError(f"unknown DIS preset {preset!r}; valid: {list(DIS_PRESETS)}")
@@ -208,7 +316,8 @@ class DISFlowNet(FlowNet):
         if weights_path is not None:
             if self.refiner is None:
                 raise ValueError("weights_path is only meaningful with refine=True (DIS itself has no weights)")
-            self.load_report = load_checkpoint(self, weights_path, prefixes=("", "refiner."))
+            self.load_report = load_weights(self, weights_path, strict=strict_load, prefixes=("", "refiner."),
+                                            what="DISFlowNet")
         self._apply_trainable()
 
     @staticmethod

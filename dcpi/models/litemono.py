@@ -13,8 +13,16 @@ lite-mono-8m      [64,128,224]   [4,4,10]   8,770,667 / 8,775,851
 ================= ============== ========== ===========================
 
 The difference (0.06-0.10 %) is exactly the release's CDC-block LayerNorm, which is built but
-never used in its forward pass; we do not build it (its keys show up as "unexpected" when an
-official checkpoint is loaded).
+never used in its forward pass; we do not build it.  Loading a release folder lists its keys
+(``stages.i.j.norm.*`` of the CDC blocks) under ``LoadReport.ignored``; loading the encoder file
+alone shows them as unexpected.
+
+Released models
+    ``weights_path=<folder with encoder.pth + depth.pth>`` (or a list of the two files).  The
+    encoder keys are the release's own; the decoder's ``decoder.<i>`` follow its creation order
+    upconv(2,0), upconv(2,1), upconv(1,0), upconv(1,1), upconv(0,0), upconv(0,1), dispconv(0..2).
+    With ``dilations="auto"``, a release stored at 192x640 or 320x1024 pins the dilation table of
+    that size (the release builds the network for the size in encoder.pth), whatever the input.
 
 Encoder
     Input normalised inside as ``(x - 0.45) / 0.225``.  Stem: 3x3 conv stride 2 + BN + GELU, two
@@ -57,8 +65,10 @@ Dilation rule (any H, W divisible by 32)
 """
 from __future__ import annotations
 
+import logging
 import math
-from typing import Optional
+import re
+from typing import Optional, Union
 
 import torch
 from timm.layers import DropPath, trunc_normal_
@@ -66,6 +76,10 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from .common import ConvBlock, Conv3x3, DepthNet
+
+log = logging.getLogger("dcpi.models")
+
+_CDC_NORM = re.compile(r"^(?:encoder\.)?stages\.(\d+)\.(\d+)\.norm\.(?:weight|bias)$")
 
 __all__ = ["LiteMono", "LiteMonoEncoder", "LiteMonoDecoder", "LITE_MONO_VARIANTS", "PUBLISHED_PARAMETERS",
            "lite_mono_dilations"]
@@ -380,14 +394,19 @@ class LiteMono(DepthNet):
         pretrained: Lite-Mono's ImageNet weights are distributed only by its authors (not via
             timm / torchvision); True raises a RuntimeError that says to pass the downloaded
             file as ``weights_path`` (its keys match this encoder).
-        weights_path: a local checkpoint: the whole net, or the official encoder / ImageNet file.
+        weights_path: a local checkpoint: the whole net, or the official encoder / ImageNet file; or
+            a released model: a folder with ``encoder.pth`` + ``depth.pth`` or a list of the two.
+        strict_load: True: any missing / unexpected / mismatched key is an error; None (default):
+            strict for a release folder or list, a warning for a partial load of a single file;
+            False: accept a partial load.
         drop_path_rate: stochastic depth, linearly increasing to this value (release: 0.2).
         dilations: "auto" (rule in the module docstring), "192x640" or "320x1024".
     """
 
     num_scales = 3
 
-    def __init__(self, variant: str = "lite-mono", pretrained: bool = False, weights_path: Optional[str] = None,
+    def __init__(self, variant: str = "lite-mono", pretrained: bool = False,
+                 weights_path: Optional[Union[str, list[str]]] = None, strict_load: Optional[bool] = None,
                  drop_path_rate: float = 0.2, dilations: str = "auto") -> None:
         super().__init__()
         if pretrained and weights_path is None:
@@ -400,7 +419,27 @@ class LiteMono(DepthNet):
         self.encoder = LiteMonoEncoder(variant, drop_path_rate=drop_path_rate, dilations=dilations)
         self.decoder = LiteMonoDecoder(self.encoder.num_ch_enc)
         if weights_path is not None:
-            self.load_weights(weights_path)
+            self.load_weights(weights_path, strict=strict_load)
 
     def _forward(self, x: Tensor) -> dict[int, Tensor]:
         return self.decoder(self.encoder(x))
+
+    def _release_decoder_order(self) -> list[str]:
+        order = []
+        for i in (2, 1, 0):
+            order += [f"upconv0.{i}", f"upconv1.{i}"]
+        return order + [f"dispconv.{s}" for s in range(3)]
+
+    def _release_ignored(self, key: str) -> Optional[str]:
+        m = _CDC_NORM.match(key)
+        if m is not None:
+            i, j = int(m[1]), int(m[2])
+            if i < 3 and j < self.encoder.depth[i] - 1:  # a CDC block (the last one of a stage is LGFI)
+                return "LayerNorm of a CDC block: built by the release, unused in its forward pass"
+        return None
+
+    def _on_release_size(self, height: int, width: int) -> None:
+        table = f"{height}x{width}"
+        if self.encoder.dilations == "auto" and table in self.encoder.tables:
+            self.encoder.dilations = table
+            log.info("%s: dilation table %s, the size stored in the released encoder.pth", self.variant, table)

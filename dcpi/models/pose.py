@@ -20,18 +20,33 @@ Convention (precise)
     * ``frame_id > 0`` (source after target): ``T_{t->s} = pose_vec2mat(net(target, source))``;
     * ``frame_id < 0`` (source before target): ``T_{t->s} = invert_pose(pose_vec2mat(net(source, target)))``.
 
-    This is Monodepth2's scheme (``invert=(frame_id < 0)``).
+    This is Monodepth2's scheme (``invert=(frame_id < 0)``); ``pose_vec2mat`` builds
+    ``[R(axis-angle) | t]``, the matrix of Monodepth2's ``transformation_from_parameters(axisangle,
+    translation, invert=False)``, and ``invert_pose`` the one of ``invert=True``.
+
+Released models
+    ``weights_path=<folder with pose_encoder.pth + pose.pth>`` (or a list of the two files), as the
+    official release and Monodepth2 save them.  ``pose_encoder.pth`` holds ``encoder.<torchvision
+    ResNet name>`` with a 6-channel conv1 (its unused ImageNet classifier ``encoder.fc.*`` is
+    ignored); ``pose.pth`` the ``PoseDecoder`` ModuleList ``net.0..3`` = squeeze, pose0, pose1,
+    pose2.  The release's decoder predicts 2 frames (``pose2`` has 12 output channels, read as
+    ``view(-1, 2, 1, 6)``) and its trainer uses frame index 0: its first 6 output channels are
+    loaded.
 """
 from __future__ import annotations
 
-from typing import Optional
+import re
+from typing import Optional, Union
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 from .resnet import build_resnet
-from .weights import LoadReport, load_checkpoint
+from .weights import Conversion, LoadReport, WeightsPath, load_weights
+
+_RELEASE_POSE_KEY = re.compile(r"^net\.(\d+)\.(weight|bias)$")
+_RELEASE_POSE_ORDER = ("squeeze", "pose0", "pose1", "pose2")
 
 __all__ = ["PoseNet", "PoseDecoder"]
 
@@ -66,11 +81,18 @@ class PoseNet(nn.Module):
     Args:
         pretrained: ImageNet ResNet-18 weights (torchvision ``IMAGENET1K_V1``), conv1 duplicated
             and halved.
-        weights_path: a local checkpoint: a whole PoseNet, or a (3-channel) ResNet-18 state dict.
+        weights_path: a local checkpoint: a whole PoseNet, or a (3-channel) ResNet-18 state dict; or
+            a released model: a folder with ``pose_encoder.pth`` + ``pose.pth`` or a list of the two.
+        strict_load: True: any missing / unexpected / mismatched key is an error; None (default):
+            strict for a release folder or list, a warning for a partial load of a single file;
+            False: accept a partial load.
         num_layers: ResNet depth of the encoder (18 in the paper).
     """
 
-    def __init__(self, pretrained: bool = False, weights_path: Optional[str] = None, num_layers: int = 18) -> None:
+    release_files: tuple[str, ...] = ("pose_encoder.pth", "pose.pth")
+
+    def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
+                 strict_load: Optional[bool] = None, num_layers: int = 18) -> None:
         super().__init__()
         self.load_report: Optional[LoadReport] = None
         resnet, channels = build_resnet(num_layers, pretrained=pretrained)
@@ -82,10 +104,44 @@ class PoseNet(nn.Module):
         self.encoder = resnet
         self.decoder = PoseDecoder(channels[-1])
         if weights_path is not None:
-            self.load_weights(weights_path)
+            self.load_weights(weights_path, strict=strict_load)
 
-    def load_weights(self, path: str) -> LoadReport:
-        self.load_report = load_checkpoint(self, path, prefixes=("", "encoder."), adapt=_adapt_conv1)
+    @staticmethod
+    def _is_release_layout(sd: dict[str, Tensor]) -> bool:
+        return any(_RELEASE_POSE_KEY.match(k) for k in sd)
+
+    @staticmethod
+    def _convert_release(sd: dict[str, Tensor]) -> Conversion:
+        """Release keys -> ours: ``net.<i>`` -> decoder modules, frame 0 of ``pose2``."""
+        out: dict[str, Tensor] = {}
+        ignored: dict[str, str] = {}
+        adapted: list[str] = []
+        for k, v in sd.items():
+            if k.startswith("encoder.fc."):
+                ignored[k] = "the ImageNet classifier of Monodepth2's ResnetEncoder, unused by the pose network"
+                continue
+            m = _RELEASE_POSE_KEY.match(k)
+            if m is None or int(m[1]) >= len(_RELEASE_POSE_ORDER):
+                out[k] = v
+                continue
+            name = f"decoder.{_RELEASE_POSE_ORDER[int(m[1])]}.{m[2]}"
+            if name.startswith("decoder.pose2.") and v.shape[0] != 6:
+                if v.shape[0] % 6 != 0:
+                    raise ValueError(f"pose.pth: {k} has {v.shape[0]} output channels, not a multiple of 6 "
+                                     "(6 per predicted frame: axis-angle, translation)")
+                v = v[:6].clone()  # frame index 0 of view(-1, frames, 1, 6)
+                adapted.append(name)
+            out[name] = v
+        return Conversion(out, ignored, adapted)
+
+    def load_weights(self, path: WeightsPath, strict: Optional[bool] = None) -> LoadReport:
+        """Load a checkpoint file, or a release folder (``pose_encoder.pth`` + ``pose.pth``) / a list
+        of its files; see :mod:`dcpi.models.weights`."""
+        self.load_report = load_weights(
+            self, path, strict=strict, release_files=self.release_files, convert=self._convert_release,
+            is_release_layout=self._is_release_layout, prefixes=("", "encoder."), adapt=_adapt_conv1,
+            what="PoseNet",
+        )
         return self.load_report
 
     def forward(self, img_a: Tensor, img_b: Tensor) -> Tensor:

@@ -10,9 +10,17 @@ Encoder
     ``encoder.pth`` load through ``weights_path`` as they are.
 Decoder
     Monodepth2's: channels [16,32,64,128,256]; at each level i = 4..0 a ConvBlock (reflection
-    pad, 3x3 conv, ELU), nearest x2 upsampling, concatenation with the encoder skip of the same
+    pad, 3x3 conv, ELU), x2 upsampling, concatenation with the encoder skip of the same
     resolution (none at level 0), a second ConvBlock; a 3x3 conv + sigmoid head at levels 0..3.
-    Disparity at scale s has resolution H/2^s.
+    Disparity at scale s has resolution H/2^s.  The upsampling is bilinear (align_corners=False)
+    by default, as in the official DCPI-Depth release's decoder (its reference outputs agree only
+    so); Monodepth2's own decoder upsamples nearest: ``upsample_mode="nearest"`` for Monodepth2's
+    released models.
+Released models
+    ``weights_path=<folder with encoder.pth + depth.pth>``: Monodepth2's ``ResnetEncoder`` keys
+    (``encoder.<torchvision name>``) are ours; its ``DepthDecoder`` keys ``decoder.<i>`` follow the
+    creation order upconv(4,0), upconv(4,1), ..., upconv(0,1), dispconv(0..3).  The encoder's
+    ImageNet classifier ``encoder.fc.*``, which the release keeps but never uses, is ignored.
 Size
     ResNet-18: 11,176,512 (encoder) + 3,152,724 (decoder) = 14,329,236 parameters, the
     Monodepth2 figure.
@@ -21,7 +29,7 @@ ImageNet weights
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Literal, Optional, Union
 
 import torch
 import torchvision
@@ -75,12 +83,16 @@ def resnet_features(net: nn.Module, x: Tensor) -> list[Tensor]:
 class MonodepthDecoder(nn.Module):
     """Monodepth2's depth decoder (nearest upsampling, skips, sigmoid heads at 4 scales)."""
 
-    def __init__(self, num_ch_enc: list[int], num_ch_dec: Optional[list[int]] = None, num_scales: int = 4) -> None:
+    def __init__(self, num_ch_enc: list[int], num_ch_dec: Optional[list[int]] = None, num_scales: int = 4,
+                 upsample_mode: str = "bilinear") -> None:
         super().__init__()
         dec = list(num_ch_dec) if num_ch_dec is not None else [16, 32, 64, 128, 256]
         if len(num_ch_enc) != 5 or len(dec) != 5:
             raise ValueError("MonodepthDecoder needs 5 encoder and 5 decoder channel counts")
+        if upsample_mode not in ("bilinear", "nearest"):
+            raise ValueError(f"upsample_mode must be 'bilinear' or 'nearest', got {upsample_mode!r}")
         self.num_scales = num_scales
+        self.upsample_mode = upsample_mode
         self.upconv0 = nn.ModuleList()
         self.upconv1 = nn.ModuleList()
         for i in range(5):  # index i = level i (built low -> high, used high -> low)
@@ -95,7 +107,7 @@ class MonodepthDecoder(nn.Module):
         x = features[-1]
         for i in range(4, -1, -1):
             x = self.upconv0[i](x)
-            x = F.interpolate(x, scale_factor=2, mode="nearest")
+            x = F.interpolate(x, scale_factor=2, mode=self.upsample_mode)
             if i > 0:
                 x = torch.cat([x, features[i - 1]], 1)
             x = self.upconv1[i](x)
@@ -110,19 +122,38 @@ class ResNetDepthNet(DepthNet):
     Args:
         num_layers: 18, 34, 50, 101 or 152.
         pretrained: load torchvision's ImageNet weights (``IMAGENET1K_V1``) into the encoder.
-        weights_path: a local checkpoint (whole net or encoder) loaded after that; the
-            :class:`~dcpi.models.weights.LoadReport` is stored in ``self.load_report``.
+        weights_path: a local checkpoint (whole net or encoder), or a released model: a folder with
+            ``encoder.pth`` + ``depth.pth`` or a list of the two files; loaded after ``pretrained``.
+            The :class:`~dcpi.models.weights.LoadReport` is stored in ``self.load_report``.
+        strict_load: True: any missing / unexpected / mismatched key is an error; None (default):
+            strict for a release folder or list, a warning for a partial load of a single file;
+            False: accept a partial load.
+        upsample_mode: the decoder's x2 upsampling, "bilinear" (the DCPI-Depth release) or
+            "nearest" (Monodepth2's own released models).
     """
 
     num_scales = 4
 
-    def __init__(self, num_layers: int = 18, pretrained: bool = False, weights_path: Optional[str] = None) -> None:
+    def __init__(self, num_layers: int = 18, pretrained: bool = False,
+                 weights_path: Optional[Union[str, list[str]]] = None, strict_load: Optional[bool] = None,
+                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear") -> None:
         super().__init__()
         self.num_layers = num_layers
         self.encoder, self.num_ch_enc = build_resnet(num_layers, pretrained)
-        self.decoder = MonodepthDecoder(self.num_ch_enc)
+        self.decoder = MonodepthDecoder(self.num_ch_enc, upsample_mode=upsample_mode)
         if weights_path is not None:
-            self.load_weights(weights_path)
+            self.load_weights(weights_path, strict=strict_load)
+
+    def _release_decoder_order(self) -> list[str]:
+        order = []
+        for i in range(4, -1, -1):
+            order += [f"upconv0.{i}", f"upconv1.{i}"]
+        return order + [f"dispconv.{s}" for s in range(self.decoder.num_scales)]
+
+    def _release_ignored(self, key: str) -> Optional[str]:
+        if key.startswith("encoder.fc."):
+            return "the ImageNet classifier of Monodepth2's ResnetEncoder, unused by the depth network"
+        return None
 
     def _forward(self, x: Tensor) -> dict[int, Tensor]:
         return self.decoder(resnet_features(self.encoder, (x - 0.45) / 0.225))
@@ -131,12 +162,18 @@ class ResNetDepthNet(DepthNet):
 class ResNet18DepthNet(ResNetDepthNet):
     """``resnet18``: Monodepth2 with a ResNet-18 encoder (14.3 M parameters)."""
 
-    def __init__(self, pretrained: bool = False, weights_path: Optional[str] = None) -> None:
-        super().__init__(num_layers=18, pretrained=pretrained, weights_path=weights_path)
+    def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
+                 strict_load: Optional[bool] = None,
+                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear") -> None:
+        super().__init__(num_layers=18, pretrained=pretrained, weights_path=weights_path, strict_load=strict_load,
+                         upsample_mode=upsample_mode)
 
 
 class ResNet50DepthNet(ResNetDepthNet):
     """``resnet50``: Monodepth2 with a ResNet-50 encoder."""
 
-    def __init__(self, pretrained: bool = False, weights_path: Optional[str] = None) -> None:
-        super().__init__(num_layers=50, pretrained=pretrained, weights_path=weights_path)
+    def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
+                 strict_load: Optional[bool] = None,
+                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear") -> None:
+        super().__init__(num_layers=50, pretrained=pretrained, weights_path=weights_path, strict_load=strict_load,
+                         upsample_mode=upsample_mode)

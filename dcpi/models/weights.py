@@ -1,45 +1,69 @@
-"""Loading network weights: ImageNet downloads and local checkpoints.
+"""Loading network weights: ImageNet downloads, local checkpoints and released models.
 
-Two ways to initialise a backbone from outside:
+Three ways to initialise a network from outside:
 
 * ``pretrained=True`` downloads the real ImageNet weights through timm or torchvision (e.g.
   ``torchvision.models.ResNet18_Weights.IMAGENET1K_V1`` or timm's ``hrnet_w18.ms_in1k``).  Any
   failure of the download (no network, proxy, missing cache) is turned into a
   :class:`RuntimeError` that says so and points at ``weights_path`` -- see
   :func:`download_or_explain`.
-* ``weights_path="file.pth"`` loads a local checkpoint with :func:`load_checkpoint`.  The file may
-  hold a plain state dict, or a dict with a ``"state_dict"`` / ``"model"`` entry (Lightning
-  checkpoints included); ``module.`` prefixes (DataParallel) are removed.  Each key is matched
-  against the network's own keys, then against its backbone's (``encoder.`` prefix), so a whole
-  DepthNet checkpoint, an encoder-only checkpoint (Monodepth2's ``encoder.pth``) and a bare
-  ImageNet classifier state dict (timm / torchvision / the official Lite-Mono ImageNet file) all
-  load.  When nothing matches, a common leading prefix (e.g. Lightning's ``depth_net.``) is found
-  and stripped.  Loading is never strict: a :class:`LoadReport` lists what matched, what the
-  network still misses, what the file had in excess and what had the wrong shape.  The report is
-  logged (``logging``, logger ``dcpi.models``), returned, and stored by the networks as
-  ``net.load_report``.
+* ``weights_path="file.pth"`` loads one local checkpoint.  The file may hold a plain state dict,
+  or a dict with a ``"state_dict"`` / ``"model"`` entry (Lightning checkpoints included);
+  ``module.`` prefixes (DataParallel) are removed.  Each key is matched against the network's own
+  keys, then against its backbone's (``encoder.`` prefix), so a whole network, an encoder-only
+  checkpoint and a bare ImageNet classifier state dict (timm / torchvision / the official
+  Lite-Mono ImageNet file) all load.  When nothing matches, a common leading prefix (e.g.
+  Lightning's ``depth_net.``) is found and stripped.
+* ``weights_path=<release folder>`` (or a list of its files) loads a model in the layout that the
+  official DCPI-Depth release, Monodepth2, Lite-Mono and DIFFNet publish: ``encoder.pth`` +
+  ``depth.pth`` for a depth network, ``pose_encoder.pth`` + ``pose.pth`` for the PoseNet.  Each
+  network translates the release's key names into its own (``_convert_release``); a princeton-vl
+  RAFT file is recognised by its keys and translated the same way (see ``flow.py``).  Non-tensor
+  entries (``height``, ``width``, ``use_stereo`` in ``encoder.pth``) end up in
+  ``LoadReport.info``.
+
+Strictness (``strict_load`` of every network)
+    ``True`` raises :class:`StrictLoadError`, listing every missing, unexpected and
+    shape-mismatched key, *before* anything is copied into the network.  ``None`` (the default)
+    means strict for the release forms (a folder, a list of files, a princeton-vl RAFT file) and
+    lenient for a single ordinary file -- but a lenient load that leaves keys of the network
+    unloaded emits a :class:`UserWarning` naming them, so a partial load is never silent by
+    default.  ``False`` accepts a partial load (the report is logged at INFO level).  Keys that a
+    release builds but never uses in its forward pass (Monodepth2's ResNet ``fc``, Lite-Mono's
+    CDC-block LayerNorm, DIFFNet's duplicate ``convs.*`` names of its decoder, RAFT's ``norm3``
+    aliases) are listed in ``LoadReport.ignored`` with the reason, not as unexpected.
+
+The :class:`LoadReport` of every load is logged (``logging``, logger ``dcpi.models``), returned,
+and stored by the networks as ``net.load_report``.
 """
 from __future__ import annotations
 
 import logging
 import os
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Optional, Sequence, TypeVar
+from typing import Any, Callable, Mapping, Optional, Sequence, TypeVar, Union
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["LoadReport", "read_state_dict", "load_state_dict_into", "load_checkpoint", "download_or_explain"]
+__all__ = ["LoadReport", "StrictLoadError", "Conversion", "WeightsPath", "read_state_dict", "read_checkpoint",
+           "resolve_weight_files", "load_state_dict_into", "load_checkpoint", "load_weights",
+           "download_or_explain"]
 
 log = logging.getLogger("dcpi.models")
 
 T = TypeVar("T")
 
+#: What ``weights_path`` accepts: one file, a release folder, or a list of files.
+WeightsPath = Union[str, "os.PathLike[str]", Sequence[str]]
+
 
 @dataclass
 class LoadReport:
-    """What a non-strict load did. Keys are the network's own (after prefix mapping)."""
+    """What a load did. ``matched`` / ``missing`` / ``mismatched`` / ``adapted`` hold the network's
+    own key names; ``unexpected`` and ``ignored`` the file's (after key translation)."""
 
     source: str
     matched: list[str] = field(default_factory=list)
@@ -47,11 +71,33 @@ class LoadReport:
     unexpected: list[str] = field(default_factory=list)
     mismatched: list[str] = field(default_factory=list)
     adapted: list[str] = field(default_factory=list)
+    #: file key -> why it is not loaded although it is not an error (unused in the release ...)
+    ignored: dict[str, str] = field(default_factory=dict)
+    #: non-tensor entries of the files (``height``, ``width``, ``use_stereo`` of encoder.pth)
+    info: dict[str, Any] = field(default_factory=dict)
+    #: "file" (one ordinary checkpoint) or "release" (a folder / list of files / RAFT release file)
+    form: str = "file"
+    #: whether the release's key layout was translated
+    converted: bool = False
+    strict: bool = False
+    #: key -> (shape in the file, shape in the network) for ``mismatched``
+    shapes: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=dict)
+    #: file key -> the file it came from (for messages)
+    origin: dict[str, str] = field(default_factory=dict)
 
     @property
     def complete(self) -> bool:
         """True when every key of the network was loaded."""
         return not self.missing and not self.mismatched
+
+    @property
+    def clean(self) -> bool:
+        """Complete, and nothing in the files was left over."""
+        return self.complete and not self.unexpected
+
+    def _where(self, key: str) -> str:
+        f = self.origin.get(key)
+        return f"{key} (in {os.path.basename(f)})" if f and self.form == "release" else key
 
     def summary(self, max_keys: int = 8) -> str:
         def fmt(keys: list[str]) -> str:
@@ -64,20 +110,67 @@ class LoadReport:
             f"missing {fmt(self.missing)}, unexpected {fmt(self.unexpected)}, "
             f"shape-mismatched {fmt(self.mismatched)}"
             + (f", adapted {fmt(self.adapted)}" if self.adapted else "")
+            + (f", ignored {fmt(list(self.ignored))}" if self.ignored else "")
         )
 
     __str__ = summary
 
+    def error_message(self, what: str, max_keys: int = 40) -> str:
+        """The text of :class:`StrictLoadError`: every problem key, up to ``max_keys`` per kind."""
+        lines = [f"strict_load: the weights from {self.source} do not match {what}: "
+                 f"{len(self.missing)} missing, {len(self.unexpected)} unexpected, "
+                 f"{len(self.mismatched)} shape-mismatched key(s) ({len(self.matched)} matched)."]
 
-def read_state_dict(path: str) -> dict[str, Tensor]:
-    """Read a checkpoint file and return a flat ``{name: tensor}`` state dict."""
+        def block(title: str, items: list[str]) -> None:
+            if items:
+                lines.append(f"{title}:")
+                lines.extend(f"  {s}" for s in items[:max_keys])
+                if len(items) > max_keys:
+                    lines.append(f"  ... (+{len(items) - max_keys} more)")
+
+        block("missing (in the network, not in the files)", self.missing)
+        block("unexpected (in the files, not in the network)", [self._where(k) for k in self.unexpected])
+        block("shape-mismatched (file vs network)",
+              [f"{k}: {tuple(self.shapes[k][0])} vs {tuple(self.shapes[k][1])}" if k in self.shapes else k
+               for k in self.mismatched])
+        lines.append("Nothing was loaded. Pass strict_load=false to load only the matching keys.")
+        return "\n".join(lines)
+
+
+class StrictLoadError(RuntimeError):
+    """Raised by a strict load whose files do not cover the network exactly."""
+
+    def __init__(self, report: LoadReport, what: str) -> None:
+        super().__init__(report.error_message(what))
+        self.report = report
+
+
+@dataclass
+class Conversion:
+    """The result of translating a release's keys into a network's own."""
+
+    state_dict: dict[str, Tensor]
+    ignored: dict[str, str] = field(default_factory=dict)
+    adapted: list[str] = field(default_factory=list)
+
+
+def read_checkpoint(path: str) -> tuple[dict[str, Tensor], dict[str, Any]]:
+    """Read a checkpoint file: ``({name: tensor}, {name: other entry})``.
+
+    The second dict holds the top-level entries that are not tensors (e.g. ``height``, ``width``,
+    ``use_stereo`` in a release's encoder.pth).  ``module.`` prefixes are removed.
+    """
+    path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"weights_path {path!r} does not exist or is not a file")
     try:
         obj: Any = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # e.g. a Lightning checkpoint with pickled hyper-parameters
         log.warning("%s cannot be read with weights_only=True; loading it as a full pickle", path)
-        obj = torch.load(path, map_location="cpu", weights_only=False)
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:
+            raise ValueError(f"{path!r} cannot be read as a PyTorch checkpoint ({type(e).__name__}: {e})") from e
     for key in ("state_dict", "model", "model_state_dict", "net"):
         if isinstance(obj, Mapping) and key in obj and isinstance(obj[key], Mapping):
             obj = obj[key]
@@ -85,16 +178,58 @@ def read_state_dict(path: str) -> dict[str, Tensor]:
     if not isinstance(obj, Mapping):
         raise ValueError(f"{path!r} does not contain a state dict (got {type(obj).__name__})")
     out: dict[str, Tensor] = {}
+    extras: dict[str, Any] = {}
     for k, v in obj.items():
-        if not isinstance(v, Tensor):
-            continue
         k = str(k)
+        if not isinstance(v, Tensor):
+            if isinstance(v, (int, float, bool, str)) or v is None:
+                extras[k] = v
+            continue
         while k.startswith("module."):
             k = k[len("module."):]
         out[k] = v
     if not out:
         raise ValueError(f"{path!r} holds no tensors")
-    return out
+    return out, extras
+
+
+def read_state_dict(path: str) -> dict[str, Tensor]:
+    """Read a checkpoint file and return a flat ``{name: tensor}`` state dict."""
+    return read_checkpoint(path)[0]
+
+
+def resolve_weight_files(weights_path: WeightsPath, release_files: Sequence[str] = ()) -> tuple[list[str], str]:
+    """``(files, form)`` for a ``weights_path``: form "release" for a folder (which must hold
+    every name in ``release_files``) or a list of files, "file" for a single file."""
+    if isinstance(weights_path, (str, os.PathLike)):
+        p = os.fspath(weights_path)
+        if os.path.isdir(p):
+            if not release_files:
+                raise ValueError(f"weights_path {p!r} is a folder; this network loads a single checkpoint file")
+            files = [os.path.join(p, n) for n in release_files]
+            absent = [n for n, f in zip(release_files, files) if not os.path.isfile(f)]
+            if absent:
+                present = sorted(os.listdir(p))
+                raise FileNotFoundError(
+                    f"release folder {p!r} lacks {', '.join(absent)} (a released model is the files "
+                    f"{', '.join(release_files)}); it holds: {', '.join(present[:20]) or 'nothing'}"
+                )
+            return files, "release"
+        if not os.path.isfile(p):
+            raise FileNotFoundError(f"weights_path {p!r} does not exist (expected a checkpoint file"
+                                    + (f" or a folder with {', '.join(release_files)})" if release_files else ")"))
+        return [p], "file"
+    if isinstance(weights_path, Sequence):
+        files = [os.fspath(f) for f in weights_path]
+        if not files:
+            raise ValueError("weights_path is an empty list")
+        for f in files:
+            if not os.path.isfile(f):
+                raise FileNotFoundError(f"weights_path entry {f!r} does not exist or is not a file")
+        if len(set(map(os.path.abspath, files))) != len(files):
+            raise ValueError(f"weights_path lists a file twice: {files}")
+        return files, "release"
+    raise TypeError(f"weights_path must be a path or a list of paths, got {type(weights_path).__name__}")
 
 
 def _map_keys(keys: Sequence[str], target: Mapping[str, Any], prefixes: Sequence[str]) -> dict[str, str]:
@@ -120,29 +255,23 @@ def _guess_strip_prefix(keys: Sequence[str], target: Mapping[str, Any], prefixes
     return votes.most_common(1)[0][0] if votes else None
 
 
-def load_state_dict_into(
+def _plan(
     module: nn.Module,
     state_dict: Mapping[str, Tensor],
-    *,
-    source: str = "state dict",
-    prefixes: Sequence[str] = ("", "encoder."),
-    adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
-) -> LoadReport:
-    """Non-strict load of ``state_dict`` into ``module``; returns a :class:`LoadReport`.
-
-    ``adapt(target_key, value, target_value)`` may convert a tensor whose shape differs (e.g. the
-    PoseNet's 6-channel ``conv1``); it returns the converted tensor or None.
-    """
+    source: str,
+    prefixes: Sequence[str],
+    adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]],
+) -> tuple[LoadReport, dict[str, Tensor]]:
+    """Match ``state_dict`` against ``module``: the report and the tensors to load (nothing loaded)."""
     target = module.state_dict()
     keys = list(state_dict.keys())
     mapping = _map_keys(keys, target, prefixes)
     if not mapping:
         strip = _guess_strip_prefix(keys, target, prefixes)
         if strip is not None:
-            stripped = {k[len(strip):]: v for k, v in state_dict.items() if k.startswith(strip)}
             log.info("stripping prefix %r from the keys of %s", strip, source)
-            state_dict = stripped
-            keys = list(stripped.keys())
+            state_dict = {k[len(strip):]: v for k, v in state_dict.items() if k.startswith(strip)}
+            keys = list(state_dict.keys())
             mapping = _map_keys(keys, target, prefixes)
 
     report = LoadReport(source=source)
@@ -157,14 +286,32 @@ def load_state_dict_into(
             converted = adapt(tk, v, target[tk]) if adapt is not None else None
             if converted is None or converted.shape != target[tk].shape:
                 report.mismatched.append(tk)
+                report.shapes[tk] = (tuple(v.shape), tuple(target[tk].shape))
                 continue
             v = converted
             report.adapted.append(tk)
         to_load[tk] = v.to(dtype=target[tk].dtype)
         report.matched.append(tk)
-    module.load_state_dict(to_load, strict=False)
     # BatchNorm's step counters are bookkeeping, not weights: not reported as missing.
     report.missing = [k for k in target if k not in to_load and not k.endswith("num_batches_tracked")]
+    return report, to_load
+
+
+def load_state_dict_into(
+    module: nn.Module,
+    state_dict: Mapping[str, Tensor],
+    *,
+    source: str = "state dict",
+    prefixes: Sequence[str] = ("", "encoder."),
+    adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
+) -> LoadReport:
+    """Non-strict load of ``state_dict`` into ``module``; returns a :class:`LoadReport`.
+
+    ``adapt(target_key, value, target_value)`` may convert a tensor whose shape differs (e.g. the
+    PoseNet's 6-channel ``conv1``); it returns the converted tensor or None.
+    """
+    report, to_load = _plan(module, state_dict, source, prefixes, adapt)
+    module.load_state_dict(to_load, strict=False)
     log.info("%s", report.summary())
     return report
 
@@ -176,9 +323,90 @@ def load_checkpoint(
     prefixes: Sequence[str] = ("", "encoder."),
     adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
 ) -> LoadReport:
-    """Load the local checkpoint ``path`` into ``module`` (see the module docstring)."""
+    """Non-strict load of the local checkpoint file ``path`` into ``module``."""
     sd = read_state_dict(path)
     return load_state_dict_into(module, sd, source=path, prefixes=prefixes, adapt=adapt)
+
+
+def load_weights(
+    module: nn.Module,
+    weights_path: WeightsPath,
+    *,
+    strict: Optional[bool] = None,
+    release_files: Sequence[str] = (),
+    convert: Optional[Callable[[dict[str, Tensor]], Conversion]] = None,
+    is_release_layout: Optional[Callable[[dict[str, Tensor]], bool]] = None,
+    layout_is_release_form: bool = False,
+    prefixes: Sequence[str] = ("", "encoder."),
+    adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
+    what: Optional[str] = None,
+) -> LoadReport:
+    """Load a file, a release folder or a list of files into ``module`` (see the module docstring).
+
+    Args:
+        strict: True / False / None (strict for the release forms only; see the module docstring).
+        release_files: the file names of a release folder, in the order they are read.
+        convert: translates the release's keys into ``module``'s (applied to the release forms and
+            to any single file for which ``is_release_layout`` is true).
+        layout_is_release_form: a single file in the release's layout counts as a release form
+            (strict by default): used for RAFT, whose release is one file.
+        prefixes, adapt: as in :func:`load_state_dict_into`.
+        what: the network's name in messages.
+    """
+    what = what or type(module).__name__
+    files, form = resolve_weight_files(weights_path, release_files)
+    merged: dict[str, Tensor] = {}
+    origin: dict[str, str] = {}
+    info: dict[str, Any] = {}
+    for f in files:
+        sd, extras = read_checkpoint(f)
+        for k, v in sd.items():
+            if k in merged:
+                raise ValueError(f"key {k!r} is in both {origin[k]!r} and {f!r}; the files of one model "
+                                 "must hold disjoint keys")
+            merged[k] = v
+            origin[k] = f
+        for k, v in extras.items():
+            if k in info and info[k] != v:
+                log.warning("%s: entry %r is %r here but %r in an earlier file; keeping the first", f, k, v, info[k])
+            info.setdefault(k, v)
+    converted = False
+    ignored: dict[str, str] = {}
+    extra_adapted: list[str] = []
+    layout = convert is not None and is_release_layout is not None and is_release_layout(merged)
+    if convert is not None and (form == "release" or layout):
+        conv = convert(merged)
+        merged, ignored, extra_adapted = conv.state_dict, conv.ignored, conv.adapted
+        converted = True
+        if layout and layout_is_release_form:
+            form = "release"
+    source = files[0] if len(files) == 1 else "[" + ", ".join(files) + "]"
+    if len(files) > 1 and len({os.path.dirname(f) for f in files}) == 1:
+        source = os.path.join(os.path.dirname(files[0]), "{" + ",".join(os.path.basename(f) for f in files) + "}")
+    report, to_load = _plan(module, merged, source, prefixes, adapt)
+    report.ignored = ignored
+    report.adapted = list(extra_adapted) + [k for k in report.adapted if k not in extra_adapted]
+    report.info = info
+    report.form = form
+    report.converted = converted
+    report.origin = origin
+    strict_eff = (form == "release") if strict is None else bool(strict)
+    report.strict = strict_eff
+    if strict_eff and not report.clean:
+        raise StrictLoadError(report, what)
+    module.load_state_dict(to_load, strict=False)
+    log.info("%s", report.summary())
+    if not report.complete:
+        if strict is None:
+            warnings.warn(
+                f"{what}: partial load -- {report.summary()}. The keys listed as missing keep their "
+                "initial values. Pass strict_load=true to make this an error, or strict_load=false to "
+                "accept it without this warning.",
+                UserWarning,
+                stacklevel=3,
+            )
+            log.warning("%s: partial load: %s", what, report.summary())
+    return report
 
 
 def download_or_explain(fn: Callable[[], T], what: str) -> T:
