@@ -78,6 +78,42 @@ def resize_prediction(pred: np.ndarray, out_hw: Tuple[int, int], protocol: EvalP
         return 1.0 / src if protocol.resize_space == "disp" else src
 
 
+def check_prediction_values(pred: np.ndarray, kind: str, index: Optional[int] = None) -> None:
+    """A disparity / depth map must hold no NaN and no negative value (median scaling would
+    flip the sign of an all-negative map and score it like a positive one)."""
+    nan = int(np.count_nonzero(np.isnan(pred)))
+    if nan:
+        raise ValueError(f"sample {index}: the prediction has {nan} NaN value(s) of {pred.size}")
+    neg = int(np.count_nonzero(pred < 0))
+    if neg:
+        raise ValueError(
+            f"sample {index}: the prediction has {neg} negative value(s) of {pred.size} (min {float(pred.min()):.6g}); "
+            f"a {kind} must be >= 0"
+        )
+
+
+def check_prediction_shape(pred_hw: Tuple[int, int], gt_hw: Tuple[int, int], protocol: EvalProtocol,
+                           index: Optional[int] = None) -> None:
+    """The prediction is resized onto the GT (or onto its crop when the prediction covers the
+    crop): a transposed prediction, or one whose aspect ratio differs from the GT's by more than
+    ``protocol.pred_aspect_tol``, is an error naming the sample."""
+    ph, pw = int(pred_hw[0]), int(pred_hw[1])
+    gh, gw = int(gt_hw[0]), int(gt_hw[1])
+    target = "GT"
+    if protocol.pred_covers_crop and protocol.crop is not None:
+        t, b, l, r = crop_box(protocol, gh, gw)
+        gh, gw, target = b - t, r - l, "GT crop"
+    ar_p, ar_g = pw / ph, gw / gh
+    transposed = (ar_p > 1.2 and ar_g < 1 / 1.2) or (ar_p < 1 / 1.2 and ar_g > 1.2)
+    tol = protocol.pred_aspect_tol
+    if transposed or (tol is not None and abs(np.log(ar_p / ar_g)) > np.log1p(tol)):
+        why = "transposed?" if transposed else f"more than {tol:.0%} apart"
+        raise ValueError(
+            f"sample {index}: prediction of {ph}x{pw} (HxW, aspect {ar_p:.3f}) for a {target} of {gh}x{gw} "
+            f"(aspect {ar_g:.3f}): the aspect ratios are {why} (a prediction is only resized to the GT size)"
+        )
+
+
 def _maybe_rasterise(gt: np.ndarray, protocol: EvalProtocol) -> np.ndarray:
     if protocol.gt_resolution is not None and is_point_list(gt, protocol.gt_resolution):
         return points_to_depth_map(gt, *protocol.gt_resolution).astype(np.float64)
@@ -129,11 +165,20 @@ def evaluate_sample(
     else:
         in_crop = crop_mask(protocol, hg, wg)
 
+    check_prediction_values(pred, kind, index)
     depth = resize_prediction(pred, gt.shape, protocol, kind)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(gt) & (gt > protocol.min_depth) & (gt < protocol.max_depth) & in_crop
     if "eval_mask" in masks:
         valid &= masks["eval_mask"]
+    # before any cap or clamp, which would turn inf (a zero disparity) into max_depth
+    with np.errstate(invalid="ignore"):
+        bad = valid & ~(np.isfinite(depth) & (depth > 0))
+    if bad.any():
+        raise ValueError(
+            f"sample {index}: the prediction is zero, infinite or NaN at {int(bad.sum())} of {int(valid.sum())} "
+            f"valid GT pixels (after resizing to the GT): a {kind} there has no finite positive depth"
+        )
     if protocol.pred_cap is not None:
         depth = np.minimum(depth, protocol.pred_cap)
 
@@ -214,6 +259,17 @@ def aggregate(
     }
 
 
+def _gt_range(gt: Any, protocol: EvalProtocol) -> str:
+    """Why a GT map has no valid pixel: the range of its positive finite values vs the protocol's."""
+    g = to_numpy(gt, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        ok = g[np.isfinite(g) & (g > 0)]
+    keep = f"the protocol keeps depths in ({protocol.min_depth:g}, {protocol.max_depth:g}) m"
+    if ok.size == 0:
+        return f"the GT has no finite positive depth; {keep}"
+    return f"GT depths span {ok.min():.4g}..{ok.max():.4g}; {keep} inside its crop / eval mask"
+
+
 def _take(x: Any, i: int):
     return x[i] if x is not None else None
 
@@ -288,7 +344,8 @@ class DepthEvaluator:
             region_scaling=self.region_scaling, keep_maps=keep, index=index,
         )
         if res.skipped:
-            warnings.warn(f"sample {index}: no valid GT pixel under protocol {self.protocol.name!r}; skipped")
+            warnings.warn(f"sample {index}: no valid GT pixel under protocol {self.protocol.name!r} "
+                          f"({_gt_range(depth_gt, self.protocol)}); skipped")
         if keep and res.maps is not None:
             vis = dict(res.maps, index=index)
             if image is not None:

@@ -7,8 +7,10 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional
 
 import numpy as np
 
-from .evaluate import PRED_KINDS, DepthEvaluator
-from .gt import is_point_list
+import warnings
+
+from .evaluate import PRED_KINDS, DepthEvaluator, check_prediction_shape, check_prediction_values
+from .gt import gt_problem, is_point_list, nonfinite_fraction
 from .protocols import EvalProtocol, get_protocol
 
 
@@ -64,6 +66,18 @@ def _gt_entry(item: Any, i: int, source: str, protocol: EvalProtocol) -> Dict[st
         # a 3-column depth map is implausible; point lists need the GT resolution to be rasterised
         raise EvalInputError(f"GT item {i} from {source} looks like an (N,3) point list but protocol "
                              f"{protocol.name!r} has no gt_resolution to rasterise it")
+    if not is_point_list(gt, protocol.gt_resolution) or protocol.gt_resolution is None:
+        why = gt_problem(gt)
+        if why is not None:
+            raise EvalInputError(f"GT item {i} from {source} is unusable: {why}")
+        frac = nonfinite_fraction(gt)
+        if frac > 0:
+            warnings.warn(f"GT item {i} from {source}: {frac:.2%} of the depth values are NaN or inf; "
+                          "they count as invalid", UserWarning, stacklevel=3)
+    else:
+        why = gt_problem(gt[:, 2])
+        if why is not None:
+            raise EvalInputError(f"GT item {i} from {source} (point list) is unusable: {why}")
     sample["depth_gt"] = gt
     return sample
 
@@ -139,11 +153,16 @@ def evaluate_saved_predictions(
         raise EvalInputError(f"{pred_name} holds {len(preds)} predictions but {gt_name} holds {len(gts)} GT maps")
     ev = DepthEvaluator(proto, pred_kind=kind, num_vis=num_vis, region_scaling=region_scaling)
     for i, (p, s) in enumerate(zip(preds, gts)):
+        gt = s["depth_gt"]
+        gt_hw = proto.gt_resolution if proto.gt_resolution is not None and is_point_list(gt, proto.gt_resolution) else gt.shape
         try:
-            ev.add_sample(p, s["depth_gt"], eval_mask=s.get("eval_mask"), dynamic_mask=s.get("dynamic_mask"),
+            check_prediction_values(p, kind, i)
+            check_prediction_shape(p.shape, gt_hw, proto, i)
+            ev.add_sample(p, gt, eval_mask=s.get("eval_mask"), dynamic_mask=s.get("dynamic_mask"),
                           image=s.get("image"), index=i)
         except ValueError as e:
-            raise EvalInputError(f"sample {i} ({pred_name} vs {gt_name}): {e}") from e
+            msg = str(e) if str(e).startswith(f"sample {i}") else f"sample {i}: {e}"
+            raise EvalInputError(f"{msg} ({pred_name} vs {gt_name})") from e
     results = ev.compute()
     if out_dir is not None:
         ev.write(out_dir, results)

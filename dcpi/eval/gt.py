@@ -46,3 +46,37 @@ def is_point_list(arr: np.ndarray, gt_resolution=None) -> bool:
     if arr.ndim != 2 or arr.shape[1] != 3:
         return False
     return gt_resolution is None or tuple(arr.shape) != tuple(gt_resolution)
+
+
+#: A GT map whose median valid depth exceeds this many metres is not in metres: a KITTI
+#: ``proj_depth`` PNG read without the division by 256, or a map in millimetres.
+MAX_PLAUSIBLE_MEDIAN_DEPTH = 1000.0
+
+
+def nonfinite_fraction(depth: Any) -> float:
+    """Fraction of NaN / +-inf entries of a depth map (0.0 for an empty or integer map)."""
+    d = np.asarray(depth)
+    if d.size == 0 or not np.issubdtype(d.dtype, np.floating):
+        return 0.0
+    return float(np.count_nonzero(~np.isfinite(d))) / d.size
+
+
+def gt_problem(depth: Any) -> "str | None":
+    """Why a depth map cannot serve as test GT (None if it can).
+
+    Protocol-free checks: at least one finite depth > 0, and a median of the valid depths that
+    is plausible in metres (<= :data:`MAX_PLAUSIBLE_MEDIAN_DEPTH`).
+    """
+    d = np.asarray(depth)
+    if not np.issubdtype(d.dtype, np.number):
+        return f"depth values of dtype {d.dtype}, expected numbers"
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0)
+    n = int(np.count_nonzero(valid))
+    if n == 0:
+        return f"no valid depth: all {d.size} values are 0, negative, NaN or inf"
+    med = float(np.median(d[valid]))
+    if med > MAX_PLAUSIBLE_MEDIAN_DEPTH:
+        return (f"implausible depths for metres: median {med:.6g}, max {float(d[valid].max()):.6g} (a map in "
+                "millimetres, or a KITTI depth PNG (depth x 256) read without dividing by 256?)")
+    return None

@@ -66,6 +66,10 @@ class EvalProtocol:
             the prediction is resized onto it.
         crop_image_hw: (H, W) of the physical image the GT grid spans (Make3D: 2272 x 1704); used
             by the 2:1 centre crop when GT pixels are not square. ``None`` = square GT pixels.
+        pred_aspect_tol: scoring saved predictions (``dcpi.eval.score``): the largest relative
+            difference between the aspect ratios (W/H) of a prediction and of its GT (DDAD's
+            640x384 input for 1936x1216 GT is 4.7%); ``None``: only a transposed prediction is
+            an error (zero-shot sets fed at another dataset's input size: Make3D, DIML).
         description: free text for reports.
     """
 
@@ -83,6 +87,7 @@ class EvalProtocol:
     resize_interp: str = "bilinear"
     pred_covers_crop: bool = False
     crop_image_hw: Optional[Tuple[int, int]] = None
+    pred_aspect_tol: Optional[float] = 0.15
     description: str = ""
 
     def __post_init__(self):
@@ -98,6 +103,8 @@ class EvalProtocol:
             raise ValueError(f"resize_interp must be 'bilinear' or 'nearest', got {self.resize_interp!r}")
         if self.scaling == "fixed" and not self.fixed_scale > 0:
             raise ValueError(f"fixed_scale must be > 0, got {self.fixed_scale}")
+        if self.pred_aspect_tol is not None and not self.pred_aspect_tol >= 0:
+            raise ValueError(f"pred_aspect_tol must be >= 0 or None, got {self.pred_aspect_tol}")
         if self.pred_cap is not None and not self.pred_cap > 0:
             raise ValueError(f"pred_cap must be > 0, got {self.pred_cap}")
         metrics = tuple(self.metrics)
@@ -239,11 +246,11 @@ register_protocol(EvalProtocol(
 ))
 register_protocol(EvalProtocol(
     name="make3d", min_depth=1e-3, max_depth=70.0, crop="make3d_center", metrics=MAKE3D_METRICS,
-    pred_covers_crop=True, crop_image_hw=MAKE3D_IMAGE_HW,
+    pred_covers_crop=True, crop_image_hw=MAKE3D_IMAGE_HW, pred_aspect_tol=None,
     description="Make3D Test134 (zero-shot); 2:1 centre crop of image and GT; GT < 70 m",
 ))
 register_protocol(EvalProtocol(
-    name="diml", min_depth=1e-3, max_depth=10.0, pred_cap=10.0,
+    name="diml", min_depth=1e-3, max_depth=10.0, pred_cap=10.0, pred_aspect_tol=None,
     description="DIML indoor; unscaled predictions capped at 10 m; depth in (1e-3, 10)",
 ))
 register_protocol(EvalProtocol(
