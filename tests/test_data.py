@@ -682,7 +682,7 @@ def test_folder_datamodules_batches(tmp_path, cls, fmt, gt_hw):
         _check_test_batch(next(iter(dm.test_dataloader())), 16, 48, gt_hw)
 
 
-def test_synthetic_datamodule_batches(synthetic_root, tmp_path):
+def test_synthetic_datamodule_batches(synthetic_root, tmp_path, caplog):
     dm = SyntheticDataModule(str(synthetic_root), batch_size=2, num_workers=0)
     dm.setup("fit")
     dm.setup("test")
@@ -696,13 +696,22 @@ def test_synthetic_datamodule_batches(synthetic_root, tmp_path):
     assert t["eval_mask"].dtype == torch.bool and t["dynamic_mask"].shape == (1, 1, 32, 96)
     sky = cv2.imread(str(synthetic_root / "testing/sky/000000.png"), cv2.IMREAD_UNCHANGED) > 0
     assert torch.equal(t["eval_mask"][0, 0], torch.from_numpy(~sky))
-    # prepare_data generates a missing set (here: a tiny one)
+    # prepare_data generates a missing set when asked to (here: a tiny one), and says so
     out = tmp_path / "gen"
-    dm2 = SyntheticDataModule(str(out), scenes=1, val_scenes=0, test_scenes=0, frames=3, height=16, width=48, num_workers=0)
-    dm2.prepare_data()
+    kw = dict(scenes=1, val_scenes=0, test_scenes=0, frames=3, height=16, width=48, num_workers=0)
+    with pytest.raises(DatasetError, match="generate: true") as ei:  # a mistyped data_root generates nothing
+        SyntheticDataModule(str(out), **kw).prepare_data()
+    assert str(out) in str(ei.value) and not out.exists()
+    dm2 = SyntheticDataModule(str(out), generate=True, **kw)
+    with caplog.at_level(logging.WARNING, logger="dcpi.data.datamodules"):
+        dm2.prepare_data()
+    assert [r.getMessage() for r in caplog.records if "generating the synthetic set" in r.getMessage()] == [
+        f"generating the synthetic set in {out} (scenes=1, val_scenes=0, test_scenes=0, frames=3, height=16, width=48)"]
     assert (out / "train.txt").is_file() and (out / "training/train_000/cam.txt").is_file()
-    dm2.setup("fit")
+    with pytest.warns(UserWarning, match="validation is switched off"):
+        dm2.setup("fit")
     assert dm2.val_dataloader() == [] and len(dm2.train_set) == 1
+    assert dm2.has_val_set is False and dm2.val_has_depth_gt is False
 
 
 def test_make3d_datamodule_batches(tmp_path):

@@ -146,6 +146,14 @@ class SequenceDataset(Dataset):
     def _load_test(self, index: int) -> TestItem:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def sample_paths(self, index: int) -> list[str]:
+        """The main files of sample ``index`` (frames; test: image and GT), for messages."""
+        return []
+
+    def describe(self, index: int) -> str:
+        paths = self.sample_paths(index)
+        return f"sample {index} ({paths[0]})" if paths else f"sample {index}"
+
     # -- sample building ---------------------------------------------------------------------
     def __getitem__(self, index: int) -> dict:
         if index < 0:
@@ -156,15 +164,21 @@ class SequenceDataset(Dataset):
             return self._build_test(self._load_test(index), index)
         return self._build_train(self._load_train(index), index)
 
-    def _build_train(self, item: TrainItem, index: int) -> dict:
-        H, W = self.height, self.width
+    @staticmethod
+    def check_frame_sizes(item: TrainItem) -> None:
+        """Every frame of a snippet must have the target frame's size."""
         src_hw = item.images[0].shape[:2]
         for img, p in zip(item.images[1:], item.paths[1:] or [""] * len(item.images)):
             if img.shape[:2] != src_hw:
                 raise DatasetError(
                     f"frame {p} has size {img.shape[0]}x{img.shape[1]}, the target frame "
-                    f"{item.paths[0] if item.paths else ''} {src_hw[0]}x{src_hw[1]}"
+                    f"{item.paths[0] if item.paths else ''} {src_hw[0]}x{src_hw[1]}", p or None,
                 )
+
+    def _build_train(self, item: TrainItem, index: int) -> dict:
+        H, W = self.height, self.width
+        src_hw = item.images[0].shape[:2]
+        self.check_frame_sizes(item)
         frames = images_to_tensor([resize_image(im, H, W) for im in item.images])
         K = scale_K(item.K, src_hw, (H, W))
         aug = sample_aug(self.flip_p, self.jitter_p) if self.augment else None

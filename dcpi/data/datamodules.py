@@ -5,10 +5,14 @@ config. All loaders use torch's default collate over the batch contract of ``doc
 
 * train: shuffled, ``drop_last=True`` (as Monodepth2), augmentation on.
 * val: the validation snippets (no augmentation, ``frames_aug == frames``); no val loader if the
-  dataset has no validation list.
+  dataset has no validation list (a warning says so once; ``has_val_set`` is then False and
+  ``val_has_depth_gt`` False).
 * test / predict: the test split with GT at its own resolution. ``test_batch_size`` defaults
   to 1 because GT sizes may differ between images (KITTI dates, DDAD); larger batches work when
-  all GT maps have one size.
+  all GT maps have one size (GT maps of several sizes in one batch are an error naming them).
+
+``check=True`` runs :func:`dcpi.data.check.check_data` in ``setup``: every file the stage would
+read is read first (in parallel), and all problems are raised together in one DatasetError.
 
 Determinism and resumption: the training order and each sample's augmentation draws are
 functions of (seed, epoch, index) only. The sampler is a ``DistributedSampler`` whose shuffle
@@ -35,9 +39,12 @@ import cv2
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+from torch.utils.data import default_collate
 
 from .folder import FolderDataset
+from .io import DatasetError
 from .kitti import KittiRawDataset
 from .make3d import MAKE3D_GT_SIZE, Make3DDataset
 
@@ -215,17 +222,41 @@ class ResumableLoader(DataLoader):
         self.sampler.resume_at(int(state["epoch"]), int(state["batches"]) * self.batch_size)
 
 
+class TestCollate:
+    """Torch's default collate for test samples, after checking that every map of the batch
+    (``depth_gt``, masks) has one size; otherwise a DatasetError naming the samples and sizes."""
+
+    def __init__(self, ds: Dataset) -> None:
+        self.ds = ds
+
+    def __call__(self, samples: list) -> dict:
+        for key in ("depth_gt", "eval_mask", "dynamic_mask"):
+            shapes = [tuple(s[key].shape[-2:]) for s in samples if key in s]
+            if len(set(shapes)) > 1:
+                describe = getattr(self.ds, "describe", lambda i: f"sample {i}")
+                rows = [f"{describe(int(s['index']))}: {h}x{w}" for s, (h, w) in zip(samples, shapes)]
+                raise DatasetError(
+                    f"{key} maps of different sizes in one test batch (HxW):\n  " + "\n  ".join(rows)
+                    + "\nuse test_batch_size: 1 (the default) for test sets whose GT sizes differ",
+                    self.ds.sample_paths(int(samples[0]["index"]))[-1] if hasattr(self.ds, "sample_paths") else None,
+                )
+        return default_collate(samples)
+
+
 class _DataModuleBase(L.LightningDataModule):
     """Loader plumbing shared by the DataModules (not meant to be used directly).
 
     Class attributes read by the rest of the framework:
     ``eval_protocol`` names the test protocol in ``dcpi.eval`` (``DCPIDepth`` uses it unless its
     own ``eval_protocol`` is set); ``val_has_depth_gt`` says whether validation batches carry
-    ``depth_gt`` (``DCPICheckpoint`` then monitors ``val/abs_rel``).
+    ``depth_gt`` (``DCPICheckpoint`` then monitors ``val/abs_rel``); ``has_val_set`` is None
+    until ``setup("fit")`` / ``setup("validate")``, then whether there is a validation set (when
+    False, nothing ``val/...`` is ever logged, and ``val_has_depth_gt`` is False).
     """
 
     eval_protocol: Optional[str] = None
     val_has_depth_gt: bool = False
+    has_val_set: Optional[bool] = None
 
     train_set: Optional[Dataset]
     val_set: Optional[Dataset]
@@ -239,8 +270,12 @@ class _DataModuleBase(L.LightningDataModule):
         num_workers: int,
         seed: Optional[int],
         pin_memory: bool,
+        check: bool = False,
     ):
         super().__init__()
+        self.check = bool(check)
+        self._checked: set = set()
+        self._val_off_reason: Optional[str] = None
         self.batch_size = int(batch_size)
         self.val_batch_size = int(val_batch_size) if val_batch_size is not None else self.batch_size
         self.test_batch_size = int(test_batch_size)
@@ -264,15 +299,37 @@ class _DataModuleBase(L.LightningDataModule):
         raise NotImplementedError
 
     def setup(self, stage: Optional[str] = None) -> None:
+        if self.check:
+            self._run_check(stage)
         if stage in (None, "fit"):
             if self.train_set is None:
                 self.train_set = self._make("train")
         if stage in (None, "fit", "validate"):
-            if self.val_set is None:
+            if self.val_set is None and self.has_val_set is None:
                 self.val_set = self._make("val")
+                self.has_val_set = self.val_set is not None
+                if not self.has_val_set:
+                    self.val_has_depth_gt = False
+                    rank_zero_warn(
+                        f"{self._val_off_reason or 'no validation set'}: validation is switched off "
+                        "(no val/... metric is logged)",
+                        category=UserWarning,
+                    )
         if stage in (None, "test", "predict"):
             if self.test_set is None:
                 self.test_set = self._make("test")
+
+    def _run_check(self, stage: Optional[str]) -> None:
+        """``check=True``: read every file of the stage first, raise all problems at once."""
+        from .check import check_data, raise_problems
+
+        stages = ("fit", "test") if stage is None else (stage,)
+        todo = tuple(s for s in stages if s not in self._checked)
+        if not todo:
+            return
+        problems = check_data(self, stages=todo, num_workers=max(1, self.num_workers))
+        self._checked.update(todo)
+        raise_problems(problems, f"{type(self).__name__} ({', '.join(todo)})")
 
     def _loader_kwargs(self) -> dict:
         return dict(
@@ -286,9 +343,10 @@ class _DataModuleBase(L.LightningDataModule):
             worker_init_fn=worker_init_fn,
         )
 
-    def _loader(self, ds: Dataset, batch_size: int) -> DataLoader:
+    def _loader(self, ds: Dataset, batch_size: int, collate=None) -> DataLoader:
         """An evaluation loader: dataset order, every sample."""
-        return DataLoader(ds, batch_size=batch_size, shuffle=False, drop_last=False, **self._loader_kwargs())
+        return DataLoader(ds, batch_size=batch_size, shuffle=False, drop_last=False, collate_fn=collate,
+                          **self._loader_kwargs())
 
     def _need(self, attr: str, stage: str) -> Dataset:
         ds = getattr(self, attr)
@@ -324,10 +382,12 @@ class _DataModuleBase(L.LightningDataModule):
         return self._loader(self.val_set, self.val_batch_size)
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader(self._need("test_set", "test"), self.test_batch_size)
+        ds = self._need("test_set", "test")
+        return self._loader(ds, self.test_batch_size, TestCollate(ds))
 
     def predict_dataloader(self) -> DataLoader:
-        return self._loader(self._need("test_set", "predict"), self.test_batch_size)
+        ds = self._need("test_set", "predict")
+        return self._loader(ds, self.test_batch_size, TestCollate(ds))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -344,6 +404,8 @@ class KittiDataModule(_DataModuleBase):
         test_gt: ``"auto"`` | ``"velodyne"`` | ``"benchmark"`` | ``"npz"`` (see
             :class:`~dcpi.data.kitti.KittiRawDataset`).
         gt_depths_path: exported ``gt_depths.npz`` (``python -m dcpi.data.kitti export-gt``).
+        check: read every file of the stage in ``setup`` first and raise all problems at once
+            (:func:`dcpi.data.check.check_data`).
     """
 
     eval_protocol = "kitti_eigen"
@@ -370,8 +432,9 @@ class KittiDataModule(_DataModuleBase):
         allow_missing_neighbors: bool = False,
         seed: Optional[int] = None,
         pin_memory: bool = True,
+        check: bool = False,
     ):
-        super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory)
+        super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory, check)
         self.save_hyperparameters()
         self.data_root = data_root
         self.height, self.width = int(height), int(width)
@@ -392,7 +455,7 @@ class KittiDataModule(_DataModuleBase):
         if split == "val":
             f = self.split_dir / "val_files.txt"
             if not f.is_file():
-                log.info("no %s: validation disabled", f)
+                self._val_off_reason = f"no {f}"
                 return None
             return KittiRawDataset(self.data_root, str(f), "val", **self.ds_kwargs)
         d = self.test_split_dir or self.split_dir
@@ -418,6 +481,9 @@ class FolderDataModule(_DataModuleBase):
         pseudo_depth: per-scene pseudo-depth folder name (e.g. ``"leres_depth"``).
         load_gt_extras: GT depth / flow / pose / dynamic mask for train/val (synthetic set).
         test_intrinsics: normalised ``[fx/W, fy/H, cx/W, cy/H]`` for test images without cam files.
+        allow_missing_neighbors: see :class:`~dcpi.data.folder.FolderDataset` (missing frames).
+        check: read every file of the stage in ``setup`` first and raise all problems at once
+            (:func:`dcpi.data.check.check_data`).
     """
 
     def __init__(
@@ -447,8 +513,9 @@ class FolderDataModule(_DataModuleBase):
         allow_missing_neighbors: bool = False,
         seed: Optional[int] = None,
         pin_memory: bool = True,
+        check: bool = False,
     ):
-        super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory)
+        super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory, check)
         self.save_hyperparameters()
         self.data_root = data_root
         self.height, self.width = height, width
@@ -470,8 +537,13 @@ class FolderDataModule(_DataModuleBase):
         split_file = {"train": self.train_split, "val": self.val_split, "test": self.test_split}[split]
         if split == "val" and split_file is None:
             lists = [p for p in (root / "val.txt", root / "training" / "val.txt") if p.is_file()]
-            if not lists or not lists[0].read_text().strip():
-                log.info("no (or an empty) val.txt in %s: validation disabled", root)
+            if not lists:
+                self._val_off_reason = f"no val.txt in {root} (nor in {root / 'training'})"
+                return None
+            from .io import read_text_file
+
+            if not read_text_file(lists[0], "scene list").strip():
+                self._val_off_reason = f"empty scene list {lists[0]}"
                 return None
         h, w = self._size()
         return FolderDataset(self.data_root, split, h, w, split_file=split_file, **self.ds_kwargs)
@@ -545,23 +617,30 @@ class DIMLDataModule(FolderDataModule):
         super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
 
 
+#: Where ``configs/synthetic.yaml`` keeps the synthetic set (generated there on first use).
+DEFAULT_SYNTHETIC_ROOT = "data_cache/synthetic"
+
+
 class SyntheticDataModule(FolderDataModule):
     """The synthetic set (folder format with GT extras); generated on first use.
 
     ``prepare_data`` calls ``dcpi.data.synthetic.generate(out=data_root, scenes, frames, height,
-    width, seed, ...)`` if ``data_root`` does not exist (or is an empty folder). Arguments left
-    as None take the generator's ``DEFAULT_*`` constants; ``height`` / ``width`` left as None
-    also mean "train at the stored resolution" (read from the first training image), so that no
-    GT extra is resampled. Train/val samples carry ``depth_gt`` (sky = 150 m, as stored),
-    ``flow_gt``, ``pose_gt`` and ``dynamic_mask``; test samples ``eval_mask`` (non-sky) and
-    ``dynamic_mask`` (moving vehicles).
+    width, seed, ...)`` if ``data_root`` does not exist (or is an empty folder, or holds an
+    interrupted generation) and either ``generate`` is True or ``data_root`` is the default
+    ``data_cache/synthetic``; it says so in one logged line. Any other missing ``data_root`` (a
+    mistyped path) is a DatasetError that names it and says how to generate a set there.
+    Arguments left as None take the generator's ``DEFAULT_*`` constants; ``height`` / ``width``
+    left as None also mean "train at the stored resolution" (read from the first training image),
+    so that no GT extra is resampled. Train/val samples carry ``depth_gt`` (sky = 150 m, as
+    stored), ``flow_gt``, ``pose_gt`` and ``dynamic_mask``; test samples ``eval_mask`` (non-sky)
+    and ``dynamic_mask`` (moving vehicles).
     """
 
     eval_protocol = "synthetic"
 
     def __init__(
         self,
-        data_root: str = "data_cache/synthetic",
+        data_root: str = DEFAULT_SYNTHETIC_ROOT,
         height: Optional[int] = None,
         width: Optional[int] = None,
         scenes: Optional[int] = None,
@@ -569,6 +648,7 @@ class SyntheticDataModule(FolderDataModule):
         test_scenes: Optional[int] = None,
         frames: Optional[int] = None,
         gen_seed: int = 0,
+        generate: bool = False,
         load_gt_extras: bool = True,
         **kwargs,
     ):
@@ -576,6 +656,12 @@ class SyntheticDataModule(FolderDataModule):
         self.save_hyperparameters()
         self.scenes, self.val_scenes, self.test_scenes = scenes, val_scenes, test_scenes
         self.frames, self.gen_seed = frames, gen_seed
+        self.generate = bool(generate)
+
+    def _is_default_root(self) -> bool:
+        root = Path(self.data_root)
+        return os.path.normpath(str(root)) == os.path.normpath(DEFAULT_SYNTHETIC_ROOT) or (
+            root.resolve() == Path(DEFAULT_SYNTHETIC_ROOT).resolve())
 
     def prepare_data(self) -> None:
         import inspect
@@ -586,6 +672,13 @@ class SyntheticDataModule(FolderDataModule):
         marker = root / getattr(synthetic, "_INCOMPLETE", ".synthetic_incomplete")
         if root.exists() and (not root.is_dir() or any(root.iterdir())) and not marker.exists():
             return
+        if not (self.generate or self._is_default_root() or marker.exists()):
+            raise DatasetError(
+                f"no synthetic set in {root}: to generate one there, set generate: true "
+                f"(--data.init_args.generate true) or run `python -m dcpi.data.synthetic --out {root}`; "
+                f"only the default folder {DEFAULT_SYNTHETIC_ROOT} is generated without asking",
+                root,
+            )
 
         accepted = inspect.signature(synthetic.generate).parameters
         kw: dict = {}
@@ -597,7 +690,8 @@ class SyntheticDataModule(FolderDataModule):
                 kw[name] = int(val)
         if "progress" in accepted:
             kw["progress"] = True  # first use on a fresh machine: show the generator's progress bar
-        log.info("generating the synthetic set in %s (%s)", root, kw)
+        log.warning("generating the synthetic set in %s (%s)", root, ", ".join(f"{k}={v}" for k, v in kw.items()
+                                                                               if k != "progress"))
         synthetic.generate(out=str(root), seed=int(self.gen_seed), **kw)
 
     def setup(self, stage: Optional[str] = None) -> None:
@@ -608,7 +702,7 @@ class SyntheticDataModule(FolderDataModule):
         if self.height is not None and self.width is not None:
             return int(self.height), int(self.width)
         from .folder import _images_in, find_scene_list
-        from .io import DatasetError, read_image
+        from .io import read_image
         from .splits import read_scene_list
 
         root = Path(self.data_root)
@@ -641,8 +735,9 @@ class Make3DDataModule(_DataModuleBase):
         test_batch_size: int = 1,
         num_workers: int = 4,
         pin_memory: bool = True,
+        check: bool = False,
     ):
-        super().__init__(1, None, test_batch_size, num_workers, None, pin_memory)
+        super().__init__(1, None, test_batch_size, num_workers, None, pin_memory, check)
         self.save_hyperparameters()
         self.data_root, self.split_file = data_root, split_file
         self.height, self.width, self.crop = height, width, crop

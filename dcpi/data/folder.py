@@ -34,11 +34,9 @@ from __future__ import annotations
 
 import logging
 import os
-import warnings
 from pathlib import Path
 from typing import Optional, Sequence
 
-import cv2
 import numpy as np
 
 from .base import SequenceDataset, TestItem, TrainItem, check_missing
@@ -52,9 +50,13 @@ from .io import (
     read_intrinsics_txt,
     read_mask,
     read_points_npy,
+    read_png_unchanged,
     read_pose_txt,
     read_sparse_npz,
+    read_text_file,
     rasterize_points,
+    check_test_gt,
+    data_warning,
 )
 from .splits import read_scene_list, read_split_file
 
@@ -76,6 +78,48 @@ def find_scene_list(root: Path, name: str) -> Path:
 
 def _images_in(d: Path) -> list[str]:
     return sorted(n for n in list_dir(d) if os.path.splitext(n)[1].lower() in IMAGE_EXTS)
+
+
+def numbering_problems(names: Sequence[str], where: Path) -> tuple[Optional[list[int]], list[str]]:
+    """The frame numbers of a scene's sorted image names and what is wrong with them.
+
+    Returns ``(numbers, problems)``. ``numbers`` is None when the stems are not all integers or
+    are not regularly numbered (e.g. timestamps): then nothing can be checked. Otherwise the
+    step is the smallest difference, and ``problems`` names every missing frame (a difference
+    that is a multiple of the step), two files with one number, and names that do not sort in
+    numeric order (not zero-padded).
+    """
+    nums: list[int] = []
+    for n in names:
+        try:
+            nums.append(int(os.path.splitext(n)[0]))
+        except ValueError:
+            return None, []
+    problems: list[str] = []
+    order = sorted(range(len(nums)), key=lambda k: nums[k])
+    if order != list(range(len(nums))):
+        k = next(k for k in range(1, len(nums)) if nums[k] < nums[k - 1])
+        problems.append(f"frame names in {where} do not sort in numeric order ({names[k - 1]} sorts before "
+                        f"{names[k]}): zero-pad the file names")
+        return None, problems
+    diffs = [b - a for a, b in zip(nums, nums[1:])]
+    for k, d in enumerate(diffs):
+        if d == 0:
+            problems.append(f"two frames with number {nums[k]} in {where}: {names[k]} and {names[k + 1]}")
+    pos = [d for d in diffs if d > 0]
+    if not pos:
+        return nums, problems
+    step = min(pos)
+    if any(d % step for d in pos) or sum(d == step for d in pos) < 0.5 * len(pos):
+        return None, problems  # not a regular numbering (timestamps?): no gap check
+    stem0, ext = os.path.splitext(names[0])
+    width = len(stem0)
+    for k, d in enumerate(diffs):
+        if d > step:
+            gone = list(range(nums[k] + step, nums[k + 1], step))
+            shown = ", ".join(f"{g:0{width}d}{ext}" for g in gone[:3]) + (f", ... ({len(gone)} frames)" if len(gone) > 3 else "")
+            problems.append(f"scene {where}: frame(s) {shown} missing between {names[k]} and {names[k + 1]}")
+    return nums, problems
 
 
 def _stem_index(names: Sequence[str], where: Path) -> dict[int, str]:
@@ -115,7 +159,9 @@ class FolderDataset(SequenceDataset):
         load_test_masks: load ``testing/mask`` (dynamic) and ``testing/sky`` (-> eval_mask) if present.
         test_intrinsics: normalised ``[fx/W, fy/H, cx/W, cy/H]`` used for test images without a
             cam file (the official code's convention); None: a nominal K with a warning.
-        allow_missing_neighbors: see the module docstring.
+        allow_missing_neighbors: see the module docstring. In scene-list mode a frame missing
+            from a numbered scene is an error naming the scene and the frame; with this flag the
+            snippets that would bridge the gap are left out instead (with a warning).
     """
 
     def __init__(
@@ -189,28 +235,23 @@ class FolderDataset(SequenceDataset):
         if self.split_file is None:
             list_path = find_scene_list(self.root, "train.txt" if self.split == "train" else "val.txt")
             self.scene_list = list_path
-            lo, hi = min(self.offsets), max(self.offsets)
+            problems: list[tuple[str, str]] = []  # (path, message), reported together
+            bridged: list[str] = []
             for name in read_scene_list(list_path):
-                sc = self._scene(name, cache)
-                names = sc["names"]
-                fi = sc["dir"] / "frame_index.txt"
-                if self.use_frame_index and fi.is_file():
-                    try:
-                        keep = [int(float(t)) for t in fi.read_text().split()]
-                    except ValueError:
-                        raise DatasetError(f"malformed frame index file {fi}: non-integer entry") from None
-                    bad = [k for k in keep if not 0 <= k < len(names)]
-                    if bad:
-                        raise DatasetError(f"frame index file {fi} lists position(s) {bad[:5]} outside 0..{len(names) - 1}")
-                    names = [names[k] for k in keep]
-                n = len(names)
-                if n < hi - lo + 1:
-                    log.info("scene %s has %d frames, fewer than a snippet needs; skipped", sc["dir"], n)
-                    continue
-                for i in range(-lo, n - hi):
-                    samples.append((sc["dir"], [names[i + o] for o in self.offsets], sc["K"]))
+                try:
+                    samples += self._scene_snippets(name, cache, bridged)
+                except DatasetError as e:
+                    problems += e.problems or [(e.path or str(self.root / "training" / name), str(e))]
+            if problems:
+                msgs = [m for _, m in problems]
+                raise DatasetError(listing(f"{len(msgs)} problem(s) in the scenes of {list_path}", msgs),
+                                   problems[0][0], problems)
+            if bridged:
+                log.warning("%d snippet(s) of %s left out because they would bridge a missing frame, e.g. %s",
+                            len(bridged), list_path, bridged[0])
             if not samples:
-                raise DatasetError(f"no training snippets from scene list {list_path} (empty scenes or too few frames)")
+                raise DatasetError(f"no training snippets from scene list {list_path} (empty scenes or too few frames)",
+                                   list_path)
         else:
             lines = read_split_file(self.split_file)
             stems: dict = {}
@@ -240,9 +281,87 @@ class FolderDataset(SequenceDataset):
             check_missing(f"split file {self.split_file}", missing, missing_nb, self.allow_missing_neighbors)
         self.samples = samples
         self._want_pair_gt = self.stride == 1 and 1 in self.frame_ids
+        self._extra_kinds = self._check_extras() if self.load_gt_extras else set()
+
+    def _scene_snippets(self, name: str, cache: dict, bridged: list) -> list:
+        """Scene-list mode: the snippets of one scene (its sorted frames, or those of
+        ``frame_index.txt``); a frame missing from its numbering is an error (see the class)."""
+        sc = self._scene(name, cache)
+        names = sc["names"]
+        nums, problems = numbering_problems(names, sc["dir"])
+        fi = sc["dir"] / "frame_index.txt"
+        use_fi = self.use_frame_index and fi.is_file()
+        gaps = [p for p in problems if " missing between " in p]
+        if problems and (len(gaps) < len(problems) or not self.allow_missing_neighbors):
+            hint = (f" (the positions in {fi} may no longer point at the frames they were written for; restore "
+                    "the frame, or pass allow_missing_neighbors=True to use frame_index.txt as it is)" if use_fi else
+                    " (a snippet would pair frames that are not neighbours; restore the frame, or pass "
+                    "allow_missing_neighbors=True to leave those snippets out)")
+            problems = [p + hint if p in gaps else p for p in problems]
+            raise DatasetError(problems[0], sc["dir"], [(str(sc["dir"]), p) for p in problems])
+        if gaps and use_fi:
+            log.warning("%s; using %s as it is (allow_missing_neighbors)", gaps[0], fi)
+        if use_fi:
+            try:
+                keep = [int(float(t)) for t in read_text_file(fi, "frame index").split()]
+            except ValueError:
+                raise DatasetError(f"malformed frame index file {fi}: non-integer entry", fi) from None
+            bad = [k for k in keep if not 0 <= k < len(names)]
+            if bad:
+                raise DatasetError(f"frame index file {fi} lists position(s) {bad[:5]} outside 0..{len(names) - 1}", fi)
+            names = [names[k] for k in keep]
+            nums = None  # positions in the kept list are the neighbours (SC-Depth)
+        lo, hi = min(self.offsets), max(self.offsets)
+        n = len(names)
+        if n < hi - lo + 1:
+            log.info("scene %s has %d frames, fewer than a snippet needs; skipped", sc["dir"], n)
+            return []
+        out = []
+        step = (min(b - a for a, b in zip(nums, nums[1:])) if nums is not None and len(nums) > 1 else None)
+        for i in range(-lo, n - hi):
+            if step is not None and any(nums[i + o] != nums[i] + o * step for o in self.offsets):
+                bridged.append(str(sc["dir"] / names[i]))
+                continue
+            out.append((sc["dir"], [names[i + o] for o in self.offsets], sc["K"]))
+        return out
+
+    def _check_extras(self) -> set:
+        """GT extras (depth, dynamic, flow, pose): which kinds every scene has, each for every
+        target frame that needs it; a scene without a kind the others have, or a target frame
+        without its file, is an error listing every such file."""
+        kinds = {"depth": ".npy", "dynamic": ".png"}
+        if self._want_pair_gt:
+            kinds.update(flow=".npy", pose=".txt")
+        scenes: dict = {}
+        for d, names, _ in self.samples:
+            scenes.setdefault(d, set()).add(os.path.splitext(names[0])[0])
+        present = {d: {k for k in kinds if (d / k).is_dir()} for d in scenes}
+        common = set.intersection(*present.values()) if present else set()
+        every = set.union(*present.values()) if present else set()
+        problems = []
+        for d, have in present.items():
+            for k in sorted(every - have):
+                problems.append((str(d / k), f"missing GT folder {d / k} (other scenes have {k}/)"))
+            for k in sorted(have & common):
+                listed = set(list_dir(d / k))
+                for stem in sorted(scenes[d]):
+                    if stem + kinds[k] not in listed:
+                        f = d / k / (stem + kinds[k])
+                        problems.append((str(f), f"missing GT file {f}"))
+        if problems:
+            msgs = [m for _, m in problems]
+            raise DatasetError(listing(f"{len(msgs)} missing GT extra(s) for {self.root}", msgs), problems[0][0], problems)
+        return common
 
     def __len__(self) -> int:
         return len(self.samples)
+
+    def sample_paths(self, index: int) -> list[str]:
+        if self.split == "test":
+            rec = self.samples[index]
+            return [str(rec["image"]), str(rec["depth"])]
+        d, names, _ = self.samples[index]
+        return [str(d / n) for n in names]
 
     def _load_train(self, index: int) -> TrainItem:
         d, names, K = self.samples[index]
@@ -251,9 +370,7 @@ class FolderDataset(SequenceDataset):
         stem = os.path.splitext(names[0])[0]
         if self.pseudo_depth:
             pd = d / self.pseudo_depth / f"{stem}.png"
-            arr = cv2.imread(os.fspath(pd), cv2.IMREAD_UNCHANGED)
-            if arr is None:
-                raise DatasetError(f"missing or corrupt pseudo-depth file {pd}")
+            arr = read_png_unchanged(pd, "pseudo-depth")
             if arr.ndim == 3:
                 arr = arr[..., 0]
             item.pseudo_depth = arr.astype(np.float32)
@@ -263,25 +380,26 @@ class FolderDataset(SequenceDataset):
 
     def _load_extras(self, item: TrainItem, d: Path, stem: str) -> None:
         src_hw = item.images[0].shape[:2]
-        p = d / "depth" / f"{stem}.npy"
-        if p.is_file():
-            item.depth_gt = read_dense_npy(p, ref_hw=src_hw)
-        p = d / "dynamic" / f"{stem}.png"
-        if p.is_file():
-            item.dynamic_mask = read_mask(p)
-        if self._want_pair_gt:
+        kinds = self._extra_kinds
+        if "depth" in kinds:
+            item.depth_gt = read_dense_npy(d / "depth" / f"{stem}.npy", ref_hw=src_hw)
+        if "dynamic" in kinds:
+            item.dynamic_mask = read_mask(d / "dynamic" / f"{stem}.png")
+        if "flow" in kinds:
             p = d / "flow" / f"{stem}.npy"
-            if p.is_file():
-                try:
-                    f = np.load(p, allow_pickle=False)
-                except (ValueError, OSError) as e:
-                    raise DatasetError(f"cannot read flow file {p}: {e}") from None
-                if f.ndim != 3 or f.shape[0] != 2:
-                    raise DatasetError(f"flow file {p} must have shape (2,H,W), got {f.shape}")
-                item.flow_gt = f.astype(np.float32)
-            p = d / "pose" / f"{stem}.txt"
-            if p.is_file():
-                item.pose_gt = read_pose_txt(p)
+            try:
+                f = np.load(p, allow_pickle=False)
+            except FileNotFoundError:
+                raise DatasetError(f"missing flow file {p}", p) from None
+            except (ValueError, OSError, EOFError) as e:
+                raise DatasetError(f"cannot read flow file {p}: {e}", p) from None
+            if f.ndim != 3 or f.shape[0] != 2:
+                raise DatasetError(f"flow file {p} must have shape (2,H,W), got {f.shape}", p)
+            if not np.all(np.isfinite(f)):
+                raise DatasetError(f"flow file {p}: {int(np.count_nonzero(~np.isfinite(f)))} NaN/inf value(s)", p)
+            item.flow_gt = f.astype(np.float32)
+        if "pose" in kinds:
+            item.pose_gt = read_pose_txt(d / "pose" / f"{stem}.txt")
 
     # -- test ----------------------------------------------------------------------------------
     def _build_test_index(self) -> None:
@@ -336,10 +454,9 @@ class FolderDataset(SequenceDataset):
             fx, fy, cx, cy = self.test_intrinsics
             return np.array([[fx * w, 0, cx * w], [0, fy * h, cy * h], [0, 0, 1]], np.float32)
         if not self._warned_nominal_K:
-            warnings.warn(
+            data_warning(
                 f"no intrinsics for the test images of {self.root} (testing/cam/, testing/cam.txt or "
                 "test_intrinsics); using a nominal K (f = image width, centred principal point)",
-                stacklevel=2,
             )
             self._warned_nominal_K = True
         return np.array([[w, 0, (w - 1) / 2], [0, w, (h - 1) / 2], [0, 0, 1]], np.float32)
@@ -354,6 +471,7 @@ class FolderDataset(SequenceDataset):
             depth = read_sparse_npz(rec["depth"], self.gt_size, hw)
         else:
             depth = rasterize_points(read_points_npy(rec["depth"]), *self.gt_size)
+        check_test_gt(depth, rec["depth"])
         item = TestItem(image=image, K=self._test_K(rec, hw), depth_gt=depth, path=str(rec["image"]))
         if "mask" in rec:
             item.dynamic_mask = read_mask(rec["mask"])

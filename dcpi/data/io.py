@@ -1,12 +1,24 @@
 """File readers shared by the datasets; every failure raises :class:`DatasetError` naming the file.
 
-Images are read with OpenCV (``cv2.imread``, EXIF orientation ignored so the pixels are the
-ones stored, as PIL sees them) and kept as uint8 until they have been resized, see
-:mod:`dcpi.data.transforms`.
+Images are read into memory and decoded with OpenCV (``cv2.imdecode``, EXIF orientation ignored
+so the pixels are the ones stored, as PIL sees them) and kept as uint8 until they have been
+resized, see :mod:`dcpi.data.transforms`. A JPEG or PNG that is cut short is an error: libjpeg
+would decode the missing part as grey with a warning that names no file. The check is the
+format's end marker (JPEG ``FF D9``, PNG ``IEND``) in the bytes already read, so it costs
+nothing; a JPEG with bytes after its end marker (some cameras append data) is decoded by PIL
+as well, which reports a truncated file.
+
+Text files (split files, scene lists, ``cam.txt``, calibration) are UTF-8; a UTF-8 or UTF-16
+byte-order mark is honoured, anything else that is not UTF-8 is an error naming the file.
+
+GT depth: NaN / inf become invalid (0) with a :class:`DataWarning` that names the file and the
+fraction; :func:`check_test_gt` rejects test GT without any valid depth or not in metres.
 """
 from __future__ import annotations
 
 import os
+import threading
+import warnings
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
@@ -15,9 +27,17 @@ import numpy as np
 
 __all__ = [
     "DatasetError",
+    "DataWarning",
+    "data_warning",
+    "collect_data_warnings",
+    "read_text_file",
+    "image_truncation",
+    "check_test_gt",
+    "warn_nonfinite",
     "IMAGE_EXTS",
     "read_image",
     "read_mask",
+    "read_png_unchanged",
     "read_intrinsics_txt",
     "read_pose_txt",
     "read_kitti_calib",
@@ -39,7 +59,21 @@ IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
 
 class DatasetError(ValueError):
-    """Bad or missing dataset input. The message always names the offending file or folder."""
+    """Bad or missing dataset input. The message always names the offending file or folder.
+
+    ``path`` (optional) is that file; ``problems`` (optional) lists ``(path, message)`` pairs when
+    one error reports several problems (e.g. every missing frame of a scene list).
+    """
+
+    def __init__(self, message: str, path: Optional[PathLike] = None,
+                 problems: Optional[Sequence[tuple[str, str]]] = None):
+        super().__init__(message)
+        self.path = os.fspath(path) if path is not None else None
+        self.problems = list(problems) if problems else []
+
+
+class DataWarning(UserWarning):
+    """Dataset input that is used, but not as stored (e.g. NaN GT depth read as invalid)."""
 
 
 def list_dir(path: PathLike) -> list[str]:
@@ -47,9 +81,9 @@ def list_dir(path: PathLike) -> list[str]:
     try:
         return os.listdir(path)
     except FileNotFoundError:
-        raise DatasetError(f"missing directory {path}") from None
+        raise DatasetError(f"missing directory {path}", path) from None
     except NotADirectoryError:
-        raise DatasetError(f"expected a directory, found a file: {path}") from None
+        raise DatasetError(f"expected a directory, found a file: {path}", path) from None
 
 
 def listing(head: str, items: Sequence[str], limit: int = 10) -> str:
@@ -59,19 +93,75 @@ def listing(head: str, items: Sequence[str], limit: int = 10) -> str:
 
 
 _IMREAD_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND\xaeB`\x82"  # chunk type + CRC of the (empty) last chunk
+
+
+def _read_bytes(path: PathLike, what: str) -> np.ndarray:
+    """The whole file as a uint8 array (one read), or a DatasetError naming it."""
+    try:
+        buf = np.fromfile(os.fspath(path), dtype=np.uint8)
+    except FileNotFoundError:
+        raise DatasetError(f"missing {what} file {path}", path) from None
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"cannot read {what} file {path}: {e}", path) from None
+    if buf.size == 0:
+        raise DatasetError(f"empty {what} file {path} (0 bytes)", path)
+    return buf
+
+
+def _pil_reports_truncation(data: bytes) -> Optional[str]:
+    import io as _io
+
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - PIL comes with torchvision
+        return "it does not end with the JPEG end-of-image marker"
+    try:
+        with Image.open(_io.BytesIO(data)) as im:
+            im.load()
+    except Exception as e:  # noqa: BLE001 - any decoder failure means the data is incomplete
+        return f"PIL: {e}"
+    return None
+
+
+def image_truncation(buf: "np.ndarray | bytes") -> Optional[str]:
+    """Why an encoded JPEG / PNG is cut short, or None (also None for other formats).
+
+    JPEG: it must end with the end-of-image marker ``FF D9`` (trailing zero padding allowed);
+    otherwise PIL decodes it and decides (a JPEG with extra bytes after the marker is fine).
+    PNG: the ``IEND`` chunk must be in the last bytes.
+    """
+    head = bytes(buf[:8])
+    if head[:2] == _JPEG_SOI:
+        tail = bytes(buf[-64:]).rstrip(b"\x00")
+        if tail.endswith(_JPEG_EOI):
+            return None
+        return _pil_reports_truncation(bytes(buf))
+    if head == _PNG_SIG:
+        return None if _PNG_IEND in bytes(buf[-64:]) else "it has no IEND chunk at its end"
+    return None
+
+
+def _decode(path: PathLike, flags: int, what: str) -> np.ndarray:
+    buf = _read_bytes(path, what)
+    why = image_truncation(buf)
+    if why is not None:
+        raise DatasetError(f"truncated {what} file {path} ({buf.size} bytes; {why}): re-extract or re-download it", path)
+    img = cv2.imdecode(buf, flags)
+    if img is None:
+        raise DatasetError(f"cannot decode {what} {path} (corrupt or not an image)", path)
+    return img
 
 
 def read_image(path: PathLike, bgr: bool = False) -> np.ndarray:
     """(H,W,3) uint8 image, RGB order (BGR with ``bgr=True``, which saves one conversion).
 
-    ``cv2.imread`` returns None for a missing, truncated-beyond-repair or non-image file; that
-    becomes a :class:`DatasetError` naming the path.
+    A missing, empty, truncated (see :func:`image_truncation`) or undecodable file is a
+    :class:`DatasetError` naming the path.
     """
-    img = cv2.imread(os.fspath(path), _IMREAD_FLAGS)
-    if img is None:
-        if not os.path.exists(path):
-            raise DatasetError(f"missing image file {path}")
-        raise DatasetError(f"cannot decode image {path} (corrupt or not an image)")
+    img = _decode(path, _IMREAD_FLAGS, "image")
     if not bgr:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img
@@ -79,44 +169,73 @@ def read_image(path: PathLike, bgr: bool = False) -> np.ndarray:
 
 def read_mask(path: PathLike) -> np.ndarray:
     """(H,W) bool mask from a png/jpg: nonzero (in any channel) = True."""
-    m = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
-    if m is None:
-        if not os.path.exists(path):
-            raise DatasetError(f"missing mask file {path}")
-        raise DatasetError(f"cannot decode mask {path} (corrupt or not an image)")
+    m = _decode(path, cv2.IMREAD_UNCHANGED, "mask")
     if m.ndim == 3:
         m = m.max(axis=2)
     return m > 0
 
 
-def _read_text(path: PathLike, what: str) -> str:
-    """The text of a small metadata file, or a DatasetError naming the file."""
+def read_png_unchanged(path: PathLike, what: str = "image") -> np.ndarray:
+    """An image file as stored (any depth and channel count), e.g. a uint16 pseudo-depth png."""
+    return _decode(path, cv2.IMREAD_UNCHANGED, what)
+
+
+def read_text_file(path: PathLike, what: str) -> str:
+    """The text of a small text file (split file, scene list, cam / calibration file).
+
+    UTF-8, with an optional UTF-8 byte-order mark; UTF-16 with a byte-order mark is decoded too.
+    Other encodings (and binary files) are a :class:`DatasetError` naming the file.
+    """
     try:
-        return Path(path).read_text()
+        raw = Path(path).read_bytes()
     except FileNotFoundError:
-        raise DatasetError(f"missing {what} file {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DatasetError(f"cannot read {what} file {path}: {e}") from None
+        raise DatasetError(f"missing {what} file {path}", path) from None
+    except OSError as e:
+        raise DatasetError(f"cannot read {what} file {path}: {e}", path) from None
+    if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        enc = "utf-16"
+    else:
+        enc = "utf-8-sig"
+    try:
+        text = raw.decode(enc)
+    except UnicodeDecodeError as e:
+        raise DatasetError(
+            f"cannot read {what} file {path}: not {enc.replace('-sig', '')} text (byte {e.start}: "
+            f"{raw[e.start:e.start + 4]!r}); save it as UTF-8", path,
+        ) from None
+    if "\x00" in text:
+        raise DatasetError(f"cannot read {what} file {path}: it contains NUL bytes (UTF-16 without a "
+                           "byte-order mark, or a binary file?); save it as UTF-8", path)
+    return text
 
 
 def _read_numbers(path: PathLike, what: str) -> np.ndarray:
-    text = _read_text(path, what)
+    text = read_text_file(path, what)
     try:
         vals = np.array([float(t) for t in text.replace(",", " ").split()], dtype=np.float64)
     except ValueError as e:
-        raise DatasetError(f"malformed {what} file {path}: non-numeric entry ({e})") from None
+        raise DatasetError(f"malformed {what} file {path}: non-numeric entry ({e})", path) from None
     return vals
+
+
+def _nonfinite_error(path: PathLike, what: str, vals: np.ndarray, field: str = "") -> DatasetError:
+    bad = int(np.count_nonzero(~np.isfinite(vals)))
+    where = f" {field}" if field else ""
+    return DatasetError(f"malformed {what} file {path}:{where} {bad} of {vals.size} value(s) are NaN or inf", path)
 
 
 def read_intrinsics_txt(path: PathLike) -> np.ndarray:
     """``cam.txt``: a 3x3 K (9 numbers, row major), in pixels of the stored images."""
     vals = _read_numbers(path, "intrinsics")
     if vals.size != 9:
-        raise DatasetError(f"malformed intrinsics file {path}: expected 9 numbers (a 3x3 K), got {vals.size}")
+        raise DatasetError(f"malformed intrinsics file {path}: expected 9 numbers (a 3x3 K), got {vals.size}", path)
+    if not np.all(np.isfinite(vals)):
+        raise _nonfinite_error(path, "intrinsics", vals)
     K = vals.reshape(3, 3)
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
         raise DatasetError(
-            f"malformed intrinsics file {path}: expected [[fx,s,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}"
+            f"malformed intrinsics file {path}: expected [[fx,s,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}",
+            path,
         )
     return K.astype(np.float32)
 
@@ -126,8 +245,10 @@ def read_pose_txt(path: PathLike) -> np.ndarray:
     vals = _read_numbers(path, "pose")
     if vals.size == 12:
         vals = np.concatenate([vals, [0.0, 0.0, 0.0, 1.0]])
-    if vals.size != 16 or not np.all(np.isfinite(vals)):
-        raise DatasetError(f"malformed pose file {path}: expected 16 (4x4) or 12 (3x4) numbers, got {vals.size}")
+    if vals.size != 16:
+        raise DatasetError(f"malformed pose file {path}: expected 16 (4x4) or 12 (3x4) numbers, got {vals.size}", path)
+    if not np.all(np.isfinite(vals)):
+        raise _nonfinite_error(path, "pose", vals)
     return vals.reshape(4, 4).astype(np.float32)
 
 
@@ -137,55 +258,69 @@ def read_kitti_calib(path: PathLike) -> dict:
     Values that parse as numbers become 1-D arrays; others (``calib_time: 09-Jan-2012 ...``)
     stay strings. A line without ``:`` is an error naming the file and line.
     """
-    text = _read_text(path, "calibration")
+    text = read_text_file(path, "calibration")
     data: dict = {}
     for lineno, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         if ":" not in line:
-            raise DatasetError(f"malformed calibration file {path}, line {lineno}: expected 'key: values', got {line!r}")
+            raise DatasetError(f"malformed calibration file {path}, line {lineno}: expected 'key: values', got {line!r}", path)
         key, value = line.split(":", 1)
         key, value = key.strip(), value.strip()
         try:
-            data[key] = np.array([float(t) for t in value.split()], dtype=np.float64)
+            arr = np.array([float(t) for t in value.split()], dtype=np.float64)
         except ValueError:
             data[key] = value
+            continue
+        if not np.all(np.isfinite(arr)):
+            raise DatasetError(f"malformed calibration file {path}, line {lineno}: {key!r} has NaN or inf values", path)
+        data[key] = arr
     if not data:
-        raise DatasetError(f"malformed calibration file {path}: empty")
+        raise DatasetError(f"malformed calibration file {path}: empty", path)
     return data
 
 
 def calib_array(calib: dict, key: str, size: int, path: PathLike) -> np.ndarray:
     """``calib[key]`` checked to be numeric with ``size`` entries (else an error naming file and key)."""
     if key not in calib:
-        raise DatasetError(f"malformed calibration file {path}: missing key {key!r}")
+        raise DatasetError(f"malformed calibration file {path}: missing key {key!r}", path)
     v = calib[key]
-    if not isinstance(v, np.ndarray) or v.size != size or not np.all(np.isfinite(v)):
+    if not isinstance(v, np.ndarray) or v.size != size:
         got = v.size if isinstance(v, np.ndarray) else repr(v)
-        raise DatasetError(f"malformed calibration file {path}: {key!r} must have {size} numbers, got {got}")
+        raise DatasetError(f"malformed calibration file {path}: {key!r} must have {size} numbers, got {got}", path)
+    if not np.all(np.isfinite(v)):
+        raise _nonfinite_error(path, "calibration", v, f"{key!r}:")
     return v
 
 
 def read_velodyne(path: PathLike) -> np.ndarray:
-    """KITTI velodyne scan: (N,4) float32 ``x (forward), y (left), z (up), reflectance``."""
+    """KITTI velodyne scan: (N,4) float32 ``x (forward), y (left), z (up), reflectance``.
+
+    An empty file, or one whose size is not a whole number of 16-byte points (a cut-short
+    download), is a :class:`DatasetError` naming the file.
+    """
     try:
+        size = os.path.getsize(path)
         raw = np.fromfile(os.fspath(path), dtype=np.float32)
     except FileNotFoundError:
-        raise DatasetError(f"missing velodyne file {path}") from None
-    if raw.size % 4:
-        raise DatasetError(f"malformed velodyne file {path}: {raw.size} floats is not a multiple of 4")
+        raise DatasetError(f"missing velodyne file {path}", path) from None
+    except OSError as e:
+        raise DatasetError(f"cannot read velodyne file {path}: {e}", path) from None
+    if size == 0:
+        raise DatasetError(f"empty velodyne file {path} (0 bytes, no points)", path)
+    if size % 16:
+        raise DatasetError(
+            f"malformed velodyne file {path}: {size} bytes is not a multiple of 16 (4 float32 per point; "
+            f"{size % 16} trailing bytes, truncated?)", path,
+        )
     return raw.reshape(-1, 4)
 
 
 def read_depth_png(path: PathLike, scale: float = 256.0) -> np.ndarray:
     """KITTI depth png (uint16, depth * 256; 0 = invalid) -> (H,W) float32 metres."""
-    d = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
-    if d is None:
-        if not os.path.exists(path):
-            raise DatasetError(f"missing depth file {path}")
-        raise DatasetError(f"cannot decode depth png {path}")
+    d = _decode(path, cv2.IMREAD_UNCHANGED, "depth png")
     if d.dtype != np.uint16 or d.ndim != 2:
-        raise DatasetError(f"depth png {path} must be single-channel uint16 (depth*256), got {d.dtype} {d.shape}")
+        raise DatasetError(f"depth png {path} must be single-channel uint16 (depth*256), got {d.dtype} {d.shape}", path)
     return d.astype(np.float32) / np.float32(scale)
 
 
@@ -193,21 +328,21 @@ def _load_npy(path: PathLike) -> np.ndarray:
     try:
         return np.load(os.fspath(path), allow_pickle=False)
     except FileNotFoundError:
-        raise DatasetError(f"missing GT file {path}") from None
+        raise DatasetError(f"missing GT file {path}", path) from None
     except (ValueError, OSError, EOFError) as e:
-        raise DatasetError(f"cannot read .npy file {path}: {e}") from None
+        raise DatasetError(f"cannot read .npy file {path}: {e}", path) from None
 
 
 def _check_size(arr: np.ndarray, path: PathLike, size: Optional[Sequence[int]], ref_hw: Optional[Sequence[int]]):
     h, w = arr.shape
     if size is not None:
         if (h, w) != tuple(size):
-            raise DatasetError(f"GT file {path} has size {h}x{w} (HxW), expected {size[0]}x{size[1]} (gt_size)")
+            raise DatasetError(f"GT file {path} has size {h}x{w} (HxW), expected {size[0]}x{size[1]} (gt_size)", path)
     elif ref_hw is not None:
         rh, rw = ref_hw
         if abs(h / w - rh / rw) > 0.02 * (rh / rw):
             raise DatasetError(
-                f"GT file {path} has size {h}x{w} (HxW), whose aspect ratio does not match the image ({rh}x{rw})"
+                f"GT file {path} has size {h}x{w} (HxW), whose aspect ratio does not match the image ({rh}x{rw})", path
             )
 
 
@@ -220,10 +355,11 @@ def read_dense_npy(path: PathLike, size: Optional[Sequence[int]] = None, ref_hw:
     if d.ndim == 3 and d.shape[0] == 1:
         d = d[0]
     if d.ndim != 2:
-        raise DatasetError(f"dense GT file {path} must have shape (H,W) or (1,H,W), got {d.shape}")
+        raise DatasetError(f"dense GT file {path} must have shape (H,W) or (1,H,W), got {d.shape}", path)
     _check_size(d, path, size, ref_hw)
-    d = np.nan_to_num(d.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    return d
+    if not np.issubdtype(d.dtype, np.number) or np.issubdtype(d.dtype, np.complexfloating):
+        raise DatasetError(f"dense GT file {path} has dtype {d.dtype}, expected real numbers", path)
+    return warn_nonfinite(d.astype(np.float32), path)
 
 
 def read_sparse_npz(path: PathLike, size: Optional[Sequence[int]] = None, ref_hw: Optional[Sequence[int]] = None) -> np.ndarray:
@@ -233,22 +369,76 @@ def read_sparse_npz(path: PathLike, size: Optional[Sequence[int]] = None, ref_hw
     try:
         m = sparse.load_npz(os.fspath(path))
     except FileNotFoundError:
-        raise DatasetError(f"missing GT file {path}") from None
+        raise DatasetError(f"missing GT file {path}", path) from None
     except (ValueError, OSError, KeyError, EOFError) as e:
-        raise DatasetError(f"cannot read sparse .npz GT file {path}: {e}") from None
+        raise DatasetError(f"cannot read sparse .npz GT file {path}: {e}", path) from None
     d = np.asarray(m.toarray(), dtype=np.float32)
     if d.ndim != 2:
-        raise DatasetError(f"sparse GT file {path} must hold a 2-D matrix, got {d.shape}")
+        raise DatasetError(f"sparse GT file {path} must hold a 2-D matrix, got {d.shape}", path)
     _check_size(d, path, size, ref_hw)
-    return d
+    return warn_nonfinite(d, path)
 
 
 def read_points_npy(path: PathLike) -> np.ndarray:
     """Point-list GT (nuScenes, Waymo): ``.npy`` of shape (N,3) = (x, y, depth) in full-res pixels."""
     p = _load_npy(path)
     if p.ndim != 2 or p.shape[1] != 3:
-        raise DatasetError(f"point-list GT file {path} must have shape (N,3) as (x, y, depth), got {p.shape}")
-    return p.astype(np.float64)
+        raise DatasetError(f"point-list GT file {path} must have shape (N,3) as (x, y, depth), got {p.shape}", path)
+    p = p.astype(np.float64)
+    bad = ~np.all(np.isfinite(p), axis=1)
+    if bad.any():
+        data_warning(f"GT file {path}: {int(bad.sum())} of {len(p)} points ({bad.mean():.2%}) have NaN/inf "
+                     "coordinates or depth; they are dropped")
+    return p
+
+
+_sink = threading.local()
+
+
+def data_warning(message: str, stacklevel: int = 2) -> None:
+    """Issue a :class:`DataWarning`, or hand it to the collector of this thread (see
+    :func:`collect_data_warnings`; the data check uses it, as ``warnings`` is not thread-safe)."""
+    sink = getattr(_sink, "messages", None)
+    if sink is not None:
+        sink.append(message)
+    else:
+        warnings.warn(message, DataWarning, stacklevel=stacklevel + 1)
+
+
+class collect_data_warnings:
+    """``with collect_data_warnings() as msgs:`` -- data warnings of this thread go to ``msgs``."""
+
+    def __enter__(self) -> list:
+        self._prev = getattr(_sink, "messages", None)
+        _sink.messages = []
+        return _sink.messages
+
+    def __exit__(self, *exc) -> None:
+        _sink.messages = self._prev
+
+
+def warn_nonfinite(depth: np.ndarray, path: PathLike, what: str = "GT file") -> np.ndarray:
+    """``depth`` (float) with NaN / inf set to 0 (invalid); a :class:`DataWarning` names
+    ``path`` and the fraction of such pixels."""
+    from dcpi.eval.gt import nonfinite_fraction
+
+    frac = nonfinite_fraction(depth)
+    if frac > 0:
+        data_warning(f"{what} {path}: {frac:.2%} of the depth values are NaN or inf; they count as invalid (0)",
+                     stacklevel=3)
+        depth = np.where(np.isfinite(depth), depth, 0).astype(depth.dtype, copy=False)
+    return depth
+
+
+def check_test_gt(depth: np.ndarray, path: PathLike) -> np.ndarray:
+    """``depth`` if it can be test GT; otherwise a :class:`DatasetError` naming ``path``: no
+    valid depth at all, or values not in metres (see :func:`dcpi.eval.gt.gt_problem`)."""
+    from dcpi.eval.gt import gt_problem
+
+    why = gt_problem(depth)
+    if why is not None:
+        raise DatasetError(f"unusable test GT {path}: {why}", path)
+    return depth
 
 
 def rasterize_points(points: np.ndarray, height: int, width: int) -> np.ndarray:

@@ -30,6 +30,8 @@ from .base import SequenceDataset, TestItem, TrainItem, check_missing
 from .io import (
     DatasetError,
     calib_array,
+    check_test_gt,
+    warn_nonfinite,
     read_depth_png,
     read_image,
     read_kitti_calib,
@@ -314,13 +316,21 @@ class KittiRawDataset(SequenceDataset):
         ln, date, cam, K, paths, gt_path = self.samples[index]
         image = read_image(paths[0])
         if self.gt_source == "velodyne":
-            depth = generate_depth_map(self.calib(date), gt_path, cam, vel_depth=True)
+            depth = check_test_gt(generate_depth_map(self.calib(date), gt_path, cam, vel_depth=True), gt_path)
         elif self.gt_source == "benchmark":
-            depth = read_depth_png(gt_path)
+            depth = check_test_gt(read_depth_png(gt_path), gt_path)
         elif self.gt_source == "npz":
-            depth = np.asarray(self._gt_maps[index], dtype=np.float32)
+            src = f"{self.gt_depths_path} (map {index}, split line {ln.lineno})"
+            raw = np.asarray(self._gt_maps[index])
+            if not np.issubdtype(raw.dtype, np.number):
+                raise DatasetError(f"GT {src} has dtype {raw.dtype}, expected a depth map", self.gt_depths_path)
+            depth = warn_nonfinite(raw.astype(np.float32), src, "GT")
             if depth.ndim == 3:
                 depth = depth[0]
+            try:
+                check_test_gt(depth, src)
+            except DatasetError as e:
+                raise DatasetError(str(e), self.gt_depths_path) from None
         else:
             depth = np.zeros(image.shape[:2], np.float32)
         if depth.shape != image.shape[:2]:
@@ -330,6 +340,13 @@ class KittiRawDataset(SequenceDataset):
                 f"{image.shape[0]}x{image.shape[1]}"
             )
         return TestItem(image=image, K=K, depth_gt=depth, path=str(paths[0]))
+
+    def sample_paths(self, index: int) -> list[str]:
+        _, _, _, _, paths, gt_path = self.samples[index]
+        out = [str(p) for p in (paths if self.split != "test" else paths[:1])]
+        if self.split == "test":
+            out.append(str(gt_path) if gt_path is not None else str(getattr(self, "gt_depths_path", "")))
+        return out
 
 
 def export_gt_depths(

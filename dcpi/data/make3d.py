@@ -24,7 +24,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .base import SequenceDataset, TestItem
-from .io import DatasetError, list_dir, listing, read_image
+from .io import DatasetError, check_test_gt, list_dir, listing, read_image, warn_nonfinite
 from .splits import read_split_file
 
 __all__ = ["Make3DDataset", "read_make3d_depth", "MAKE3D_GT_SIZE"]
@@ -115,5 +115,8 @@ class Make3DDataset(SequenceDataset):
             image = np.ascontiguousarray(image[t:b, l:r])
         h, w = image.shape[:2]
         K = np.array([[w, 0, (w - 1) / 2], [0, w, (h - 1) / 2], [0, 0, 1]], np.float32)
-        depth = read_make3d_depth(gt_path, self.gt_size)
+        depth = check_test_gt(warn_nonfinite(read_make3d_depth(gt_path, self.gt_size), gt_path), gt_path)
         return TestItem(image=image, K=K, depth_gt=depth, path=str(img_path))
+
+    def sample_paths(self, index: int) -> list[str]:
+        return [str(p) for p in self.samples[index]]

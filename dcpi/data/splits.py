@@ -10,8 +10,8 @@ Formats found in the public split files (``shared/data/splits``):
 * 2 columns ``<folder> <frame>`` -- nuscenes/test_mask_files, nuscenes_dayclear, waymo/test_mask_files.
 * 1 column ``<name>`` -- make3d/test_files (image/depth base names).
 
-Windows line endings, trailing blanks and blank lines are tolerated; anything else is a
-:class:`~dcpi.data.io.DatasetError` naming the file and line.
+Windows line endings, trailing blanks, blank lines and a byte-order mark (UTF-8 or UTF-16) are
+tolerated; anything else is a :class:`~dcpi.data.io.DatasetError` naming the file and line.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Union
 
-from .io import DatasetError
+from .io import DatasetError, read_text_file
 
 __all__ = ["SplitLine", "read_split_file", "read_scene_list", "SIDE_TO_CAM"]
 
@@ -55,12 +55,7 @@ def read_split_file(path: Union[str, os.PathLike], columns: Optional[int] = None
     than 3 columns, a non-integer frame, an unknown side or mixed column counts.
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise DatasetError(f"missing split file {p}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DatasetError(f"cannot read split file {p}: {e}") from None
+    text = read_text_file(p, "split")
     out: list[SplitLine] = []
     ncols_seen: Optional[int] = None
     for lineno, raw in enumerate(text.splitlines(), 1):
@@ -97,10 +92,7 @@ def read_split_file(path: Union[str, os.PathLike], columns: Optional[int] = None
 def read_scene_list(path: Union[str, os.PathLike]) -> list[str]:
     """SC-Depth ``train.txt`` / ``val.txt``: one scene folder name per line (blank lines skipped)."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise DatasetError(f"missing scene list {p}") from None
+    text = read_text_file(p, "scene list")
     scenes = [ln.strip() for ln in text.splitlines() if ln.strip()]
     if not scenes:
         raise DatasetError(f"empty scene list {p}: no scenes")

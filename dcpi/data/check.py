@@ -1,0 +1,163 @@
+"""The data check: read every file a run would read and report every problem at once.
+
+:func:`check_data` builds the datasets of a DataModule for the given stages (index building
+already reads the split files / scene lists, ``cam.txt`` and calibration files and looks for
+every frame), then loads every sample the way the loaders do (images decoded, GT depth, masks,
+flow, poses and per-image intrinsics read and validated), in parallel threads (decoding and
+file reads release the GIL). Nothing stops at the first problem: each sample that fails gives a
+:class:`DataProblem`, and so does each data warning (NaN GT, nominal intrinsics). Problems are
+de-duplicated (a bad frame belongs to several snippets) and returned in dataset order.
+
+``python cli.py check --config CFG`` prints them; a DataModule built with ``check=True`` runs the
+check in ``setup`` and raises one :class:`~dcpi.data.io.DatasetError` listing every error.
+"""
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Iterable, Optional, Sequence
+
+from .io import DatasetError, collect_data_warnings, listing
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DataProblem", "check_data", "check_dataset", "raise_problems", "STAGE_SPLITS"]
+
+#: The dataset splits each Lightning stage reads.
+STAGE_SPLITS = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
+
+
+@dataclass(frozen=True)
+class DataProblem:
+    """One problem: the file (or folder) concerned and what is wrong with it.
+
+    ``severity`` is ``"error"`` (a run would stop there) or ``"warning"`` (a run goes on, e.g.
+    NaN GT pixels counted as invalid, or validation switched off)."""
+
+    path: str
+    problem: str
+    severity: str = "error"
+
+    def __str__(self) -> str:
+        text = self.problem if self.path and self.path in self.problem else f"{self.path}: {self.problem}"
+        return text if self.severity == "error" else f"warning: {text}"
+
+
+def _from_error(e: DatasetError, fallback: str, split: str) -> list[DataProblem]:
+    if e.problems:
+        return [DataProblem(p, m) for p, m in e.problems]
+    return [DataProblem(e.path or fallback, str(e))]
+
+
+def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], Optional[tuple]]:
+    paths = ds.sample_paths(index) if hasattr(ds, "sample_paths") else []
+    where = paths[0] if paths else f"sample {index}"
+    out: list[DataProblem] = []
+    gt_hw = None
+    with collect_data_warnings() as msgs:
+        try:
+            if ds.split == "test":
+                item = ds._load_test(index)
+                gt_hw = tuple(item.depth_gt.shape[-2:])
+            else:
+                item = ds._load_train(index)
+                ds.check_frame_sizes(item)
+        except DatasetError as e:
+            out += _from_error(e, where, ds.split)
+        except Exception as e:  # noqa: BLE001 - anything a loader raises is a problem of this sample
+            out.append(DataProblem(where, f"{ds.describe(index)}: {type(e).__name__}: {e}"))
+    out += [DataProblem(where, m, "warning") for m in msgs]
+    return out, gt_hw
+
+
+def check_dataset(ds: Any, num_workers: int = 2, batch_size: int = 1) -> list[DataProblem]:
+    """Load every sample of ``ds`` (a :class:`~dcpi.data.base.SequenceDataset`) in
+    ``num_workers`` threads; the problems in dataset order. For a test set read in batches of
+    ``batch_size``, GT maps of several sizes in one batch are a problem too."""
+    n = len(ds)
+    workers = max(1, int(num_workers))
+    if workers == 1:
+        results = [_check_sample(ds, i) for i in range(n)]
+    else:
+        with ThreadPoolExecutor(workers, thread_name_prefix="dcpi-check") as pool:
+            results = list(pool.map(lambda i: _check_sample(ds, i), range(n), chunksize=max(1, min(64, n // (4 * workers) or 1))))
+    problems = [p for r, _ in results for p in r]
+    if getattr(ds, "split", None) == "test" and batch_size > 1:
+        for start in range(0, n, batch_size):
+            shapes = {i: results[i][1] for i in range(start, min(n, start + batch_size)) if results[i][1] is not None}
+            if len(set(shapes.values())) > 1:
+                rows = [f"{ds.describe(i)}: {h}x{w}" for i, (h, w) in shapes.items()]
+                problems.append(DataProblem(ds.sample_paths(start)[-1] if ds.sample_paths(start) else "",
+                                            listing(f"GT maps of different sizes in test batch {start // batch_size} "
+                                                    f"(test_batch_size {batch_size}; use 1)", rows)))
+    return problems
+
+
+def _dedupe(problems: Iterable[DataProblem]) -> list[DataProblem]:
+    seen, out = set(), []
+    for p in problems:
+        key = (p.path, p.problem, p.severity)
+        if key not in seen:
+            seen.add(key)
+            out.append(p)
+    return out
+
+
+def check_data(datamodule: Any, stages: Sequence[str] = ("fit", "test"), num_workers: int = 2) -> list[DataProblem]:
+    """Every problem with the files ``datamodule`` would read in ``stages`` (``"fit"``:
+    train + val, ``"validate"``: val, ``"test"`` / ``"predict"``: test), as a list of
+    :class:`DataProblem` (empty: all good). Reads in ``num_workers`` threads.
+
+    Datasets the DataModule has already built are used as they are; the others are built here
+    (not stored on the DataModule). ``prepare_data`` runs first (the synthetic set is generated
+    when a run would generate it).
+    """
+    for s in stages:
+        if s not in STAGE_SPLITS:
+            raise ValueError(f"check_data: unknown stage {s!r}; expected one of {sorted(STAGE_SPLITS)}")
+    splits: list[str] = []
+    for s in stages:
+        splits += [sp for sp in STAGE_SPLITS[s] if sp not in splits]
+    root = str(getattr(datamodule, "data_root", ""))
+    problems: list[DataProblem] = []
+    prepare = getattr(datamodule, "prepare_data", None)
+    if prepare is not None:
+        try:
+            prepare()
+        except DatasetError as e:
+            return _from_error(e, root, "")
+    for split in splits:
+        ds = getattr(datamodule, f"{split}_set", None)
+        if ds is None:
+            try:
+                ds = datamodule._make(split)
+            except DatasetError as e:
+                problems += _from_error(e, root, split)
+                continue
+            except (ValueError, OSError) as e:
+                problems.append(DataProblem(root, f"{split} set: {type(e).__name__}: {e}"))
+                continue
+        if ds is None:
+            if split == "val":
+                reason = getattr(datamodule, "_val_off_reason", None) or "no validation set"
+                problems.append(DataProblem(root, f"{reason}: validation is switched off", "warning"))
+            continue
+        bs = int(getattr(datamodule, "test_batch_size", 1)) if split == "test" else 1
+        problems += check_dataset(ds, num_workers, bs)
+    return _dedupe(problems)
+
+
+def raise_problems(problems: Sequence[DataProblem], what: str = "the data", limit: int = 50) -> None:
+    """Log the warnings; raise one DatasetError listing every error (if any)."""
+    warns = [p for p in problems if p.severity != "error"]
+    errors = [p for p in problems if p.severity == "error"]
+    for p in warns[:limit]:
+        log.warning("data check: %s", p)
+    if len(warns) > limit:
+        log.warning("data check: ... and %d more warnings", len(warns) - limit)
+    if errors:
+        raise DatasetError(
+            listing(f"data check of {what}: {len(errors)} problem(s)", [str(p) for p in errors], limit),
+            errors[0].path, [(p.path, p.problem) for p in errors],
+        )
