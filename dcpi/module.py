@@ -41,7 +41,8 @@ class DCPIDepth(L.LightningModule):
         cgdc_outlier, dpc_outlier, bsca_outlier: relative-error outlier thresholds (official
             release: 2, 0.2, 0.5); ``None`` disables a mask.
         triangulation: ``"lsq"`` (default) or ``"paper"`` (eq. 6 as printed).
-        derotation: ``"subtract"`` (eq. 9 as printed) or ``"homography"`` (exact).
+        derotation: ``"homography"`` (default, exact) or ``"subtract"`` (eq. 9 as printed, first
+            order in the rotation; see docs/fidelity.md).
         cgdc_grad, dpc_grad, bsca_grad: which of ``depth``, ``pose`` (the full ``T``),
             ``pose_tz`` (its ``t_z`` only, the release's L_c) and ``flow`` each loss may update
             (paper: FlowNet only through L_b; the release's L_b is ``[flow]``).
@@ -76,7 +77,7 @@ class DCPIDepth(L.LightningModule):
         dpc_outlier: Optional[float] = 0.2,
         bsca_outlier: Optional[float] = 0.5,
         triangulation: Literal["lsq", "paper"] = "lsq",
-        derotation: Literal["subtract", "homography"] = "subtract",
+        derotation: Literal["subtract", "homography"] = "homography",
         min_parallax: float = 0.1,
         automask: bool = True,
         smoothness_weight: float = 1e-3,

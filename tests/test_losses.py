@@ -88,10 +88,12 @@ def test_dpc_near_zero_on_gt_and_derotation():
     assert out["terms"]["dpc"] < 0.01 and out["fractions"]["dpc"] > 0.9
     s = make_scene(rot=(0.0, 0.01, 0.0))
     d, f = gt_inputs(s)
-    sub = run(s, cfg, d, f)["terms"]["dpc"]
-    exact = run(s, dataclasses.replace(cfg, derotation="homography"), d, f)
+    sub = run(s, dataclasses.replace(cfg, derotation="subtract"), d, f)
+    exact = run(s, cfg, d, f)  # the default is the exact homography de-rotation
+    assert cfg.derotation == "homography"
     assert exact["terms"]["dpc"] < 0.01 and exact["fractions"]["dpc"] > 0.9
-    assert sub > 5 * exact["terms"]["dpc"]
+    assert sub["terms"]["dpc"] > 5 * exact["terms"]["dpc"]
+    assert sub["fractions"]["dpc"] < 0.5 * exact["fractions"]["dpc"]  # the 0.2 outlier mask drops most
 
 
 @pytest.mark.parametrize("switch", ["cgdc", "dpc", "bsca", "normal"])
@@ -220,15 +222,18 @@ def _flip_scene(scene):
     }
 
 
-def test_loss_invariant_under_horizontal_flip():
+@pytest.mark.parametrize("derotation,dpc_outlier", [("subtract", 0.2), ("homography", None)])
+def test_loss_invariant_under_horizontal_flip(derotation, dpc_outlier):
     """Flipping the images, K (cx -> W-1-cx), the depth, the flow (u -> -u) and mirroring the
-    motion leaves every loss term unchanged."""
+    motion leaves every loss term unchanged. (With the homography de-rotation one of 12k pixels
+    sits at the 0.2 DPC outlier threshold and flips with float rounding, so that case is checked
+    without the DPC mask.)"""
     scene = make_scene(H=64, W=96)
     disps, flow = gt_inputs(scene, scales=3)
     disps = {s: d * (1 + 0.1 * torch.sin(torch.arange(d.shape[-1]) / 3.0)) for s, d in disps.items()}
     flow = flow + 0.3 * torch.cos(torch.arange(flow.shape[-2])[:, None] / 5.0)
     pseudo = scene["depth"] * (1 + 0.1 * torch.cos(torch.arange(96) / 7.0))
-    cfg = LossConfig(normal_weight=0.1)
+    cfg = LossConfig(normal_weight=0.1, derotation=derotation, dpc_outlier=dpc_outlier)
     a = run(scene, cfg, disps, flow, pseudo_depth=pseudo)
     fs = _flip_scene(scene)
     fflow = flow.flip(-1) * torch.tensor([-1.0, 1.0])[None, :, None, None]

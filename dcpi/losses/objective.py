@@ -59,7 +59,7 @@ class LossConfig:
     dpc_outlier: float | None = 0.2
     bsca_outlier: float | None = 0.5
     triangulation: Literal["lsq", "paper"] = "lsq"
-    derotation: Literal["subtract", "homography"] = "subtract"  # eq. (9) as printed, or exact
+    derotation: Literal["subtract", "homography"] = "homography"  # exact, or eq. (9) as printed
     min_parallax: float = 0.1
     normal_weight: float = 0.0
     cgdc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose"])
