@@ -125,7 +125,7 @@ class DepthNet(nn.Module):
                 f"encoder.pth) but the input is {height}x{width}; the release resizes its input to "
                 f"{h}x{w}. Set the data height/width to {h}/{w} to evaluate it as released.",
                 UserWarning,
-                stacklevel=3,
+                stacklevel=2,
             )
         return False
 
