@@ -11,6 +11,7 @@ the downscaled images).
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -35,7 +36,8 @@ from .transforms import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SequenceDataset", "TrainItem", "TestItem", "check_frame_ids", "check_missing", "SPLITS"]
+__all__ = ["SequenceDataset", "TrainItem", "TestItem", "check_frame_ids", "check_missing", "SPLITS",
+           "lenient_index", "index_problems"]
 
 SPLITS = ("train", "val", "test")
 
@@ -51,9 +53,45 @@ def check_frame_ids(frame_ids: Sequence[int], stride: int) -> list[int]:
     return ids
 
 
+_lenient = threading.local()
+
+
+class lenient_index:
+    """``with lenient_index() as problems:`` -- datasets built in this thread record the problems
+    of their index (as ``(path, message)``) and leave out the samples concerned instead of
+    raising at the first one. The data check (:mod:`dcpi.data.check`) builds datasets this way."""
+
+    def __enter__(self) -> list:
+        self._prev = getattr(_lenient, "problems", None)
+        _lenient.problems = []
+        return _lenient.problems
+
+    def __exit__(self, *exc) -> None:
+        _lenient.problems = self._prev
+
+
+def index_problems(problems: Sequence[tuple[str, str]]) -> bool:
+    """Inside :class:`lenient_index`: record ``problems`` and return True (the caller goes on
+    without the samples concerned). Otherwise False (the caller raises)."""
+    sink = getattr(_lenient, "problems", None)
+    if sink is None:
+        return False
+    sink.extend(problems)
+    return True
+
+
+def _missing_entry(entry: str, source) -> tuple[str, str]:
+    path = entry.split(" (", 1)[0]
+    return path, f"missing file {entry} for {source}"
+
+
 def check_missing(source, missing: list, missing_nb: list, allow_missing_neighbors: bool) -> None:
     """Index-build verdict: missing target frames (or GT) always raise; missing neighbours raise
-    unless ``allow_missing_neighbors`` (then a warning; the caller uses the centre frame)."""
+    unless ``allow_missing_neighbors`` (then a warning; the caller uses the centre frame). Inside
+    :class:`lenient_index` they are recorded instead (the caller drops the samples concerned)."""
+    record = list(missing) + ([] if allow_missing_neighbors else list(missing_nb))
+    if record and index_problems([_missing_entry(m, source) for m in record]):
+        return
     if missing:
         raise DatasetError(listing(f"{len(missing)} missing file(s) for {source}", missing))
     if missing_nb:

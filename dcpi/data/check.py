@@ -18,6 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Iterable, Optional, Sequence
 
+from .base import lenient_index
 from .io import DatasetError, collect_data_warnings, listing
 
 log = logging.getLogger(__name__)
@@ -67,7 +68,7 @@ def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], Optional[tupl
             out += _from_error(e, where, ds.split)
         except Exception as e:  # noqa: BLE001 - anything a loader raises is a problem of this sample
             out.append(DataProblem(where, f"{ds.describe(index)}: {type(e).__name__}: {e}"))
-    out += [DataProblem(where, m, "warning") for m in msgs]
+    out += [DataProblem(p or where, m, "warning") for p, m in msgs]
     return out, gt_hw
 
 
@@ -110,7 +111,8 @@ def check_data(datamodule: Any, stages: Sequence[str] = ("fit", "test"), num_wor
     :class:`DataProblem` (empty: all good). Reads in ``num_workers`` threads.
 
     Datasets the DataModule has already built are used as they are; the others are built here
-    (not stored on the DataModule). ``prepare_data`` runs first (the synthetic set is generated
+    (not stored on the DataModule) with a lenient index: a scene, date or split line that cannot
+    be indexed is reported and left out, and the rest is still checked. ``prepare_data`` runs first (the synthetic set is generated
     when a run would generate it).
     """
     for s in stages:
@@ -129,17 +131,22 @@ def check_data(datamodule: Any, stages: Sequence[str] = ("fit", "test"), num_wor
             return _from_error(e, root, "")
     for split in splits:
         ds = getattr(datamodule, f"{split}_set", None)
+        failed = False
         if ds is None:
-            try:
-                ds = datamodule._make(split)
-            except DatasetError as e:
-                problems += _from_error(e, root, split)
-                continue
-            except (ValueError, OSError) as e:
-                problems.append(DataProblem(root, f"{split} set: {type(e).__name__}: {e}"))
-                continue
+            # a lenient index: bad scenes, dates or lines are recorded and left out, the rest is checked
+            with lenient_index() as index_problems, collect_data_warnings() as msgs:
+                try:
+                    ds = datamodule._make(split)
+                except DatasetError as e:
+                    problems += _from_error(e, root, split)
+                    failed = True
+                except (ValueError, OSError) as e:
+                    problems.append(DataProblem(root, f"{split} set: {type(e).__name__}: {e}"))
+                    failed = True
+            problems += [DataProblem(p, m) for p, m in index_problems]
+            problems += [DataProblem(p or root, m, "warning") for p, m in msgs]
         if ds is None:
-            if split == "val":
+            if split == "val" and not failed:
                 reason = getattr(datamodule, "_val_off_reason", None) or "no validation set"
                 problems.append(DataProblem(root, f"{reason}: validation is switched off", "warning"))
             continue

@@ -39,7 +39,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .base import SequenceDataset, TestItem, TrainItem, check_missing
+from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_problems
 from .io import (
     IMAGE_EXTS,
     DatasetError,
@@ -216,7 +216,7 @@ class FolderDataset(SequenceDataset):
             self._build_train_index()
 
     # -- train / val ---------------------------------------------------------------------------
-    def _scene(self, name: str, cache: dict) -> dict:
+    def _scene(self, name: str, cache: dict) -> Optional[dict]:
         if name in cache:
             return cache[name]
         d = self.root / "training" / name
@@ -242,14 +242,14 @@ class FolderDataset(SequenceDataset):
                     samples += self._scene_snippets(name, cache, bridged)
                 except DatasetError as e:
                     problems += e.problems or [(e.path or str(self.root / "training" / name), str(e))]
-            if problems:
+            if problems and not index_problems(problems):
                 msgs = [m for _, m in problems]
                 raise DatasetError(listing(f"{len(msgs)} problem(s) in the scenes of {list_path}", msgs),
                                    problems[0][0], problems)
             if bridged:
                 log.warning("%d snippet(s) of %s left out because they would bridge a missing frame, e.g. %s",
                             len(bridged), list_path, bridged[0])
-            if not samples:
+            if not samples and not problems:
                 raise DatasetError(f"no training snippets from scene list {list_path} (empty scenes or too few frames)",
                                    list_path)
         else:
@@ -258,7 +258,15 @@ class FolderDataset(SequenceDataset):
             for ln in lines:
                 if ln.frame is None:
                     raise DatasetError(f"split file {self.split_file}, line {ln.lineno}: no frame number")
-                sc = self._scene(ln.folder, cache)
+                try:
+                    sc = self._scene(ln.folder, cache)
+                except DatasetError as e:
+                    if not index_problems([(e.path or str(self.root / "training" / ln.folder), str(e))]):
+                        raise
+                    cache[ln.folder] = None
+                    continue
+                if sc is None:
+                    continue
                 if ln.folder not in stems:
                     stems[ln.folder] = _stem_index(sc["names"], sc["dir"])
                 idx = stems[ln.folder]
@@ -279,6 +287,7 @@ class FolderDataset(SequenceDataset):
                     picked = [p if p is not None else picked[0] for p in picked]
                 samples.append((sc["dir"], picked, sc["K"]))
             check_missing(f"split file {self.split_file}", missing, missing_nb, self.allow_missing_neighbors)
+            samples = [smp for smp in samples if None not in smp[1]]  # lenient index only (check_missing)
         self.samples = samples
         self._want_pair_gt = self.stride == 1 and 1 in self.frame_ids
         self._extra_kinds = self._check_extras() if self.load_gt_extras else set()
@@ -298,7 +307,9 @@ class FolderDataset(SequenceDataset):
                     " (a snippet would pair frames that are not neighbours; restore the frame, or pass "
                     "allow_missing_neighbors=True to leave those snippets out)")
             problems = [p + hint if p in gaps else p for p in problems]
-            raise DatasetError(problems[0], sc["dir"], [(str(sc["dir"]), p) for p in problems])
+            # a lenient index (the data check) goes on without the snippets that bridge a gap
+            if not index_problems([(str(sc["dir"]), p) for p in problems]):
+                raise DatasetError(problems[0], sc["dir"], [(str(sc["dir"]), p) for p in problems])
         if gaps and use_fi:
             log.warning("%s; using %s as it is (allow_missing_neighbors)", gaps[0], fi)
         if use_fi:
@@ -349,8 +360,14 @@ class FolderDataset(SequenceDataset):
                         f = d / k / (stem + kinds[k])
                         problems.append((str(f), f"missing GT file {f}"))
         if problems:
-            msgs = [m for _, m in problems]
-            raise DatasetError(listing(f"{len(msgs)} missing GT extra(s) for {self.root}", msgs), problems[0][0], problems)
+            if not index_problems(problems):
+                msgs = [m for _, m in problems]
+                raise DatasetError(listing(f"{len(msgs)} missing GT extra(s) for {self.root}", msgs), problems[0][0],
+                                   problems)
+            broken = {os.path.dirname(os.path.dirname(p)) + "/" + os.path.splitext(os.path.basename(p))[0]
+                      for p, _ in problems}
+            self.samples = [smp for smp in self.samples
+                            if f"{smp[0]}/{os.path.splitext(smp[1][0])[0]}" not in broken]
         return common
 
     def __len__(self) -> int:
@@ -420,8 +437,9 @@ class FolderDataset(SequenceDataset):
                 if nm is None:
                     missing.append(f"{d / (ln.frame_str or '?')}.* ({self.split_file}:{ln.lineno})")
                 entries.append((d, nm))
-            if missing:
+            if missing and not index_problems([(m.split(" (")[0], f"missing test image {m}") for m in missing]):
                 raise DatasetError(listing(f"{len(missing)} missing test image(s) for split file {self.split_file}", missing))
+            entries = [(d, nm) for d, nm in entries if nm is not None]
         depth_dir = test / "depth"
         ext = _GT_EXT[self.gt_format]
         depth_names = set(list_dir(depth_dir))
@@ -440,7 +458,10 @@ class FolderDataset(SequenceDataset):
                 rec["cam"] = test / "cam" / (stem + ".txt")
             samples.append(rec)
         if missing:
-            raise DatasetError(listing(f"{len(missing)} missing test GT file(s) in {depth_dir}", missing))
+            if not index_problems([(m, f"missing test GT file {m}") for m in missing]):
+                raise DatasetError(listing(f"{len(missing)} missing test GT file(s) in {depth_dir}", missing))
+            gone = set(missing)
+            samples = [r for r in samples if str(r["depth"]) not in gone]
         self.samples = samples
         self._test_cam = test / "cam.txt" if (test / "cam.txt").is_file() else None
 
@@ -456,7 +477,7 @@ class FolderDataset(SequenceDataset):
         if not self._warned_nominal_K:
             data_warning(
                 f"no intrinsics for the test images of {self.root} (testing/cam/, testing/cam.txt or "
-                "test_intrinsics); using a nominal K (f = image width, centred principal point)",
+                "test_intrinsics); using a nominal K (f = image width, centred principal point)", self.root / "testing",
             )
             self._warned_nominal_K = True
         return np.array([[w, 0, (w - 1) / 2], [0, w, (h - 1) / 2], [0, 0, 1]], np.float32)

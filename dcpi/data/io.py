@@ -388,25 +388,27 @@ def read_points_npy(path: PathLike) -> np.ndarray:
     bad = ~np.all(np.isfinite(p), axis=1)
     if bad.any():
         data_warning(f"GT file {path}: {int(bad.sum())} of {len(p)} points ({bad.mean():.2%}) have NaN/inf "
-                     "coordinates or depth; they are dropped")
+                     "coordinates or depth; they are dropped", path)
     return p
 
 
 _sink = threading.local()
 
 
-def data_warning(message: str, stacklevel: int = 2) -> None:
-    """Issue a :class:`DataWarning`, or hand it to the collector of this thread (see
-    :func:`collect_data_warnings`; the data check uses it, as ``warnings`` is not thread-safe)."""
+def data_warning(message: str, path: Optional[PathLike] = None, stacklevel: int = 2) -> None:
+    """Issue a :class:`DataWarning` about ``path``, or hand ``(path, message)`` to the collector of
+    this thread (see :func:`collect_data_warnings`; the data check uses it, as ``warnings`` is
+    not thread-safe)."""
     sink = getattr(_sink, "messages", None)
     if sink is not None:
-        sink.append(message)
+        sink.append((os.fspath(path) if path is not None else None, message))
     else:
         warnings.warn(message, DataWarning, stacklevel=stacklevel + 1)
 
 
 class collect_data_warnings:
-    """``with collect_data_warnings() as msgs:`` -- data warnings of this thread go to ``msgs``."""
+    """``with collect_data_warnings() as msgs:`` -- data warnings of this thread go to ``msgs``
+    as ``(path or None, message)``."""
 
     def __enter__(self) -> list:
         self._prev = getattr(_sink, "messages", None)
@@ -425,7 +427,7 @@ def warn_nonfinite(depth: np.ndarray, path: PathLike, what: str = "GT file") -> 
     frac = nonfinite_fraction(depth)
     if frac > 0:
         data_warning(f"{what} {path}: {frac:.2%} of the depth values are NaN or inf; they count as invalid (0)",
-                     stacklevel=3)
+                     path, stacklevel=3)
         depth = np.where(np.isfinite(depth), depth, 0).astype(depth.dtype, copy=False)
     return depth
 

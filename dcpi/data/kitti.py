@@ -26,7 +26,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .base import SequenceDataset, TestItem, TrainItem, check_missing
+from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_problems
 from .io import (
     DatasetError,
     calib_array,
@@ -232,6 +232,7 @@ class KittiRawDataset(SequenceDataset):
         self.exts = (".jpg", ".png") if img_ext == "auto" else ("." + img_ext.lstrip("."),)
         self.allow_missing_neighbors = allow_missing_neighbors
         self.lines = read_split_file(self.split_file, columns=3)
+        self._map_of_line = {ln.lineno: k for k, ln in enumerate(self.lines)}
         self.gt_source = _gt_source_for(self.split_file, gt, gt_depths_path) if split == "test" else "none"
         self._calib: dict[str, KittiCalib] = {}
         self._build_index()
@@ -269,13 +270,20 @@ class KittiRawDataset(SequenceDataset):
         Ks: dict = {}
         for ln in self.lines:
             date = ln.folder.split("/")[0]
-            cal = self.calib(date)
             cam = ln.cam
             if (date, cam) not in Ks:
-                Ks[date, cam] = cal.K(cam)  # validates the calibration at build time
-                if self.gt_source == "velodyne":
-                    cal.velo2cam()
+                try:
+                    cal = self.calib(date)
+                    Ks[date, cam] = cal.K(cam)  # validates the calibration at build time
+                    if self.gt_source == "velodyne":
+                        cal.velo2cam()
+                except DatasetError as e:
+                    if not index_problems([(e.path or str(self.root / date), str(e))]):
+                        raise
+                    Ks[date, cam] = None  # lenient index: the lines of this date are left out
             K = Ks[date, cam]
+            if K is None:
+                continue
             img_dir = self.root / ln.folder / f"image_0{cam}" / "data"
             paths = []
             for off in offsets:
@@ -301,6 +309,11 @@ class KittiRawDataset(SequenceDataset):
                     missing.append(f"{d / _frame_name(ln.frame, '.png')} (benchmark GT, line {ln.lineno})")
             samples.append((ln, date, cam, K, paths, gt_path))
         check_missing(f"split file {self.split_file}", missing, missing_nb, self.allow_missing_neighbors)
+        # lenient index only (check_missing recorded the missing files): leave those samples out
+        samples = [smp for smp in samples if smp[4][0] is not None and (self.gt_source not in ("velodyne", "benchmark")
+                                                                        or smp[5] is not None)]
+        if not self.allow_missing_neighbors:
+            samples = [smp for smp in samples if None not in smp[4]]
         if missing_nb:
             samples = [(ln, d, c, K, [p if p is not None else ps[0] for p in ps], g) for ln, d, c, K, ps, g in samples]
         self.samples = samples
@@ -320,8 +333,9 @@ class KittiRawDataset(SequenceDataset):
         elif self.gt_source == "benchmark":
             depth = check_test_gt(read_depth_png(gt_path), gt_path)
         elif self.gt_source == "npz":
-            src = f"{self.gt_depths_path} (map {index}, split line {ln.lineno})"
-            raw = np.asarray(self._gt_maps[index])
+            k = self._map_of_line[ln.lineno]  # == index unless a lenient index left samples out
+            src = f"{self.gt_depths_path} (map {k}, split line {ln.lineno})"
+            raw = np.asarray(self._gt_maps[k])
             if not np.issubdtype(raw.dtype, np.number):
                 raise DatasetError(f"GT {src} has dtype {raw.dtype}, expected a depth map", self.gt_depths_path)
             depth = warn_nonfinite(raw.astype(np.float32), src, "GT")

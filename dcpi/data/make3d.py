@@ -23,7 +23,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .base import SequenceDataset, TestItem
+from .base import SequenceDataset, TestItem, index_problems
 from .io import DatasetError, check_test_gt, list_dir, listing, read_image, warn_nonfinite
 from .splits import read_split_file
 
@@ -100,7 +100,11 @@ class Make3DDataset(SequenceDataset):
             if f"depth_sph_corr-{n}.mat" not in gt_names:
                 missing.append(str(gt_dir / f"depth_sph_corr-{n}.mat"))
         if missing:
-            raise DatasetError(listing(f"{len(missing)} missing Make3D file(s)", missing))
+            if not index_problems([(m, f"missing Make3D file {m}") for m in missing]):
+                raise DatasetError(listing(f"{len(missing)} missing Make3D file(s)", missing))
+            gone = set(missing)
+            names = [n for n in names if str(img_dir / f"img-{n}.jpg") not in gone
+                     and str(gt_dir / f"depth_sph_corr-{n}.mat") not in gone]
         self.names = names
         self.samples = [(img_dir / f"img-{n}.jpg", gt_dir / f"depth_sph_corr-{n}.mat") for n in names]
 
