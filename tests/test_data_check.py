@@ -97,3 +97,26 @@ def test_check_data_on_a_clean_synthetic_set_and_a_mistyped_root(tmp_path):
     typo = SyntheticDataModule(str(tmp_path / "sett"), num_workers=0)
     [p] = check_data(typo)
     assert p.path == str(tmp_path / "sett") and "generate: true" in p.problem and not (tmp_path / "sett").exists()
+
+
+def test_check_data_reports_gt_sizes_that_cannot_share_a_test_batch(tmp_path):
+    root = make_folder(tmp_path / "f")
+    g = np.zeros((2 * FH, 2 * FW), np.float32)
+    g[1, 1] = 3.0
+    np.save(root / "testing/depth/000001.npy", g)
+    kw = dict(height=16, width=48, num_workers=0, test_intrinsics=[0.5, 1.6, 0.5, 0.5])
+    assert check_data(FolderDataModule(str(root), **kw), stages=("test",)) == []  # test_batch_size 1
+    [p] = check_data(FolderDataModule(str(root), test_batch_size=2, **kw), stages=("test",))
+    assert "GT maps of different sizes in test batch 0" in p.problem and f"{2 * FH}x{2 * FW}" in p.problem
+
+
+def test_check_and_generate_are_lightningcli_arguments():
+    jsonargparse = pytest.importorskip("jsonargparse")
+    for cls, extra in ((SyntheticDataModule, ["--data.generate=true"]), (FolderDataModule, ["--data.data_root=/x"]),
+                       (KittiDataModule, ["--data.data_root=/x", "--data.split_dir=/s"])):
+        p = jsonargparse.ArgumentParser()
+        p.add_class_arguments(cls, "data")
+        cfg = p.parse_args(extra + ["--data.check=true"])
+        assert cfg.data.check is True
+        if cls is SyntheticDataModule:
+            assert cfg.data.generate is True

@@ -246,7 +246,7 @@ class FolderDataset(SequenceDataset):
                 msgs = [m for _, m in problems]
                 raise DatasetError(listing(f"{len(msgs)} problem(s) in the scenes of {list_path}", msgs),
                                    problems[0][0], problems)
-            if bridged:
+            if bridged and self.allow_missing_neighbors:  # (otherwise the gap itself was reported)
                 log.warning("%d snippet(s) of %s left out because they would bridge a missing frame, e.g. %s",
                             len(bridged), list_path, bridged[0])
             if not samples and not problems:

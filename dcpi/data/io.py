@@ -122,7 +122,7 @@ def _pil_reports_truncation(data: bytes) -> Optional[str]:
         with Image.open(_io.BytesIO(data)) as im:
             im.load()
     except Exception as e:  # noqa: BLE001 - any decoder failure means the data is incomplete
-        return f"PIL: {e}"
+        return f"no JPEG end-of-image marker at its end, and PIL: {e}"
     return None
 
 
