@@ -256,6 +256,10 @@ def test_empty_and_cut_short_velodyne_files_name_the_file(tmp_path):
             KittiRawDataset(str(root), str(split), "test", 16, 48, gt="velodyne")[0]
     velo.write_bytes(data[:32] + data[32:48])  # a whole number of points: fine
     assert read_velodyne(velo).shape == (3, 4)
+    np.asarray([[-5.0, 0.0, 0.0, 0.5]], np.float32).tofile(velo)  # one point, behind: an all-zero GT map
+    with pytest.raises(DatasetError, match="unusable test GT .*no valid depth") as ei:
+        export_gt_depths(root, split, tmp_path / "gt.npz")
+    assert str(velo) in str(ei.value)
 
 
 def test_nan_in_calibration_files_names_the_file(tmp_path):

@@ -391,10 +391,10 @@ def export_gt_depths(
             if date not in calibs:
                 calibs[date] = KittiCalib(root / date)
             velo = root / ln.folder / "velodyne_points" / "data" / _frame_name(ln.frame, ".bin")
-            maps.append(generate_depth_map(calibs[date], velo, cam, vel_depth=True))
+            maps.append(check_test_gt(generate_depth_map(calibs[date], velo, cam, vel_depth=True), velo))
         else:
             png = root / ln.folder / "proj_depth" / "groundtruth" / f"image_0{cam}" / _frame_name(ln.frame, ".png")
-            maps.append(read_depth_png(png))
+            maps.append(check_test_gt(read_depth_png(png), png))
     data = np.empty(len(maps), dtype=object)
     for i, m in enumerate(maps):
         data[i] = m.astype(np.float32)
