@@ -1,7 +1,8 @@
 """LightningDataModules for every dataset (train / val / test / predict loaders).
 
 Constructor arguments use only simple types so that ``LightningCLI`` can read them from a
-config. All loaders use torch's default collate over the batch contract of ``docs/batch.md``.
+config. All loaders use torch's default collate over the batch contract of ``docs/batch.md``
+(test / predict: after a check that the GT maps of a batch have one size).
 
 * train: shuffled, ``drop_last=True`` (as Monodepth2), augmentation on.
 * val: the validation snippets (no augmentation, ``frames_aug == frames``); no val loader if the
@@ -222,7 +223,7 @@ class ResumableLoader(DataLoader):
         self.sampler.resume_at(int(state["epoch"]), int(state["batches"]) * self.batch_size)
 
 
-class TestCollate:
+class GTSizeCollate:
     """Torch's default collate for test samples, after checking that every map of the batch
     (``depth_gt``, masks) has one size; otherwise a DatasetError naming the samples and sizes."""
 
@@ -383,11 +384,11 @@ class _DataModuleBase(L.LightningDataModule):
 
     def test_dataloader(self) -> DataLoader:
         ds = self._need("test_set", "test")
-        return self._loader(ds, self.test_batch_size, TestCollate(ds))
+        return self._loader(ds, self.test_batch_size, GTSizeCollate(ds))
 
     def predict_dataloader(self) -> DataLoader:
         ds = self._need("test_set", "predict")
-        return self._loader(ds, self.test_batch_size, TestCollate(ds))
+        return self._loader(ds, self.test_batch_size, GTSizeCollate(ds))
 
 
 # ---------------------------------------------------------------------------------------------
