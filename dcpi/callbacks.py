@@ -1,57 +1,215 @@
-"""Lightning callbacks of dcpi-depth."""
+"""Lightning callbacks of dcpi-depth: checkpoints and graceful interrupts.
+
+Only public Lightning API is used: ``ModelCheckpoint``'s constructor options and its hooks,
+``Trainer.save_checkpoint`` and public trainer attributes.
+"""
 from __future__ import annotations
 
 import logging
-from typing import Optional
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any, Optional
 
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
 log = logging.getLogger(__name__)
 
 
 class DCPICheckpoint(ModelCheckpoint):
-    """ModelCheckpoint that keeps ``last.ckpt`` plus the best checkpoint on the validation
-    metric: ``val/abs_rel`` (median-scaled, lower is better) when the validation set has GT
-    depth (the DataModule's ``val_has_depth_gt`` is True), otherwise the validation
-    photometric loss ``val/photometric``.
+    """The best checkpoint on the validation metric, weights only, plus a complete ``last.ckpt``.
+
+    * **best** (this ``ModelCheckpoint``): ``val/abs_rel`` (median-scaled, lower is better) when
+      the validation set has GT depth (the DataModule's ``val_has_depth_gt`` is True), otherwise
+      the validation photometric loss ``val/photometric``. It holds the weights and the
+      hyper-parameters only (``save_weights_only``): what ``test``/``predict``/``export`` need.
+    * **last** (a second ``ModelCheckpoint`` with ``monitor=None, save_top_k=1``, driven by this
+      one's hooks): ``last.ckpt`` with the optimizer, LR-scheduler, loop and data-loader state,
+      rewritten at every save point (every validation, or every ``every_n_train_steps`` steps,
+      then named ``last-steps.ckpt``), so ``--ckpt_path last`` always resumes from the newest
+      state. (Lightning 2.6's ``save_last`` alone writes ``last.ckpt`` only when a new best is
+      saved at the same step.)
 
     Args:
         monitor: ``"auto"`` (the rule above) or an explicit logged metric.
-        every_n_train_steps: also checkpoint every N training steps (for resuming long runs).
+        save_top_k: how many best checkpoints to keep (0: none, only ``last``).
+        save_last: also keep the complete ``last`` checkpoint.
+        every_n_train_steps: checkpoint every N training steps instead of at validation end.
+        dirpath, filename: as in ``ModelCheckpoint`` (filename of the best checkpoint).
+        save_weights_only: the best checkpoint holds the weights only (``last`` is always complete).
     """
 
     def __init__(self, monitor: str = "auto", save_top_k: int = 1, save_last: bool = True,
                  every_n_train_steps: Optional[int] = None, dirpath: Optional[str] = None,
-                 filename: Optional[str] = None) -> None:
+                 filename: Optional[str] = None, save_weights_only: bool = True) -> None:
         self._auto = monitor == "auto"
         super().__init__(dirpath=dirpath, filename=filename, monitor=None if self._auto else monitor, mode="min",
-                         save_top_k=save_top_k, save_last=save_last, every_n_train_steps=every_n_train_steps,
-                         auto_insert_metric_name=False)
+                         save_top_k=save_top_k, save_last=False, save_weights_only=save_weights_only,
+                         every_n_train_steps=every_n_train_steps, auto_insert_metric_name=False)
+        self.last: Optional[ModelCheckpoint] = None
+        if save_last:
+            self.last = ModelCheckpoint(
+                dirpath=dirpath, filename="last" if not every_n_train_steps else "last-steps", monitor=None,
+                save_top_k=1, save_weights_only=False, every_n_train_steps=every_n_train_steps,
+                enable_version_counter=False)
+
+    @property
+    def last_path(self) -> Optional[str]:
+        """The newest complete checkpoint this callback wrote (empty before the first save)."""
+        return self.last.best_model_path if self.last is not None else None
 
     def setup(self, trainer, pl_module, stage: str) -> None:
-        if self._auto and self.monitor is None:
-            dm = getattr(trainer, "datamodule", None)
+        dm = getattr(trainer, "datamodule", None)
+        if self._auto and getattr(dm, "has_val_set", None) is False:
+            # no validation set: nothing val/... is logged, so there is no best; last.ckpt only
+            self.monitor, self.save_top_k = None, 0
+            log.info("DCPICheckpoint: no validation set, keeping last.ckpt only")
+        elif self._auto and self.monitor is None:
             has_gt = bool(getattr(dm, "val_has_depth_gt", False))
             self.monitor = "val/abs_rel" if has_gt else "val/photometric"
             if self.filename is None:
                 self.filename = "epoch{epoch:03d}-step{step}-" + ("absrel{val/abs_rel:.4f}" if has_gt else "photo{val/photometric:.4f}")
             log.info("DCPICheckpoint monitors %s", self.monitor)
-            # ModelCheckpoint with save_top_k > 0 needs a monitor from here on
         super().setup(trainer, pl_module, stage)
+        if self.last is not None:
+            self.last.setup(trainer, pl_module, stage)
 
-    # Lightning >= 2.6 writes last.ckpt only when a top-k checkpoint is saved at the same step:
-    # after an epoch that is not a new best, last.ckpt would still hold the best state and
-    # `--ckpt_path last` would resume from there. Refresh it at every save point.
-    def on_validation_end(self, trainer, pl_module) -> None:
-        super().on_validation_end(trainer, pl_module)
-        if not self._should_save_on_train_epoch_end(trainer):
-            self._refresh_last(trainer)
+    # the second instance runs on this one's hooks (it is not in the Trainer's callback list,
+    # so that `--trainer.callbacks` and `trainer.checkpoint_callback` see one object)
+    def on_train_start(self, trainer, pl_module) -> None:
+        super().on_train_start(trainer, pl_module)
+        if self.last is not None:
+            self.last.on_train_start(trainer, pl_module)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
+        if self.last is not None:
+            self.last.on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         super().on_train_epoch_end(trainer, pl_module)
-        if self._should_save_on_train_epoch_end(trainer):
-            self._refresh_last(trainer)
+        if self.last is not None:
+            self.last.on_train_epoch_end(trainer, pl_module)
 
-    def _refresh_last(self, trainer) -> None:
-        if self.save_last and not self._should_skip_saving_checkpoint(trainer):
-            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+    def on_validation_end(self, trainer, pl_module) -> None:
+        super().on_validation_end(trainer, pl_module)
+        if self.last is not None:
+            self.last.on_validation_end(trainer, pl_module)
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        if self.last is not None:
+            state["last"] = self.last.state_dict()
+        return state
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        state = dict(state_dict)
+        last = state.pop("last", None)
+        super().load_state_dict(state)
+        if self.last is not None and last is not None:
+            self.last.load_state_dict(last)
+
+
+class TrainingInterrupted(Exception):
+    """Raised after SIGINT/SIGTERM once training has stopped at a step boundary.
+
+    ``checkpoint`` is the complete checkpoint written at that point (None when none could be).
+    """
+
+    def __init__(self, signum: int, checkpoint: Optional[str], step: int, epoch: int) -> None:
+        self.signum, self.checkpoint, self.step, self.epoch = signum, checkpoint, step, epoch
+        name = signal.Signals(signum).name
+        where = f"saved {checkpoint}" if checkpoint else "no checkpoint saved"
+        super().__init__(f"{name} received: training stopped at epoch {epoch}, step {step}; {where}")
+
+
+class GracefulInterrupt(Callback):
+    """SIGINT (Ctrl-C) and SIGTERM during ``fit`` stop training at the end of the current step.
+
+    The first signal is noted; when the running training step has finished, a complete,
+    resumable checkpoint is written (``last.ckpt`` in the checkpoint folder) and
+    :class:`TrainingInterrupted` is raised, which the CLI turns into a "resume with" line and a
+    non-zero exit (128 + signal number). A signal during validation takes effect after the
+    validation. A second signal stops at once (SIGINT: ``KeyboardInterrupt``). Under DDP the
+    ranks agree on the stop (one all-reduce of a flag per step).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.signum: Optional[int] = None
+        self.checkpoint: Optional[str] = None
+        self._previous: dict[int, Any] = {}
+
+    def _handler(self, signum, frame) -> None:
+        if self.signum is not None:  # the second one: stop now
+            self._restore()
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name} received: stopping after this training step and saving a resumable "
+              "checkpoint (send it again to stop at once)", file=sys.stderr, flush=True)
+
+    def _install(self) -> None:
+        if self._previous or threading.current_thread() is not threading.main_thread():
+            return
+        for s in (signal.SIGINT, signal.SIGTERM):
+            self._previous[s] = signal.getsignal(s)
+            signal.signal(s, self._handler)
+
+    def _restore(self) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+        self._previous = {}
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        # a SIGTERM during data preparation or the sanity check went to Lightning's own handler
+        if getattr(trainer, "received_sigterm", False) and self.signum is None:
+            self.signum = signal.SIGTERM
+        self._install()
+
+    def _stop_requested(self, trainer) -> bool:
+        flag = self.signum is not None
+        if trainer.world_size > 1:
+            flag = trainer.strategy.reduce_boolean_decision(flag, all=False)
+            if flag and self.signum is None:
+                self.signum = signal.SIGTERM
+        return flag
+
+    def checkpoint_path(self, trainer) -> Path:
+        for cb in trainer.checkpoint_callbacks:
+            if isinstance(cb, DCPICheckpoint) and cb.last is not None and cb.dirpath:
+                return Path(cb.dirpath) / "last.ckpt"
+        for cb in trainer.checkpoint_callbacks:
+            if getattr(cb, "dirpath", None):
+                return Path(cb.dirpath) / "last.ckpt"
+        return Path(trainer.default_root_dir) / "checkpoints" / "last.ckpt"
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if not self._stop_requested(trainer):
+            return
+        self.stop(trainer)
+
+    def stop(self, trainer) -> None:
+        """Write the resumable checkpoint (unless fast_dev_run) and raise TrainingInterrupted."""
+        self._restore()
+        path = None
+        if not trainer.fast_dev_run and trainer.global_step > 0:
+            path = self.checkpoint_path(trainer)
+            trainer.save_checkpoint(str(path))
+            self.checkpoint = str(path)
+        raise TrainingInterrupted(self.signum or signal.SIGTERM, self.checkpoint, trainer.global_step,
+                                  trainer.current_epoch)
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        self._restore()
+
+    def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
+        self._restore()
+
+    def teardown(self, trainer, pl_module, stage: str) -> None:
+        self._restore()

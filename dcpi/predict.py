@@ -35,9 +35,20 @@ def _to_tensor(bgr: np.ndarray, height: int, width: int) -> torch.Tensor:
     return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
 
 
+def _warn_if_small(name: str, h: int, w: int, height: int, width: int) -> None:
+    if h < height or w < width:
+        log.warning("%s is %dx%d (HxW), smaller than the network input %dx%d: it is upscaled, and the depth is "
+                    "computed from interpolated pixels", name, h, w, height, width)
+
+
 class ImageFilesDataset(Dataset):
-    def __init__(self, files: list[Path], height: int, width: int) -> None:
+    """Images read with OpenCV and resized to the network input; ``names`` are the output names
+    (default: the file stems)."""
+
+    def __init__(self, files: list[Path], height: int, width: int, names: Optional[list[str]] = None) -> None:
         self.files, self.height, self.width = files, height, width
+        self.names = list(names) if names is not None else [f.stem for f in files]
+        self._warned: set[int] = set()
 
     def __len__(self) -> int:
         return len(self.files)
@@ -47,7 +58,10 @@ class ImageFilesDataset(Dataset):
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise MediaError(f"cannot read image {path}")
-        return {"image": _to_tensor(bgr, self.height, self.width), "name": path.stem,
+        if i not in self._warned:
+            self._warned.add(i)
+            _warn_if_small(str(path), bgr.shape[0], bgr.shape[1], self.height, self.width)
+        return {"image": _to_tensor(bgr, self.height, self.width), "name": self.names[i],
                 "orig_size": torch.tensor(bgr.shape[:2]), "index": i}
 
 
@@ -68,6 +82,8 @@ class VideoDataset(IterableDataset):
                 ok, bgr = cap.read()
                 if not ok:
                     break
+                if i == 0:
+                    _warn_if_small(f"video {self.path}", bgr.shape[0], bgr.shape[1], self.height, self.width)
                 yield {"image": _to_tensor(bgr, self.height, self.width), "name": f"{self.path.stem}_{i:06d}",
                        "orig_size": torch.tensor(bgr.shape[:2]), "index": i}
                 i += 1
@@ -75,6 +91,71 @@ class VideoDataset(IterableDataset):
             cap.release()
         if i == 0:
             raise MediaError(f"video {self.path} has no readable frame")
+
+
+def resolve_input(input: str | Path) -> tuple[str, list[Path]]:
+    """Check a prediction input without reading any pixel: ``("video", [file])`` or
+    ``("images", sorted image files)``. Raises :class:`MediaError` naming the path."""
+    p = Path(input)
+    if not p.exists():
+        raise MediaError(f"prediction input {p} does not exist")
+    if p.is_dir():
+        files = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_EXTS)
+        if not files:
+            raise MediaError(f"folder {p} holds no image ({', '.join(sorted(IMAGE_EXTS))})")
+        return "images", files
+    if p.suffix.lower() in IMAGE_EXTS:
+        return "images", [p]
+    if p.suffix.lower() in VIDEO_EXTS:
+        cap = cv2.VideoCapture(str(p))
+        ok = cap.isOpened()
+        cap.release()
+        if not ok:
+            raise MediaError(f"cannot open video {p}")
+        return "video", [p]
+    raise MediaError(f"unsupported prediction input {p}: expected an image ({', '.join(sorted(IMAGE_EXTS))}), "
+                     f"a folder of images or a video ({', '.join(sorted(VIDEO_EXTS))})")
+
+
+def output_names(files: list[Path]) -> list[str]:
+    """One output name per input image: its stem, or ``<stem>_<ext>`` for the files whose stems
+    collide (``frame.jpg`` and ``frame.png`` -> ``frame_jpg``, ``frame_png``), so that no two
+    inputs share an output file. Comparison ignores case (case-insensitive file systems)."""
+    counts: dict[str, int] = {}
+    for f in files:
+        counts[f.stem.lower()] = counts.get(f.stem.lower(), 0) + 1
+    names = [f"{f.stem}_{f.suffix.lstrip('.')}" if counts[f.stem.lower()] > 1 else f.stem for f in files]
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:  # still equal (frame.JPG, frame.jpg): number them
+        k = n.lower()
+        seen[k] = seen.get(k, 0) + 1
+        out.append(n if seen[k] == 1 else f"{n}_{seen[k]}")
+    return out
+
+
+def plan_outputs(input: str | Path, output_dir: str | Path, save_npy: bool = True, save_png: bool = True,
+                 video: bool = True) -> tuple[str, list[Path], list[str]]:
+    """Validate the input and the output folder before any model is loaded.
+
+    Returns ``(kind, files, names)``. Raises :class:`MediaError` when the output is a file, or
+    when any output would replace an input file."""
+    kind, files = resolve_input(input)
+    out = Path(output_dir)
+    if out.exists() and not out.is_dir():
+        raise MediaError(f"--output {out} is a file; predict writes its depth maps into a folder")
+    if kind == "video":
+        names = []
+        planned = [out / f"{files[0].stem}_depth.mp4"] if video else []
+    else:
+        names = output_names(files)
+        planned = [out / f"{n}{ext}" for n in names for ext, on in ((".npy", save_npy), (".png", save_png)) if on]
+    inputs = {f.resolve() for f in files}
+    for path in planned:
+        if path.resolve() in inputs:
+            raise MediaError(f"the output {path} would overwrite the input {path}; choose an --output folder "
+                             f"other than the input's")
+    return kind, files, names
 
 
 class MediaDataModule(L.LightningDataModule):
@@ -95,21 +176,12 @@ class MediaDataModule(L.LightningDataModule):
         self.fps = 10.0
 
     def setup(self, stage: Optional[str] = None) -> None:
-        p = self.input
-        if not p.exists():
-            raise MediaError(f"prediction input {p} does not exist")
-        if p.is_dir():
-            files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_EXTS)
-            if not files:
-                raise MediaError(f"folder {p} holds no image ({', '.join(sorted(IMAGE_EXTS))})")
-            self.dataset = ImageFilesDataset(files, self.height, self.width)
-        elif p.suffix.lower() in IMAGE_EXTS:
-            self.dataset = ImageFilesDataset([p], self.height, self.width)
-        elif p.suffix.lower() in VIDEO_EXTS:
-            self.dataset = VideoDataset(p, self.height, self.width)
+        kind, files = resolve_input(self.input)
+        if kind == "video":
+            self.dataset = VideoDataset(files[0], self.height, self.width)
             self.is_video, self.fps = True, self.dataset.fps
         else:
-            raise MediaError(f"unsupported prediction input {p}: expected an image, a folder or a video")
+            self.dataset = ImageFilesDataset(files, self.height, self.width, names=output_names(files))
 
     def predict_dataloader(self) -> DataLoader:
         workers = 0 if self.is_video else self.num_workers
@@ -165,3 +237,33 @@ class DepthWriter(BasePredictionWriter):
             self._writer.release()
             self._writer = None
         log.info("wrote %d depth maps to %s", self.count, self.output_dir)
+
+
+class StackWriter(BasePredictionWriter):
+    """Collects the predicted depth of every sample and writes one float32 ``(N,H,W)`` ``.npy``
+    in dataset order (the array ``cli.py score --kind depth`` reads).
+
+    Used by ``cli.py predict`` on a DataModule's test set (``--stack PATH``)."""
+
+    def __init__(self, path: str) -> None:
+        super().__init__(write_interval="batch")
+        self.path = Path(path)
+        self._parts: list[tuple[int, np.ndarray]] = []
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx=0):
+        depth = prediction.detach().float().cpu().numpy()
+        if depth.ndim == 4:
+            depth = depth[:, 0]
+        idx = batch.get("index") if isinstance(batch, dict) else None
+        for b in range(depth.shape[0]):
+            i = int(idx[b]) if idx is not None else len(self._parts)
+            self._parts.append((i, depth[b].astype(np.float32)))
+
+    def on_predict_end(self, trainer, pl_module) -> None:
+        if not self._parts or trainer.fast_dev_run:
+            return
+        self._parts.sort(key=lambda t: t[0])
+        arr = np.stack([d for _, d in self._parts])
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(self.path, arr)
+        print(f"wrote {self.path}: depth (N,H,W) = {tuple(arr.shape)} float32, in test-set order")

@@ -46,6 +46,8 @@ def test_fit_validate_test_predict_fast_dev_run_every_backbone(backbone, tiny_ro
                                           "--trainer.fast_dev_run", "1"]
     for sub in ("fit", "validate", "test", "predict"):
         assert cli.main([sub, *args]) == 0
+    # fast_dev_run writes nothing: no checkpoint, no config, no report, no event file
+    assert list(tmp_path.rglob("*")) == []
 
 
 @pytest.fixture(scope="module")
@@ -121,8 +123,11 @@ def test_predict_on_folder_and_video(trained, tmp_path):
     while cap.read()[0]:
         n += 1
     assert n == 3
+    # a missing input is one line on stderr and a non-zero exit (the full trace with --traceback)
+    assert cli.main(["predict", "--config", str(cfg), "--input", str(tmp_path / "missing"), "--output", str(vout)]) == 2
     with pytest.raises(ValueError, match="does not exist"):
-        cli.main(["predict", "--config", str(cfg), "--input", str(tmp_path / "missing"), "--output", str(vout)])
+        cli.main(["predict", "--config", str(cfg), "--input", str(tmp_path / "missing"), "--output", str(vout),
+                  "--traceback"])
 
 
 def test_onnx_export_parity(trained, tmp_path):
