@@ -220,20 +220,34 @@ def _run_dir_of(ckpt: Path) -> Optional[Path]:
 
 
 class _GuardedCheckpointIO(CheckpointIO):
-    """Wraps the strategy's CheckpointIO: a failed write (full disk, permissions) becomes a
-    CheckpointError naming the file. Lightning writes atomically, so a previous file at that
-    path is left as it was."""
+    """Wraps the strategy's CheckpointIO: a local checkpoint is written to ``<path>.partial`` in
+    its own folder and then renamed over ``<path>`` (atomic on one file system), so a failed write
+    (a full disk, permissions) leaves no truncated ``.ckpt`` and any previous file at that path
+    as it was; the failure becomes a CheckpointError naming the file. (Lightning's own write goes
+    through a temporary file in the system temp folder, whose final move to another device can
+    leave a truncated file.)"""
 
     def __init__(self, inner: CheckpointIO) -> None:
         self.inner = inner
 
     def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
+        local = "://" not in str(path)
+        target = Path(path)
+        partial = target.with_name(target.name + ".partial") if local else None
         try:
-            self.inner.save_checkpoint(checkpoint, path, storage_options=storage_options)
+            if local:
+                self.inner.save_checkpoint(checkpoint, partial, storage_options=storage_options)
+                os.replace(partial, target)
+            else:
+                self.inner.save_checkpoint(checkpoint, path, storage_options=storage_options)
         except OSError as e:
+            if partial is not None:
+                with contextlib.suppress(OSError):
+                    partial.unlink()
             why = "no space left on device" if e.errno == errno.ENOSPC else (e.strerror or str(e))
-            raise CheckpointError(f"cannot write the checkpoint {path}: {why} (a previous file at that path is "
-                                  "unchanged; free space or point the logger's save_dir elsewhere)") from e
+            raise CheckpointError(f"cannot write the checkpoint {path}: {why} (nothing was written there; a previous "
+                                  "file at that path is unchanged; free space or point the logger's save_dir "
+                                  "elsewhere)") from e
 
     def load_checkpoint(self, path, map_location=None, **kwargs):
         return self.inner.load_checkpoint(path, map_location=map_location, **kwargs)
@@ -458,6 +472,13 @@ class DCPICLI(LightningCLI):
         run = _run_dir_of(ckpt)
         if run is None or _typed_keys(self.argv, "trainer.logger") or _typed_keys(self.argv, "trainer.default_root_dir"):
             return
+        # the run folder spelled as fit spelled it (its ModelCheckpoint state holds that dirpath):
+        # Lightning compares the two as strings and warns "dirpath has changed" otherwise
+        for state in (self._ckpt.get("callbacks") or {}).values():
+            stored = state.get("dirpath") if isinstance(state, dict) else None
+            if stored and Path(stored).resolve() == (run / "checkpoints").resolve():
+                run = Path(stored).parent
+                break
         logger = cfg.get("trainer.logger")
         if not (isinstance(logger, Namespace) and isinstance(logger.get("init_args"), Namespace)):
             return
@@ -758,7 +779,8 @@ def _resume_line(argv: Sequence[str], exc: TrainingInterrupted) -> Optional[str]
     run = _run_dir_of(Path(exc.checkpoint))
     if run is not None:
         args += ["--trainer.logger.init_args.version", run.name]
-    return "python cli.py " + shlex.join(args)
+    prog = sys.argv[0] if sys.argv and sys.argv[0].endswith("cli.py") else "cli.py"
+    return f"python {shlex.quote(prog)} " + shlex.join(args)
 
 
 def _dispatch(argv: list[str]) -> int:

@@ -1,7 +1,8 @@
 # KITTI raw, Eigen split: train on eigen_zhou, test on eigen (697 images, Garg crop, 80 m).
 # Set data_root to the KITTI raw root (<date>/<drive>_sync/...) and the split folders to the
 # monodepth2/DCPI split files (e.g. shared/data/splits/eigen_zhou and .../eigen).
-# Test GT: `python cli.py export-gt ...` writes gt_depths.npz; or leave gt auto (velodyne).
+# Test GT: `python cli.py export-gt --data-root KITTI_RAW --split-file splits/eigen/test_files.txt --out gt_depths.npz`
+# writes gt_depths.npz; or leave gt auto (velodyne).
 seed_everything: 0
 trainer:
   accelerator: auto

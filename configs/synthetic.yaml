@@ -1,7 +1,9 @@
 # The CPU default: the procedural synthetic driving set (generated on first use), ResNet18
 # without ImageNet weights, OpenCV DIS flow with the trainable refiner (BSCA).
-# `python cli.py fit --config configs/synthetic.yaml` then
-# `python cli.py test --config configs/synthetic.yaml --ckpt_path best` print the test table.
+# `python cli.py fit --config configs/synthetic.yaml` trains and prints the test table at the end
+# (test_after_fit). `python cli.py test --config configs/synthetic.yaml --ckpt_path best` tests the
+# best checkpoint of the newest run again (reports in logs/synthetic/version_N/test/).
+# Output redirected to a log: one progress line every log_every_n_steps steps.
 seed_everything: 0
 test_after_fit: true
 trainer:
