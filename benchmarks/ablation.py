@@ -32,7 +32,10 @@ what the CPG losses can do from what a given prior lets them do.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -42,7 +45,9 @@ import torch
 
 from dcpi.data import SyntheticDataModule
 from dcpi.eval.evaluate import DepthEvaluator
+from dcpi.eval.stats import Interval, paired_bootstrap
 from dcpi.models import PoseNet, create_depth_net, create_flow_net
+from dcpi.losses import dpc_start_epoch
 from dcpi.models.common import disp_to_depth
 from dcpi.module import DCPIDepth
 
@@ -80,7 +85,7 @@ def build(switches: dict, seed: int, overrides: dict | None = None, prior: str =
     L.seed_everything(seed, workers=True)
     # in this order (depth, pose, flow) the initial weights do not depend on the prior
     depth_net, pose_net = create_depth_net("resnet18", pretrained=False), PoseNet(pretrained=False)
-    flow_net = OracleFlow() if prior == "gt" else create_flow_net("opencv_dis", refine=True)
+    flow_net = {"gt": OracleFlow, "none": lambda: None}.get(prior, lambda: create_flow_net("opencv_dis", refine=True))()
     return DCPIDepth(depth_net, pose_net, flow_net, log_images_every_n_steps=0, **switches, **(overrides or {}))
 
 
@@ -124,14 +129,24 @@ def _parse_set(items: list[str]) -> dict:
 
 
 @torch.no_grad()
-def evaluate(model: DCPIDepth, dm: SyntheticDataModule) -> dict:
+def evaluate(model: DCPIDepth, dm: SyntheticDataModule, per_image: bool = False) -> dict:
+    """Test-scene scores (full image, static, dynamic). With ``per_image`` the result also has
+    ``per_image`` {region: {metric: [score of each test image, NaN where the region is empty]}}
+    in test-set order, for paired statistics."""
+    was_training = model.training
     model.eval()
     ev = DepthEvaluator("synthetic", pred_kind="disp")
     for batch in dm.test_dataloader():
         disp = model.depth_net(batch["image"])[0]
         scaled, _ = disp_to_depth(disp, model.hparams.min_depth, model.hparams.max_depth)
         ev.update(scaled, batch)
-    return ev.compute()
+    res = ev.compute()
+    if per_image:
+        recs = sorted(ev.records, key=lambda r: r.index)
+        res["per_image"] = {region: {m: [float(r.metrics.get(region, {}).get(m, float("nan"))) for r in recs]
+                                     for m in METRICS} for region in ("all", "static", "dynamic")}
+    model.train(was_training)
+    return res
 
 
 @torch.no_grad()
@@ -179,8 +194,354 @@ def table(results: dict) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+
+# ============================================================================================
+# The staged protocol: Stage A (PCG only, shared by every row, cached), then Stage B per row
+# ============================================================================================
+FAMILIES = {
+    "pcg": {},  # Monodepth2-style PCG stream only
+    "pcg+normal": {"normal_weight": 0.01},  # SC-DepthV3-style: + normal loss on pseudo depth (the paper's Table V)
+}
+STAGE_A_VERSION = 1  # bump when Stage A's training code changes meaning (invalidates the cache)
+
+
+def _data_fingerprint(root: str | Path) -> str:
+    meta = Path(root) / "meta.json"
+    if not meta.exists():
+        raise SystemExit(f"{meta} not found: generate the synthetic set first (python -m dcpi.data.synthetic --out {root})")
+    return hashlib.sha1(meta.read_bytes()).hexdigest()[:12]
+
+
+def config_key(cfg: dict) -> str:
+    """A short stable hash of a JSON-able configuration (key order does not matter)."""
+    return hashlib.sha1(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def stage_a_config(args, family: str, seed: int, data_fp: str) -> dict:
+    return {"version": STAGE_A_VERSION, "family": family, "family_args": FAMILIES[family], "seed": seed,
+            "steps": args.a_steps, "epochs": args.a_epochs, "batch_size": args.batch_size, "lr": args.lr,
+            "overrides": _parse_set(args.set), "data": data_fp}
+
+
+def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
+    return {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "epochs": args.b_epochs,
+            "batch_size": args.batch_size, "lr": args.lr, "seed": seed, "overrides": _parse_set(args.set)}
+
+
+class Budget:
+    """Wall-clock budget: ``exhausted()`` is checked between units of work, never inside one."""
+
+    def __init__(self, minutes: float | None) -> None:
+        self.minutes, self.t0 = minutes, time.perf_counter()
+
+    def exhausted(self) -> bool:
+        return self.minutes is not None and (time.perf_counter() - self.t0) / 60.0 >= self.minutes
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    """Write atomically (a run killed mid-write leaves no half file that would count as done)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def _load_done(path: Path, key: str) -> dict | None:
+    """A finished unit's record, if it was written under the same configuration key."""
+    if not path.exists():
+        return None
+    rec = json.loads(path.read_text())
+    return rec if rec.get("key") == key else None
+
+
+class Curve(L.Callback):
+    """Stage A's learning curve: test-scene static/full Abs Rel after every epoch."""
+
+    def __init__(self, dm: SyntheticDataModule) -> None:
+        self.dm, self.rows = dm, []
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        r = evaluate(pl_module, self.dm)["regions"]
+        self.rows.append({"step": int(trainer.global_step), "abs_rel_all": r["all"]["abs_rel"],
+                          "abs_rel_static": r["static"]["abs_rel"], "a1_static": r["static"]["a1"]})
+        print(f"  stage A step {trainer.global_step}: static Abs Rel {r['static']['abs_rel']:.4f}", flush=True)
+
+
+def _trainer(epochs: int, steps: int, callbacks: list) -> L.Trainer:
+    return L.Trainer(accelerator="cpu", devices=1, max_epochs=epochs, limit_train_batches=max(1, steps // epochs),
+                     limit_val_batches=0, logger=False, enable_checkpointing=False, callbacks=callbacks,
+                     enable_progress_bar=False, enable_model_summary=False, deterministic=False)
+
+
+def run_stage_a(args, dm, family: str, seed: int, cfg: dict, key: str, cache_dir: Path) -> dict:
+    """Train (or load from the cache) the PCG-only weights that every row of (family, seed) starts from."""
+    ckpt, rec_path = cache_dir / f"stageA-{key}.pt", cache_dir / f"stageA-{key}.json"
+    rec = _load_done(rec_path, key)
+    if rec is not None and ckpt.exists():
+        print(f"[stage A {family} seed {seed}] cached ({ckpt})", flush=True)
+        return rec
+    t0 = time.perf_counter()
+    model = build(dict(cgdc=False, dpc=False, bsca=False), seed, {**FAMILIES[family], **cfg["overrides"], "lr": args.lr},
+                  prior="none")
+    curve = Curve(dm)
+    _trainer(args.a_epochs, args.a_steps, [curve]).fit(model, datamodule=dm)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    torch.save({"depth_net": model.depth_net.state_dict(), "pose_net": model.pose_net.state_dict(), "config": cfg},
+               ckpt.with_suffix(".tmp"))
+    os.replace(ckpt.with_suffix(".tmp"), ckpt)
+    rec = {"key": key, "config": cfg, "curve": curve.rows, "wall_s": time.perf_counter() - t0}
+    _write_json(rec_path, rec)
+    return rec
+
+
+def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: Path) -> dict:
+    """Stage B of one row: Stage A's weights, then ``b_steps`` with the row's switches."""
+    cfg = row_config(args, family, row, seed, a_key)
+    t0 = time.perf_counter()
+    sw = ROWS[row]
+    prior = "none" if not any(sw.values()) else args.prior
+    # Stage A was the warm-up: the CPG stream (and DPC) are on from Stage B's first step
+    model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], "lr": args.lr, "cpg_warmup_epochs": 0,
+                             "dpc_start_epoch": 0}, prior=prior)
+    state = torch.load(cache_dir / f"stageA-{a_key}.pt", weights_only=True)
+    model.depth_net.load_state_dict(state["depth_net"])
+    model.pose_net.load_state_dict(state["pose_net"])
+    log = ScheduleLog()
+    callbacks = [log, OracleFeed()] if prior == "gt" else [log]
+    _trainer(args.b_epochs, args.b_steps, callbacks).fit(model, datamodule=dm)
+    res = evaluate(model, dm, per_image=True)
+    grid = None
+    if args.grids:
+        grid = str(save_row_grid(model, dm, Path(args.results_dir) / family / f"{row.replace(' ', '_')}-seed{seed}.png"))
+    return {"key": config_key(cfg), "config": cfg, "regions": res["regions"], "per_image": res["per_image"],
+            "schedule": log.epochs, "wall_s": time.perf_counter() - t0, "grid": grid}
+
+
+@torch.no_grad()
+def save_row_grid(model: DCPIDepth, dm: SyntheticDataModule, path: Path, n: int = 3) -> Path:
+    """For ``n`` validation frames: image | predicted depth | D^G (triangulated from the row's
+    flow, or the DIS prior for PCG-only rows, and the PoseNet's pose) | |D - D_gt| / D_gt."""
+    import cv2
+
+    from dcpi import geometry as geo
+    from dcpi.eval.report import colorize
+
+    model.eval()
+    flow_net = model.flow_net if model.flow_net is not None else create_flow_net("opencv_dis", refine=False)
+    batch = next(iter(dm.val_dataloader()))
+    frames, K, gt = batch["frames"][:n], batch["K"][:n], batch["depth_gt"][:n]
+    ids = [int(i) for i in batch["frame_ids"][0].tolist()]
+    ti, si = ids.index(0), ids.index(1)
+    depth = model(frames[:, ti])
+    T = model.pose_net.pose(frames[:, ti], frames[:, si], 1)
+    dg, dg_valid = geo.triangulate_depth(flow_net(frames[:, ti], frames[:, si]), K, T)
+    rows = []
+    for b in range(frames.shape[0]):
+        g = gt[b, 0].numpy()
+        ok = g < 100
+        scale = float(np.median(g[ok]) / np.median(depth[b, 0].numpy()[ok]))
+        d, dgb = depth[b, 0].numpy() * scale, dg[b, 0].numpy() * scale
+        lo, hi = 1.0 / 100.0, 1.0 / max(float(np.percentile(g[ok], 2)), 0.1)
+        err = np.abs(d - g) / g
+        img = (frames[b, ti].permute(1, 2, 0).numpy()[:, :, ::-1] * 255).clip(0, 255).astype(np.uint8)
+        rows.append(np.concatenate([img, colorize(1 / d, None, lo, hi),
+                                    colorize(1 / np.maximum(dgb, 1e-3), dg_valid[b, 0].numpy(), lo, hi),
+                                    colorize(err, ok, 0.0, 0.5)], 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.concatenate(rows, 0)):
+        raise OSError(f"could not write {path}")
+    return path
+
+
+def _diff(rows: dict, a: str, b: str, region: str, metric: str, seeds: list[int]) -> Interval | None:
+    """Paired bootstrap of row a minus row b over test images (per image: the mean over the
+    seeds both rows have)."""
+    common = [s for s in seeds if s in rows.get(a, {}) and s in rows.get(b, {})]
+    if not common:
+        return None
+    da = np.mean([rows[a][s]["per_image"][region][metric] for s in common], 0)
+    db = np.mean([rows[b][s]["per_image"][region][metric] for s in common], 0)
+    try:
+        return paired_bootstrap(da, db)
+    except ValueError:
+        return None
+
+
+def _iv(iv: Interval | None) -> dict | None:
+    return None if iv is None else {"mean": iv.mean, "lo": iv.lo, "hi": iv.hi, "n": iv.n, "excludes_zero": iv.excludes_zero}
+
+
+def claims(rows: dict, seeds: list[int]) -> dict:
+    """The paper's three Table V claims, each judged by paired 95 % intervals (lower Abs Rel,
+    SqRel, RMSE, RMSE log and higher delta1 are better)."""
+    out: dict = {}
+    per_metric = {m: _diff(rows, "full", "baseline", "all", m, seeds) for m in METRICS}
+    better = {m: iv is not None and (iv.hi < 0 if m != "a1" else iv.lo > 0) for m, iv in per_metric.items()}
+    out["full_beats_baseline_on_every_metric"] = {"holds": all(better.values()) and bool(better),
+                                                  "intervals": {m: _iv(v) for m, v in per_metric.items()}}
+    cg = _diff(rows, "+CGDC", "+DPC", "all", "abs_rel", seeds)  # negative: CGDC's gain is the larger
+    out["cgdc_largest_single_gain"] = {"holds": cg is not None and cg.hi < 0, "cgdc_minus_dpc": _iv(cg),
+                                       "cgdc_vs_baseline": _iv(_diff(rows, "+CGDC", "baseline", "all", "abs_rel", seeds)),
+                                       "dpc_vs_baseline": _iv(_diff(rows, "+DPC", "baseline", "all", "abs_rel", seeds))}
+    dyn = _diff(rows, "no BSCA", "full", "dynamic", "abs_rel", seeds)
+    sta = _diff(rows, "no BSCA", "full", "static", "abs_rel", seeds)
+    holds = dyn is not None and sta is not None and dyn.lo > 0 and dyn.mean > sta.mean
+    out["removing_bsca_hurts_dynamic_most"] = {"holds": holds, "dynamic": _iv(dyn), "static": _iv(sta)}
+    return out
+
+
+def write_curve(curve: list[dict], path: Path) -> None:
+    """The learning curve as CSV and as a PNG plot (OpenCV: no plotting dependency)."""
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keys = ["step", "abs_rel_all", "abs_rel_static", "a1_static"]
+    path.with_suffix(".csv").write_text(",".join(keys) + "\n" + "".join(
+        ",".join(f"{r[k]}" for k in keys) + "\n" for r in curve))
+    W, H, m = 640, 360, 50
+    img = np.full((H, W, 3), 255, np.uint8)
+    steps = [r["step"] for r in curve] or [0]
+    smax, ymax = max(max(steps), 1), 1.0
+    cv2.rectangle(img, (m, m // 2), (W - m // 2, H - m), (0, 0, 0), 1)
+    for y in (0.2, 0.4, 0.6, 0.8):
+        py = int(H - m - y / ymax * (H - 1.5 * m))
+        cv2.line(img, (m, py), (W - m // 2, py), (220, 220, 220), 1)
+        cv2.putText(img, f"{y:.1f}", (8, py + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    for key, colour in (("abs_rel_static", (200, 60, 0)), ("abs_rel_all", (0, 120, 220))):
+        pts = np.array([[int(m + r["step"] / smax * (W - 1.5 * m)), int(H - m - min(r[key], ymax) / ymax * (H - 1.5 * m))]
+                        for r in curve], np.int32)
+        if len(pts):
+            cv2.polylines(img, [pts], False, colour, 2)
+    cv2.putText(img, f"Abs Rel vs step (0..{smax}); blue: full image, orange: static", (m, H - 15),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    if not cv2.imwrite(str(path.with_suffix(".png")), img):
+        raise OSError(f"could not write {path.with_suffix('.png')}")
+
+
+def staged_table(family: str, rows: dict, seeds: list[int]) -> str:
+    head = f"| {family}: row | seeds | region | " + " | ".join(METRICS) + " | Abs Rel vs baseline (95% CI) |\n"
+    head += "|---|---|---|" + "---|" * (len(METRICS) + 1) + "\n"
+    lines = []
+    for row, by_seed in rows.items():
+        ss = sorted(by_seed)
+        for region in ("all", "static", "dynamic"):
+            vals = {m: [by_seed[s]["regions"][region][m] for s in ss if region in by_seed[s]["regions"]] for m in METRICS}
+            if not vals["abs_rel"]:
+                continue
+            cell = lambda v: f"{np.mean(v):.4f}" + (f" ±{np.std(v):.4f}" if len(v) > 1 else "")  # noqa: E731
+            iv = _diff(rows, row, "baseline", region, "abs_rel", seeds) if row != "baseline" else None
+            ci = "-" if iv is None else f"{iv.mean:+.4f} [{iv.lo:+.4f}, {iv.hi:+.4f}]"
+            lines.append(f"| {row} | {','.join(map(str, ss))} | {region} | " + " | ".join(cell(vals[m]) for m in METRICS)
+                         + f" | {ci} |")
+    return head + "\n".join(lines) + "\n"
+
+
+def main_staged(argv) -> int:
+    ap = argparse.ArgumentParser(description="Staged Table V ablation (see the module docstring)")
+    ap.add_argument("--protocol", choices=["staged"], default="staged")
+    ap.add_argument("--data-root", default="data_cache/synthetic")
+    ap.add_argument("--families", nargs="+", choices=list(FAMILIES), default=["pcg"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--seeded-rows", nargs="*", default=["baseline", "full"],
+                    help="rows run with every seed; the other rows use the first seed only")
+    ap.add_argument("--rows", nargs="*", default=list(ROWS))
+    ap.add_argument("--a-steps", type=int, default=800)
+    ap.add_argument("--a-epochs", type=int, default=8, help="Stage A's steps in this many epochs (one curve point each)")
+    ap.add_argument("--b-steps", type=int, default=200)
+    ap.add_argument("--b-epochs", type=int, default=2)
+    ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--prior", choices=["dis", "gt"], default="dis")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--budget-minutes", type=float, default=None,
+                    help="stop cleanly before the next unit (Stage A or a row) once this much time has passed")
+    ap.add_argument("--grids", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--cache-dir", default="data_cache/ablation", help="Stage A weights (large; not committed)")
+    ap.add_argument("--results-dir", default="benchmarks/results/ablation_staged", help="one JSON per finished row")
+    ap.add_argument("--out", default="benchmarks/results/ablation_staged.json")
+    args = ap.parse_args(argv)
+    for r in args.rows:
+        if r not in ROWS:
+            raise SystemExit(f"--rows: unknown row {r!r}; choose from {list(ROWS)}")
+    if "baseline" not in args.rows:
+        raise SystemExit("--rows must include baseline (every interval is against it)")
+    _parse_set(args.set)
+    budget, t0 = Budget(args.budget_minutes), time.perf_counter()
+    data_fp = _data_fingerprint(args.data_root)
+    cache_dir, results_dir = Path(args.cache_dir), Path(args.results_dir)
+    report: dict = {"args": vars(args), "families": {}, "complete": True}
+    stopped = None
+    for family in args.families:
+        dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=1,
+                                 pseudo_depth="leres_depth" if FAMILIES[family].get("normal_weight") else None)
+        if FAMILIES[family].get("normal_weight"):
+            from dcpi.data.pseudo_depth import write_pseudo_depth
+
+            write_pseudo_depth(args.data_root)
+        dm.prepare_data()
+        dm.setup("fit")
+        dm.setup("test")
+        fam: dict = {"stage_a": {}, "rows": {}}
+        report["families"][family] = fam
+        for seed in args.seeds:
+            a_cfg = stage_a_config(args, family, seed, data_fp)
+            a_key = config_key(a_cfg)
+            for row in args.rows:
+                if seed != args.seeds[0] and row not in args.seeded_rows:
+                    continue
+                path = results_dir / family / f"{row.replace(' ', '_')}-seed{seed}.json"
+                done = _load_done(path, config_key(row_config(args, family, row, seed, a_key)))
+                if done is None:
+                    if budget.exhausted():
+                        stopped = f"{family} / {row} / seed {seed}"
+                        break
+                    if seed not in fam["stage_a"]:
+                        fam["stage_a"][seed] = run_stage_a(args, dm, family, seed, a_cfg, a_key, cache_dir)
+                        if budget.exhausted():
+                            stopped = f"{family} / {row} / seed {seed}"
+                            break
+                    done = run_row(args, dm, family, row, seed, a_key, cache_dir)
+                    _write_json(path, done)  # at once: a rerun skips it
+                    a = done["regions"]["static"]["abs_rel"]
+                    print(f"[{family} {row} seed {seed}] {done['wall_s']:.0f}s static Abs Rel {a:.4f}", flush=True)
+                else:
+                    print(f"[{family} {row} seed {seed}] done earlier ({path})", flush=True)
+                fam["rows"].setdefault(row, {})[seed] = done
+            if stopped:
+                break
+            if seed not in fam["stage_a"]:
+                rec = _load_done(cache_dir / f"stageA-{a_key}.json", a_key)
+                if rec is not None:
+                    fam["stage_a"][seed] = rec
+        for seed, rec in fam["stage_a"].items():
+            write_curve(rec["curve"], results_dir / family / f"stageA-curve-seed{seed}")
+        fam["claims"] = claims(fam["rows"], args.seeds)
+        fam["table"] = staged_table(family, fam["rows"], args.seeds)
+        print(fam["table"], flush=True)
+        if stopped:
+            break
+    if stopped:
+        report["complete"] = False
+        report["stopped_before"] = stopped
+        print(f"budget of {args.budget_minutes} min reached: stopped before {stopped}. Finished rows are in "
+              f"{results_dir}; rerun the same command to continue.", flush=True)
+    report["wall_s_this_run"] = time.perf_counter() - t0
+    slim = json.loads(json.dumps(report, default=float))
+    for fam in slim["families"].values():  # per-image scores stay in the per-row files
+        for by_seed in fam["rows"].values():
+            for rec in by_seed.values():
+                rec.pop("per_image", None)
+    _write_json(Path(args.out), slim)
+    return 0
+
+
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--protocol" in argv and argv[argv.index("--protocol") + 1:argv.index("--protocol") + 2] == ["staged"]:
+        return main_staged(argv)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--protocol", choices=["scratch", "staged"], default="scratch",
+                    help="scratch: every row from random weights; staged: see main_staged")
     ap.add_argument("--data-root", default="data_cache/synthetic")
     ap.add_argument("--steps", type=int, default=400, help="training steps per row")
     ap.add_argument("--epochs", type=int, default=8, help="the step budget is split into this many epochs "
@@ -220,7 +581,7 @@ def main(argv=None) -> int:
     prior = "GT flow as the prior (oracle)" if args.prior == "gt" else "DIS prior + refiner"
     md = (f"Synthetic ablation (Table V style): ResNet18 + PoseNet from scratch, {prior}, "
           f"{per_epoch * args.epochs} steps x batch {args.batch_size}, {args.epochs} epochs "
-          f"(CPG off in epoch 0, DPC from epoch {int(2 / 3 * args.epochs)}), seed {args.seed}"
+          f"(CPG off in epoch 0, DPC from epoch {dpc_start_epoch(args.epochs)}), seed {args.seed}"
           + (f", overrides {overrides}" if overrides else "") + ".\n\n" + table(results))
     if args.diagnose:
         diag = diagnose(dm)

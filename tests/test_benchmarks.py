@@ -30,7 +30,7 @@ def tiny_set(tmp_path_factory):
 def test_ablation_script_end_to_end(tiny_set, tmp_path):
     abl = _load("ablation")
     out = tmp_path / "abl.md"
-    assert abl.main(["--data-root", str(tiny_set), "--steps", "2", "--epochs", "2", "--batch-size", "2",
+    assert abl.main(["--data-root", str(tiny_set), "--steps", "4", "--epochs", "4", "--batch-size", "2",
                      "--rows", "baseline", "full", "--diagnose", "--set", "derotation=homography",
                      "--out", str(out)]) == 0
     md = out.read_text()
@@ -39,11 +39,11 @@ def test_ablation_script_end_to_end(tiny_set, tmp_path):
             assert f"| {row} | {region} |" in md
     assert "overrides {'derotation': 'homography'}" in md
     res = json.loads(out.with_suffix(".json").read_text())
-    # the schedule: CPG off in epoch 0, on in epoch 1 (DPC from int(2/3 * 2) = 1); the baseline's
-    # CPG terms are exactly 0 throughout
+    # the schedule: CPG off in epoch 0, on from epoch 1, DPC from the first epoch > 2/3 * 4 (the
+    # release's rule: epoch 3); the baseline's CPG terms are exactly 0 throughout
     full, base = res["schedules"]["full"], res["schedules"]["baseline"]
-    assert [(e["cpg_on"], e["dpc_on"]) for e in full] == [(False, False), (True, True)]
-    assert full[0]["cgdc"] == 0 and full[1]["cgdc"] > 0 and full[1]["bsca"] > 0
+    assert [(e["cpg_on"], e["dpc_on"]) for e in full] == [(False, False), (True, False), (True, False), (True, True)]
+    assert full[0]["cgdc"] == 0 and full[1]["cgdc"] > 0 and full[1]["bsca"] > 0 and full[3]["dpc"] > 0
     assert all(e["cgdc"] == e["dpc"] == e["bsca"] == 0 for e in base)
     # depth triangulated from the GT flow and GT pose is the GT depth (the dataset's exact GT;
     # float32 and JPEG-free flow files): the diagnostic's control row. This tiny validation
@@ -75,3 +75,82 @@ def test_speed_script_end_to_end(capsys):
     assert len(row) == 1
     cells = [c.strip() for c in row[0].strip("|").split("|")]
     assert len(cells) == 9 and all(c != "nan" for c in cells[1:]), row
+
+
+def test_stage_a_cache_key_covers_the_whole_configuration():
+    abl = _load("ablation")
+    args = type("A", (), dict(a_steps=800, a_epochs=8, batch_size=4, lr=1e-4, set=[]))()
+    base = abl.stage_a_config(args, "pcg", 0, "fp0")
+    key = abl.config_key(base)
+    assert key == abl.config_key(dict(reversed(list(base.items()))))  # key order does not matter
+    variants = [abl.stage_a_config(args, "pcg+normal", 0, "fp0"), abl.stage_a_config(args, "pcg", 1, "fp0"),
+                abl.stage_a_config(args, "pcg", 0, "fp1")]
+    for field, value in (("a_steps", 801), ("lr", 2e-4), ("batch_size", 8), ("set", ["derotation=subtract"])):
+        other = type("A", (), {**vars(type(args)), field: value})()
+        variants.append(abl.stage_a_config(other, "pcg", 0, "fp0"))
+    keys = {abl.config_key(v) for v in variants}
+    assert key not in keys and len(keys) == len(variants)
+
+
+def _staged(abl, tiny_set, tmp_path, *extra):
+    return abl.main(["--protocol", "staged", "--data-root", str(tiny_set), "--a-steps", "2", "--a-epochs", "2",
+                     "--b-steps", "1", "--b-epochs", "1", "--batch-size", "2", "--rows", "baseline", "full", "+CGDC",
+                     "--seeds", "0", "1", "--cache-dir", str(tmp_path / "cache"),
+                     "--results-dir", str(tmp_path / "rows"), "--out", str(tmp_path / "staged.json"), *extra])
+
+
+def test_staged_budget_stops_cleanly_between_units(tiny_set, tmp_path, monkeypatch, capsys):
+    abl = _load("ablation")
+    assert _staged(abl, tiny_set, tmp_path, "--budget-minutes", "0") == 0
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["complete"] is False and rep["stopped_before"] == "pcg / baseline / seed 0"
+    assert not (tmp_path / "rows").exists() and not (tmp_path / "cache").exists()
+    assert "rerun the same command to continue" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_staged_ablation_end_to_end_resumes_and_caches(tiny_set, tmp_path, monkeypatch):
+    abl = _load("ablation")
+    calls = {"a": 0, "row": 0}  # trainings actually run: Stage A has 2 epochs here, a row 1
+    make_trainer = abl._trainer
+
+    def counting_trainer(epochs, steps, callbacks):
+        calls["a" if epochs == 2 else "row"] += 1
+        return make_trainer(epochs, steps, callbacks)
+
+    monkeypatch.setattr(abl, "_trainer", counting_trainer)
+    # a budget that runs out after the first row: the run stops cleanly before the next unit
+    ticks = iter([False, False, True])
+    monkeypatch.setattr(abl.Budget, "exhausted", lambda self: next(ticks, True))
+    assert _staged(abl, tiny_set, tmp_path, "--budget-minutes", "60") == 0
+    assert calls == {"a": 1, "row": 1}
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["complete"] is False and rep["stopped_before"] == "pcg / full / seed 0"
+    assert (tmp_path / "rows" / "pcg" / "baseline-seed0.json").exists()
+    # the rerun skips the finished row and the cached Stage A, and finishes the table:
+    # baseline and full with both seeds, +CGDC with the first seed only
+    monkeypatch.setattr(abl.Budget, "exhausted", lambda self: False)
+    assert _staged(abl, tiny_set, tmp_path) == 0
+    assert calls == {"a": 1 + 1, "row": 1 + 4}  # Stage A of seed 1; full and +CGDC of seed 0, two rows of seed 1
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["complete"] is True
+    for family in ("pcg",):
+        fam = rep["families"][family]
+        assert sorted(fam["rows"]) == ["+CGDC", "baseline", "full"]
+        assert sorted(fam["rows"]["full"]) == ["0", "1"] and sorted(fam["rows"]["+CGDC"]) == ["0"]
+        assert sorted(fam["stage_a"]) == ["0", "1"] and len(fam["stage_a"]["0"]["curve"]) == 2
+        c = fam["claims"]["full_beats_baseline_on_every_metric"]["intervals"]["abs_rel"]
+        assert c["lo"] <= c["mean"] <= c["hi"] and c["n"] > 0
+        assert "| full | 0,1 | static |" in fam["table"]
+        assert (tmp_path / "rows" / family / "stageA-curve-seed0.csv").read_text().startswith("step,abs_rel_all")
+        assert (tmp_path / "rows" / family / "stageA-curve-seed1.png").exists()
+        assert (tmp_path / "rows" / family / "full-seed1.png").exists()  # image | depth | D^G | error
+        row = json.loads((tmp_path / "rows" / family / "full-seed0.json").read_text())
+        assert len(row["per_image"]["static"]["abs_rel"]) == 6  # every test image, in order
+        assert row["schedule"][0]["cpg_on"] and row["schedule"][0]["dpc_on"]  # Stage A was the warm-up
+    # the SC-DepthV3-style family trains with the pseudo depth written into the set
+    assert _staged(abl, tiny_set, tmp_path, "--families", "pcg+normal", "--rows", "baseline", "--seeds", "0") == 0
+    assert calls == {"a": 3, "row": 6}
+    assert any((tiny_set / "training").glob("*/leres_depth/*.png"))
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["families"]["pcg+normal"]["rows"]["baseline"]["0"]["schedule"][0]["normal"] > 0
