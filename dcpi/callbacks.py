@@ -122,7 +122,8 @@ class TrainingInterrupted(Exception):
         self.signum, self.checkpoint, self.step, self.epoch = signum, checkpoint, step, epoch
         name = signal.Signals(signum).name
         where = f"saved {checkpoint}" if checkpoint else "no checkpoint saved"
-        super().__init__(f"{name} received: training stopped at epoch {epoch}, step {step}; {where}")
+        super().__init__(f"{name} received: training stopped in epoch {epoch + 1} (counting from 1), at global step "
+                         f"{step}; {where}")
 
 
 class GracefulInterrupt(Callback):
@@ -200,7 +201,7 @@ class GracefulInterrupt(Callback):
         path = None
         if not trainer.fast_dev_run and trainer.global_step > 0:
             path = self.checkpoint_path(trainer)
-            trainer.save_checkpoint(str(path))
+            trainer.save_checkpoint(str(path), weights_only=False)
             self.checkpoint = str(path)
         raise TrainingInterrupted(self.signum or signal.SIGTERM, self.checkpoint, trainer.global_step,
                                   trainer.current_epoch)
