@@ -452,6 +452,21 @@ class DCPICLI(LightningCLI):
         if not hp:
             return
         if "_class_path" in hp:
+            import importlib
+            import inspect
+
+            cls_path = hp["_class_path"]
+            try:
+                mod, _, name = cls_path.rpartition(".")
+                params = inspect.signature(getattr(importlib.import_module(mod), name).__init__).parameters
+            except (ImportError, AttributeError, ValueError) as e:
+                raise CheckpointError(f"the model class {cls_path} of {ckpt_path} cannot be imported: {e}") from None
+            if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+                unknown = sorted(k for k in hp if k != "_class_path" and k not in params)
+                if unknown:
+                    raise CheckpointError(f"the hyper-parameters in {ckpt_path} do not fit this version's model "
+                                          f"arguments: {name} has no {', '.join(unknown)} (a checkpoint of another "
+                                          "version of the code)")
             hp = {"class_path": hp.pop("_class_path"), "dict_kwargs": hp}
         payload = {sub: {"model": hp}} if sub else {"model": hp}
         err = io.StringIO()

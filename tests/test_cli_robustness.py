@@ -182,6 +182,16 @@ def test_files_that_are_not_checkpoints_name_the_file(tmp_path, capsys):
         assert why in one_error_line(capsys)
 
 
+def test_a_checkpoint_whose_hyper_parameters_this_version_lacks_names_the_file(run, tmp_path, capsys):
+    ckpt = torch.load(run["best"], map_location="cpu", weights_only=False)
+    ckpt["hyper_parameters"]["an_argument_of_another_version"] = 1
+    old = tmp_path / "old.ckpt"
+    torch.save(ckpt, old)
+    assert cli.main(["test", "--config", run["cfg"], "--ckpt_path", str(old)]) == 2
+    line = one_error_line(capsys)
+    assert f"the hyper-parameters in {old} do not fit" in line and "an_argument_of_another_version" in line
+
+
 def test_the_weights_only_best_cannot_resume_training(run, tiny_root, tmp_path, capsys):
     assert cli.main(["fit", "--config", run["cfg"], "--ckpt_path", run["best"], *data_args(tiny_root),
                      "--trainer.logger.init_args.save_dir", str(tmp_path)]) == 2
