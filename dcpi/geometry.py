@@ -79,6 +79,15 @@ def pixel_grid(batch: int, height: int, width: int, *, device=None, dtype=torch.
     return torch.stack([u, v], 0).unsqueeze(0).expand(batch, 2, height, width)
 
 
+def disp_to_depth(disp: Tensor, min_depth: float = 0.1, max_depth: float = 100.0) -> tuple[Tensor, Tensor]:
+    """Sigmoid disparity -> ``(scaled_disp, depth)`` with depth in [min_depth, max_depth]
+    (Monodepth2's mapping: the disparity is affine in [1/max_depth, 1/min_depth])."""
+    min_disp = 1.0 / max_depth
+    max_disp = 1.0 / min_depth
+    scaled_disp = min_disp + (max_disp - min_disp) * disp
+    return scaled_disp, 1.0 / scaled_disp
+
+
 @_no_autocast
 def pose_vec2mat(vec: Tensor) -> Tensor:
     """(B,6) ``[axis-angle (3), translation (3)]`` -> T (B,4,4) with ``X_s = R X_t + t``.

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from dcpi.losses import LossConfig, cpg_schedule, dcpi_objective
 from dcpi.losses.objective import GradTarget
-from dcpi.models.common import disp_to_depth
+from dcpi.geometry import disp_to_depth
 
 log = logging.getLogger(__name__)
 

@@ -413,12 +413,14 @@ def test_hue_step_matches_torchvision():
 def test_apply_jitter_equals_one_draw_applied_frame_by_frame():
     torch.manual_seed(3)
     frames = torch.rand(3, 3, 8, 12)
+    before = frames.clone()
     p = sample_jitter()
     assert 0.8 <= p.brightness <= 1.2 and 0.8 <= p.contrast <= 1.2 and -0.1 <= p.hue <= 0.1
     batched = apply_jitter(frames, p)
+    assert not torch.allclose(batched, frames)  # the draw changed the colours
     for f in range(3):
         torch.testing.assert_close(batched[f], apply_jitter(frames[f], p))
-    assert torch.equal(frames, frames.clone())
+    assert torch.equal(frames, before)  # the input is not modified in place
 
 
 def test_augmentation_is_deterministic_under_seed(kitti_root, tmp_path):

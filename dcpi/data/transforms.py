@@ -12,9 +12,9 @@
 * Colour jitter follows torchvision's ``ColorJitter`` (brightness, contrast, saturation factors,
   hue shift, random order); the hue step runs through OpenCV's float32 HSV conversion, which
   equals torchvision's ``adjust_hue`` to ~1e-6 and is ~20x faster.
-* Augmentation parameters are drawn from torch's RNG (``torch.rand`` / ``torch.randperm``), which
-  DataLoader seeds per worker from the main process generator, so ``seed_everything`` makes the
-  augmentation deterministic.
+* Augmentation parameters are drawn from torch's default RNG, which the training loader reseeds
+  before each sample from (seed, epoch, sample index) (``dcpi/data/datamodules.py``), so a
+  sample's draw does not depend on the worker that loads it, and a resumed run repeats it.
 """
 from __future__ import annotations
 

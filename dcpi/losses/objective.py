@@ -163,8 +163,6 @@ def dcpi_objective(
 
 def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_on=True, dpc_on=True,
                         pseudo_depth=None):
-    from dcpi.models.common import disp_to_depth
-
     B, _, _, H, W = frames.shape
     tgt_idx = frame_ids.index(0)
     target = frames[:, tgt_idx]
@@ -183,7 +181,7 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
     for s in sorted(disps):
         disp = disps[s]
         disp_up = disp if disp.shape[-2:] == (H, W) else F.interpolate(disp, (H, W), mode="bilinear", align_corners=False)
-        _, depth = disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
+        _, depth = geo.disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
         if s == 0:
             depth0 = depth
         errors = []

@@ -29,6 +29,8 @@ from typing import Optional
 import torch
 from torch import Tensor, nn
 
+from dcpi.geometry import disp_to_depth  # noqa: F401  (re-exported: dcpi.models.disp_to_depth)
+
 from .weights import Conversion, LoadReport, WeightsPath, load_weights
 
 log = logging.getLogger("dcpi.models")
@@ -36,14 +38,6 @@ log = logging.getLogger("dcpi.models")
 _RELEASE_DECODER_KEY = re.compile(r"^(decoder|convs)\.([^.]+)\.(.+)$")
 
 __all__ = ["disp_to_depth", "DepthNet", "Conv3x3", "ConvBlock", "check_input_size", "count_parameters"]
-
-
-def disp_to_depth(disp: Tensor, min_depth: float = 0.1, max_depth: float = 100.0) -> tuple[Tensor, Tensor]:
-    """Sigmoid disparity -> ``(scaled_disp, depth)`` with depth in [min_depth, max_depth]."""
-    min_disp = 1.0 / max_depth
-    max_disp = 1.0 / min_depth
-    scaled_disp = min_disp + (max_disp - min_disp) * disp
-    return scaled_disp, 1.0 / scaled_disp
 
 
 def check_input_size(x: Tensor, multiple: int = 32, name: str = "DepthNet") -> None:
