@@ -349,6 +349,14 @@ def _remove_temp_roots() -> None:
         shutil.rmtree(_TEMP_ROOTS.pop(), ignore_errors=True)
 
 
+def _depth_weights_given(cfg) -> bool:
+    """Whether the depth network loads its own weights (e.g. a released model folder)."""
+    try:
+        return bool(cfg.get("model.init_args.depth_net.init_args.weights_path"))
+    except (KeyError, AttributeError):
+        return False
+
+
 class DCPICLI(LightningCLI):
     """LightningCLI with the project's default callbacks and logger, and the checks of the
     command line (``--ckpt_path``, output folders, what would be ignored or pointless)."""
@@ -412,8 +420,9 @@ class DCPICLI(LightningCLI):
             cfg = self.config[sub] if sub else self.config
         else:
             self._typed_model = {}
-        if stage == "test" and not ckpt_path and not fast:
-            raise CLIError("test needs --ckpt_path (a .ckpt file, best or last): without one it would score an "
+        if stage == "test" and not ckpt_path and not fast and not _depth_weights_given(cfg):
+            raise CLIError("test needs --ckpt_path (a .ckpt file, best or last) or a released model as "
+                           "--model.init_args.depth_net.init_args.weights_path DIR: without one it would score an "
                            "untrained network and write its metrics as results")
         if not sub:
             # predict on media and export log nothing: no logger, so no new version folder

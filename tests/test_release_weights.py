@@ -494,11 +494,6 @@ def test_cli_builds_predicts_and_exports_a_released_model_without_a_lightning_ch
         cli.main(["export", *_cli_args(tiny_root, broken, tmp_path), "--output", str(tmp_path / "x.onnx")])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="cli.py (owned elsewhere) refuses `test` without --ckpt_path; issue #15 needs it to accept a "
-           "depth_net weights_path instead (see the report of issue #15)",
-)
 def test_cli_test_evaluates_a_released_model_without_a_lightning_checkpoint(tiny_root, resnet_release, tmp_path):
     _, folder = resnet_release
     cli = _cli()
