@@ -29,10 +29,11 @@ class MediaError(ValueError):
 
 
 def _to_tensor(bgr: np.ndarray, height: int, width: int) -> torch.Tensor:
-    h, w = bgr.shape[:2]
-    interp = cv2.INTER_AREA if (h > height or w > width) else cv2.INTER_LINEAR
-    rgb = cv2.cvtColor(cv2.resize(bgr, (width, height), interpolation=interp), cv2.COLOR_BGR2RGB)
-    return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+    """(3,H,W) float in [0,1], resized exactly as the datasets resize (``resize_image``:
+    antialiased bilinear on uint8) so that a prediction sees what training and test saw."""
+    from dcpi.data.transforms import images_to_tensor, resize_image
+
+    return images_to_tensor([resize_image(bgr, height, width)], bgr=True)[0]
 
 
 def _warn_if_small(name: str, h: int, w: int, height: int, width: int) -> None:
@@ -55,9 +56,12 @@ class ImageFilesDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         path = self.files[i]
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise MediaError(f"cannot read image {path}")
+        from dcpi.data.io import DatasetError, read_image
+
+        try:  # the datasets' reader: a truncated JPEG is an error, not a half-grey picture
+            bgr = read_image(path, bgr=True)
+        except DatasetError as e:
+            raise MediaError(f"cannot read image {path}: {e}") from e
         if i not in self._warned:
             self._warned.add(i)
             _warn_if_small(str(path), bgr.shape[0], bgr.shape[1], self.height, self.width)
