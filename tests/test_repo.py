@@ -19,3 +19,17 @@ def test_ci_runs_readme_test_command():
 
 def test_split_files_are_not_copied_into_repo():
     assert not list(ROOT.glob("**/eigen_zhou/train_files.txt"))
+
+
+def test_version_is_written_once_and_the_license_is_shipped():
+    import tomllib
+
+    import dcpi
+
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert "version" not in meta["project"] and "version" in meta["project"]["dynamic"]
+    assert meta["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "dcpi.__version__"}
+    assert re.fullmatch(r"\d+\.\d+\.\d+", dcpi.__version__)
+    assert meta["project"]["license"] == {"file": "LICENSE"}
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License")
+
