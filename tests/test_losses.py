@@ -335,3 +335,33 @@ def test_cosine_restarts_matches_timm_and_keeps_a_floor_per_group():
     assert 5e-6 < lr_depth < 5.5e-6 and 1e-5 < lr_pose < 1.1e-5  # last epoch of cycle 0
     with pytest.raises(ValueError, match="2 parameter groups"):
         cosine_restarts(opt, [5e-6], 31, 0.9)
+
+
+def test_ssim_matches_monodepth2_definition_with_opencv_as_the_oracle():
+    """Monodepth2's SSIM (why it is hand-written): 3x3 mean filter over a reflection-padded image
+    (torch's ``reflect`` = OpenCV's BORDER_REFLECT_101), C1 = 0.01^2, C2 = 0.03^2, and
+    (1 - SSIM) / 2 clamped to [0, 1]. The oracle recomputes it per channel in float64 with
+    ``cv2.blur``; a Gaussian window (kornia's SSIM) or another border differs measurably."""
+    import cv2
+    import numpy as np
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 3, 17, 23, generator=g)
+    y = (x + 0.2 * torch.randn(2, 3, 17, 23, generator=g)).clamp(0, 1)
+
+    def oracle(border):
+        out = np.empty(x.shape)
+        for b in range(x.shape[0]):
+            for c in range(x.shape[1]):
+                a, t = x[b, c].double().numpy(), y[b, c].double().numpy()
+                blur = lambda m: cv2.blur(m, (3, 3), borderType=border)  # noqa: E731
+                mx, my = blur(a), blur(t)
+                sx, sy, sxy = blur(a * a) - mx**2, blur(t * t) - my**2, blur(a * t) - mx * my
+                s = ((2 * mx * my + 1e-4) * (2 * sxy + 9e-4)) / ((mx**2 + my**2 + 1e-4) * (sx + sy + 9e-4))
+                out[b, c] = np.clip((1 - s) / 2, 0, 1)
+        return torch.from_numpy(out).float()
+
+    got = ssim_dissimilarity(x, y)
+    torch.testing.assert_close(got, oracle(cv2.BORDER_REFLECT_101), atol=2e-6, rtol=0)
+    # the border convention matters on the outer ring (BORDER_REFLECT repeats the edge pixel)
+    assert (got - oracle(cv2.BORDER_REFLECT)).abs()[..., 0, :].max() > 1e-3
