@@ -305,9 +305,10 @@ def test_predict_warns_when_an_input_is_smaller_than_the_network_input(job, tmp_
 
 # ------------------------------------------------------------------ 4. every documented command
 def documented_commands() -> list[str]:
-    """Every command line in README.md's code blocks and in the configs' header comments."""
+    """Every command line in the code blocks of README.md and docs/*.md, and in the configs'
+    header comments."""
     cmds = []
-    readme = (ROOT / "README.md").read_text()
+    readme = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
     for block in re.findall(r"```(?:bash|sh)\n(.*?)```", readme, re.S):
         text = re.sub(r"\\\n\s*", " ", block)
         for line in text.splitlines():
@@ -329,6 +330,12 @@ def documented_commands() -> list[str]:
 #: "run" (run here on the reduced main job's files)
 RULES = [
     (r"python -m pytest", "elsewhere:tests/test_repo.py::test_ci_runs_readme_test_command"),
+    (r"cli\.py (test|predict|export) .*weights_path /path/to/release_folder",
+     "elsewhere:tests/test_release_weights.py::test_cli_test_evaluates_a_released_model_without_a_lightning_checkpoint"),
+    (r"cli\.py (predict|export) .*weights_path /path/to/release_folder",
+     "elsewhere:tests/test_release_weights.py::test_cli_builds_predicts_and_exports_a_released_model_without_a_lightning_checkpoint"),
+    (r"benchmarks/ablation\.py --protocol staged",
+     "elsewhere:tests/test_benchmarks.py::test_staged_ablation_end_to_end_resumes_and_caches"),
     (r"benchmarks/ablation\.py", "elsewhere:tests/test_benchmarks.py::test_ablation_script_end_to_end"),
     (r"benchmarks/speed\.py", "elsewhere:tests/test_benchmarks.py::test_speed_script_end_to_end"),
     (r"cli\.py fit --config configs/synthetic\.yaml$", "job"),
