@@ -33,3 +33,8 @@ def test_version_is_written_once_and_the_license_is_shipped():
     assert meta["project"]["license"] == {"file": "LICENSE"}
     assert (ROOT / "LICENSE").read_text().startswith("MIT License")
 
+
+def test_no_package_file_is_over_500_lines():
+    big = {str(p.relative_to(ROOT)): n for p in (ROOT / "dcpi").rglob("*.py")
+           if (n := len(p.read_text().splitlines())) > 500}
+    assert not big, f"split these by job: {big}"

@@ -7,7 +7,9 @@
 * :mod:`dcpi.data.splits` -- split files and scene lists.
 * :mod:`dcpi.data.transforms` -- resizing, K scaling, flip, colour jitter.
 * :mod:`dcpi.data.datamodules` -- one LightningDataModule per dataset.
-* :mod:`dcpi.data.synthetic` -- the synthetic set generator.
+* :mod:`dcpi.data.loaders` -- the loader plumbing all DataModules share.
+* :mod:`dcpi.data.sampling` -- the resumable training order and per-sample seeding.
+* :mod:`dcpi.data.synthetic` -- the synthetic set generator (a subpackage).
 
 Names are imported lazily (``import dcpi.data.io`` does not pull in Lightning).
 """

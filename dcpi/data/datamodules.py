@@ -26,28 +26,32 @@ run sees exactly the batches of an uninterrupted one. The seed is ``seed`` if gi
 ``seed_everything`` seed (``PL_GLOBAL_SEED``), else 0 (the default of Lightning's own
 ``DistributedSampler``); a resumed run keeps the seed stored in its checkpoint. The worker init
 function limits OpenCV to one thread per worker and seeds numpy and ``random`` from
-``torch.initial_seed()``.
+``torch.initial_seed()``. The sampler, the per-sample seeding and the stateful loader are in
+:mod:`dcpi.data.sampling`; the loader plumbing all DataModules share is in :mod:`dcpi.data.loaders`.
 """
 from __future__ import annotations
 
 import logging
 import os
-import random
 from pathlib import Path
 from typing import Optional
 
-import cv2
-import lightning as L
-import numpy as np
-import torch
-from lightning.pytorch.utilities import rank_zero_warn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
-from torch.utils.data import default_collate
+from torch.utils.data import Dataset
 
 from .folder import FolderDataset
 from .io import DatasetError
 from .kitti import KittiRawDataset
+from .loaders import GTSizeCollate, _DataModuleBase  # noqa: F401 - GTSizeCollate re-exported
 from .make3d import MAKE3D_GT_SIZE, Make3DDataset
+from .sampling import (  # noqa: F401 - re-exported: they lived here before dcpi.data.sampling
+    EpochSampler,
+    KeyedAugment,
+    ResumableLoader,
+    _mix,
+    _train_seed,
+    _worker_context,
+    worker_init_fn,
+)
 
 log = logging.getLogger(__name__)
 
@@ -62,333 +66,6 @@ __all__ = [
     "SyntheticDataModule",
     "Make3DDataModule",
 ]
-
-
-def _worker_context() -> str:
-    import multiprocessing as mp
-
-    return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-
-
-def worker_init_fn(worker_id: int) -> None:
-    """One OpenCV thread per worker; numpy / random seeded from the worker's torch seed."""
-    cv2.setNumThreads(1)
-    seed = torch.initial_seed() % 2**32
-    np.random.seed(seed)
-    random.seed(seed)
-
-
-def _train_seed(seed: Optional[int]) -> int:
-    if seed is not None:
-        return int(seed)
-    return int(os.environ.get("PL_GLOBAL_SEED", 0))
-
-
-def _mix(*keys: int) -> int:
-    """A 63-bit seed from integer keys, distinct for distinct key tuples in practice (unlike
-    ``seed + epoch``, where seed s at epoch e + 1 repeats seed s + 1 at epoch e)."""
-    h = 0x243F6A8885A308D3
-    for k in keys:
-        h = ((h ^ (int(k) & 0xFFFFFFFFFFFFFFFF)) * 0x100000001B3 + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
-        h ^= h >> 29
-    return h & 0x7FFFFFFFFFFFFFFF
-
-
-class EpochSampler(DistributedSampler):
-    """The training order: a ``DistributedSampler`` (so Lightning neither replaces nor wraps it
-    under DDP) whose shuffle is a function of (seed, epoch) only. It yields ``(epoch, index)``
-    keys for :class:`KeyedAugment`. The replicas are ``num_replicas`` / ``rank`` if given, else
-    the process group's, else one. Like torch's sampler it pads the epoch by repeating samples
-    so that every rank gets ``ceil(N / replicas)``.
-
-    :meth:`resume_at` arms a one-off skip of the first samples of one epoch (those a mid-epoch
-    checkpoint had already consumed on this rank); it applies only if that epoch is the one
-    being iterated, so a checkpoint written at the end of an epoch skips nothing in the next.
-    ``len()`` stays the full epoch: Lightning reads it before it restores the loader state."""
-
-    def __init__(self, dataset: Dataset, seed: int, num_replicas: Optional[int] = None,
-                 rank: Optional[int] = None) -> None:
-        import torch.distributed as dist
-
-        on = dist.is_available() and dist.is_initialized()
-        if num_replicas is None:
-            num_replicas = dist.get_world_size() if on else 1
-        if rank is None:
-            rank = dist.get_rank() if on else 0
-        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=int(seed))
-        self._resume: Optional[tuple[int, int]] = None
-
-    def _order(self) -> list[int]:
-        # torch's DistributedSampler seeds its shuffle with seed + epoch; this mixes the two
-        g = torch.Generator().manual_seed(_mix(self.seed, self.epoch))
-        idx = torch.randperm(len(self.dataset), generator=g).tolist()
-        pad = self.total_size - len(idx)
-        while pad > 0:
-            idx += idx[:pad]
-            pad = self.total_size - len(idx)
-        return idx[: self.total_size][self.rank : self.total_size : self.num_replicas]
-
-    def resume_at(self, epoch: int, skip: int) -> None:
-        self._resume = (int(epoch), int(skip)) if skip > 0 else None
-
-    def pending_skip(self) -> int:
-        """Samples the next pass will skip."""
-        return self._resume[1] if self._resume is not None and self._resume[0] == self.epoch else 0
-
-    def __iter__(self):
-        skip = self.pending_skip()
-        self._resume = None
-        keys = [(self.epoch, i) for i in self._order()]
-        return iter(keys[skip:])
-
-
-class KeyedAugment(Dataset):
-    """``ds[i]`` with torch's CPU RNG (which draws the augmentation parameters, see
-    ``dcpi.data.transforms``) seeded from (seed, epoch, i): the same draw in the main process or
-    any worker, in any run and after a restart. The caller's CPU RNG state is restored
-    afterwards; GPU generators are not touched. A plain index ``i`` (from a sampler Lightning
-    put in, e.g. the sequential one of ``overfit_batches``) counts as epoch 0."""
-
-    def __init__(self, ds: Dataset, seed: int) -> None:
-        self.ds, self.seed = ds, int(seed)
-
-    def __len__(self) -> int:
-        return len(self.ds)
-
-    def __getitem__(self, key):
-        epoch, i = (0, key) if isinstance(key, int) else key
-        with torch.random.fork_rng(devices=[]):
-            # torch.manual_seed would reseed the GPU generators too
-            torch.default_generator.manual_seed(_mix(self.seed, epoch, i))
-            return self.ds[i]
-
-
-class ResumableLoader(DataLoader):
-    """The training DataLoader, checkpointed by Lightning through ``state_dict`` /
-    ``load_state_dict``: it counts the batches handed out in the epoch being iterated and, after
-    a restart in that epoch, skips them. The count is what the training steps consumed because
-    Lightning does not prefetch from a loader that has a length (``_PrefetchDataFetcher``).
-    Built over a :class:`KeyedAugment` dataset with an :class:`EpochSampler`; when Lightning
-    rebuilds it with a sampler of its own (``overfit_batches``) it is a plain loader that keeps
-    no position."""
-
-    def __init__(self, dataset: KeyedAugment, *args, sampler: Optional[Sampler] = None, **kwargs) -> None:
-        if not isinstance(dataset, KeyedAugment):
-            raise TypeError(f"ResumableLoader needs a KeyedAugment dataset, got {type(dataset).__name__}")
-        super().__init__(dataset, *args, sampler=sampler, **kwargs)
-        self._epoch: Optional[int] = None  # the epoch whose batches _handed_out counts
-        self._handed_out = 0
-        self._saved_layout = (self.batch_size, getattr(sampler, "num_replicas", 1))
-
-    def __iter__(self):
-        if not isinstance(self.sampler, EpochSampler):
-            yield from super().__iter__()
-            return
-        # a generator: this body runs at the first next(), after Lightning's set_epoch
-        self._epoch = self.sampler.epoch
-        skip = self.sampler.pending_skip()
-        if skip and self._saved_layout != (self.batch_size, self.sampler.num_replicas):
-            # the skip is counted in batches of this rank: another batch size or world size
-            # would land at another position of the epoch
-            raise ValueError(
-                f"cannot resume mid-epoch {self._epoch} with batch size {self.batch_size} x "
-                f"{self.sampler.num_replicas} process(es): the checkpoint was written with batch size "
-                f"{self._saved_layout[0]} x {self._saved_layout[1]}; resume from an end-of-epoch checkpoint "
-                "or with the original settings")
-        self._handed_out = skip // self.batch_size
-        for batch in super().__iter__():
-            self._handed_out += 1
-            yield batch
-
-    def state_dict(self) -> dict:
-        if not isinstance(self.sampler, EpochSampler):
-            return {"seed": self.dataset.seed, "epoch": None, "batches": 0}
-        return {"seed": self.sampler.seed, "epoch": self._epoch, "batches": self._handed_out,
-                "batch_size": self.batch_size, "world_size": self.sampler.num_replicas}
-
-    def load_state_dict(self, state: dict) -> None:
-        for key in ("seed", "epoch", "batches"):
-            if key not in state:
-                raise KeyError(f"training-loader state in the checkpoint has no '{key}' (has {sorted(state)})")
-        if int(state["seed"]) != self.dataset.seed:
-            log.warning("resuming with the checkpoint's data seed %s (this run's is %s)", state["seed"], self.dataset.seed)
-        self.dataset.seed = int(state["seed"])
-        if not isinstance(self.sampler, EpochSampler):
-            return
-        self.sampler.seed = self.dataset.seed
-        if state["epoch"] is None or not int(state["batches"]):
-            return
-        self._saved_layout = (state.get("batch_size", self.batch_size), state.get("world_size", self.sampler.num_replicas))
-        self.sampler.set_epoch(int(state["epoch"]))
-        self.sampler.resume_at(int(state["epoch"]), int(state["batches"]) * self.batch_size)
-
-
-class GTSizeCollate:
-    """Torch's default collate for test samples, after checking that every map of the batch
-    (``depth_gt``, masks) has one size; otherwise a DatasetError naming the samples and sizes."""
-
-    def __init__(self, ds: Dataset) -> None:
-        self.ds = ds
-
-    def __call__(self, samples: list) -> dict:
-        for key in ("depth_gt", "eval_mask", "dynamic_mask"):
-            shapes = [tuple(s[key].shape[-2:]) for s in samples if key in s]
-            if len(set(shapes)) > 1:
-                describe = getattr(self.ds, "describe", lambda i: f"sample {i}")
-                rows = [f"{describe(int(s['index']))}: {h}x{w}" for s, (h, w) in zip(samples, shapes)]
-                raise DatasetError(
-                    f"{key} maps of different sizes in one test batch (HxW):\n  " + "\n  ".join(rows)
-                    + "\nuse test_batch_size: 1 (the default) for test sets whose GT sizes differ",
-                    self.ds.sample_paths(int(samples[0]["index"]))[-1] if hasattr(self.ds, "sample_paths") else None,
-                )
-        return default_collate(samples)
-
-
-class _DataModuleBase(L.LightningDataModule):
-    """Loader plumbing shared by the DataModules (not meant to be used directly).
-
-    Class attributes read by the rest of the framework:
-    ``eval_protocol`` names the test protocol in ``dcpi.eval`` (``DCPIDepth`` uses it unless its
-    own ``eval_protocol`` is set); ``val_has_depth_gt`` says whether validation batches carry
-    ``depth_gt`` (``DCPICheckpoint`` then monitors ``val/abs_rel``); ``has_val_set`` is None
-    until ``setup("fit")`` / ``setup("validate")``, then whether there is a validation set (when
-    False, nothing ``val/...`` is ever logged, and ``val_has_depth_gt`` is False).
-    """
-
-    eval_protocol: Optional[str] = None
-    val_has_depth_gt: bool = False
-    has_val_set: Optional[bool] = None
-
-    train_set: Optional[Dataset]
-    val_set: Optional[Dataset]
-    test_set: Optional[Dataset]
-
-    def __init__(
-        self,
-        batch_size: int,
-        val_batch_size: Optional[int],
-        test_batch_size: int,
-        num_workers: int,
-        seed: Optional[int],
-        pin_memory: bool,
-        check: bool = False,
-    ):
-        super().__init__()
-        self.check = bool(check)
-        self._checked: set = set()
-        self._val_off_reason: Optional[str] = None
-        self.batch_size = int(batch_size)
-        self.val_batch_size = int(val_batch_size) if val_batch_size is not None else self.batch_size
-        self.test_batch_size = int(test_batch_size)
-        self.num_workers = int(num_workers)
-        self.seed = seed
-        self.pin_memory = bool(pin_memory)
-        self.train_set = self.val_set = self.test_set = None
-        self._train_seed: Optional[int] = None  # the seed of the last training loader built
-        self._resumed_seed: Optional[int] = None  # the seed restored from a checkpoint
-
-    def state_dict(self) -> dict:
-        """Stored in checkpoints by Lightning: the training loader's seed."""
-        return {"train_seed": self._train_seed} if self._train_seed is not None else {}
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        if state_dict.get("train_seed") is not None:
-            self._resumed_seed = int(state_dict["train_seed"])
-
-    # subclasses build the datasets
-    def _make(self, split: str) -> Optional[Dataset]:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def setup(self, stage: Optional[str] = None) -> None:
-        if self.check:
-            self._run_check(stage)
-        if stage in (None, "fit"):
-            if self.train_set is None:
-                self.train_set = self._make("train")
-        if stage in (None, "fit", "validate"):
-            if self.val_set is None and self.has_val_set is None:
-                self.val_set = self._make("val")
-                self.has_val_set = self.val_set is not None
-                if not self.has_val_set:
-                    self.val_has_depth_gt = False
-                    rank_zero_warn(
-                        f"{self._val_off_reason or 'no validation set'}: validation is switched off "
-                        "(no val/... metric is logged)",
-                        category=UserWarning,
-                    )
-        if stage in (None, "test", "predict"):
-            if self.test_set is None:
-                self.test_set = self._make("test")
-
-    def _run_check(self, stage: Optional[str]) -> None:
-        """``check=True``: read every file of the stage first, raise all problems at once."""
-        from .check import check_data, raise_problems
-
-        stages = ("fit", "test") if stage is None else (stage,)
-        todo = tuple(s for s in stages if s not in self._checked)
-        if not todo:
-            return
-        problems = check_data(self, stages=todo, num_workers=max(1, self.num_workers))
-        self._checked.update(todo)
-        raise_problems(problems, f"{type(self).__name__} ({', '.join(todo)})")
-
-    def _loader_kwargs(self) -> dict:
-        return dict(
-            num_workers=self.num_workers,
-            pin_memory=self.pin_memory and torch.cuda.is_available(),
-            persistent_workers=self.num_workers > 0,
-            # Workers are started by a clean server process, not forked from this one: a fork
-            # inherits OpenCV's and OpenMP's thread pools mid-state (the DIS prior runs OpenCV
-            # threads here), which deadlocked forked workers in cv2 calls.
-            multiprocessing_context=_worker_context() if self.num_workers > 0 else None,
-            worker_init_fn=worker_init_fn,
-        )
-
-    def _loader(self, ds: Dataset, batch_size: int, collate=None) -> DataLoader:
-        """An evaluation loader: dataset order, every sample."""
-        return DataLoader(ds, batch_size=batch_size, shuffle=False, drop_last=False, collate_fn=collate,
-                          **self._loader_kwargs())
-
-    def _need(self, attr: str, stage: str) -> Dataset:
-        ds = getattr(self, attr)
-        if ds is None:
-            self.setup(stage)
-            ds = getattr(self, attr)
-        if ds is None:
-            raise RuntimeError(f"{type(self).__name__} has no {attr.replace('_set', '')} dataset")
-        return ds
-
-    def train_dataloader(self) -> DataLoader:
-        # order and augmentation are functions of (seed, epoch, index) and the loader is
-        # checkpointed: a resumed run (also mid-epoch) sees the batches of an uninterrupted one
-        ds = self._need("train_set", "fit")
-        # a resumed run keeps the seed of its checkpoint (load_state_dict), also when Lightning
-        # rebuilds the loader (reload_dataloaders_every_n_epochs)
-        seed = self._resumed_seed if self._resumed_seed is not None else _train_seed(self.seed)
-        self._train_seed = seed
-        trainer = self.trainer  # None outside a Trainer: one replica, or the process group's
-        replicas = dict(num_replicas=trainer.world_size, rank=trainer.global_rank) if trainer is not None else {}
-        return ResumableLoader(
-            KeyedAugment(ds, seed), batch_size=self.batch_size, sampler=EpochSampler(ds, seed, **replicas),
-            drop_last=len(ds) >= self.batch_size, **self._loader_kwargs(),
-            # the DataLoader draws its worker base seed from this generator, not the global RNG
-            generator=torch.Generator().manual_seed(seed),
-        )
-
-    def val_dataloader(self):
-        if self.val_set is None:
-            self.setup("validate")
-        if self.val_set is None:
-            return []
-        return self._loader(self.val_set, self.val_batch_size)
-
-    def test_dataloader(self) -> DataLoader:
-        ds = self._need("test_set", "test")
-        return self._loader(ds, self.test_batch_size, GTSizeCollate(ds))
-
-    def predict_dataloader(self) -> DataLoader:
-        ds = self._need("test_set", "predict")
-        return self._loader(ds, self.test_batch_size, GTSizeCollate(ds))
 
 
 # ---------------------------------------------------------------------------------------------

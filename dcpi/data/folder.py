@@ -58,7 +58,7 @@ from .io import (
     check_test_gt,
     data_warning,
 )
-from .splits import read_scene_list, read_split_file
+from .splits import numbering_problems, read_scene_list, read_split_file
 
 log = logging.getLogger(__name__)
 
@@ -78,48 +78,6 @@ def find_scene_list(root: Path, name: str) -> Path:
 
 def _images_in(d: Path) -> list[str]:
     return sorted(n for n in list_dir(d) if os.path.splitext(n)[1].lower() in IMAGE_EXTS)
-
-
-def numbering_problems(names: Sequence[str], where: Path) -> tuple[Optional[list[int]], list[str]]:
-    """The frame numbers of a scene's sorted image names and what is wrong with them.
-
-    Returns ``(numbers, problems)``. ``numbers`` is None when the stems are not all integers or
-    are not regularly numbered (e.g. timestamps): then nothing can be checked. Otherwise the
-    step is the smallest difference, and ``problems`` names every missing frame (a difference
-    that is a multiple of the step), two files with one number, and names that do not sort in
-    numeric order (not zero-padded).
-    """
-    nums: list[int] = []
-    for n in names:
-        try:
-            nums.append(int(os.path.splitext(n)[0]))
-        except ValueError:
-            return None, []
-    problems: list[str] = []
-    order = sorted(range(len(nums)), key=lambda k: nums[k])
-    if order != list(range(len(nums))):
-        k = next(k for k in range(1, len(nums)) if nums[k] < nums[k - 1])
-        problems.append(f"frame names in {where} do not sort in numeric order ({names[k - 1]} sorts before "
-                        f"{names[k]}): zero-pad the file names")
-        return None, problems
-    diffs = [b - a for a, b in zip(nums, nums[1:])]
-    for k, d in enumerate(diffs):
-        if d == 0:
-            problems.append(f"two frames with number {nums[k]} in {where}: {names[k]} and {names[k + 1]}")
-    pos = [d for d in diffs if d > 0]
-    if not pos:
-        return nums, problems
-    step = min(pos)
-    if any(d % step for d in pos) or sum(d == step for d in pos) < 0.5 * len(pos):
-        return None, problems  # not a regular numbering (timestamps?): no gap check
-    stem0, ext = os.path.splitext(names[0])
-    width = len(stem0)
-    for k, d in enumerate(diffs):
-        if d > step:
-            gone = list(range(nums[k] + step, nums[k + 1], step))
-            shown = ", ".join(f"{g:0{width}d}{ext}" for g in gone[:3]) + (f", ... ({len(gone)} frames)" if len(gone) > 3 else "")
-            problems.append(f"scene {where}: frame(s) {shown} missing between {names[k]} and {names[k + 1]}")
-    return nums, problems
 
 
 def _stem_index(names: Sequence[str], where: Path) -> dict[int, str]:
