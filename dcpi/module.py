@@ -41,6 +41,9 @@ class DCPIDepth(L.LightningModule):
         cgdc_outlier, dpc_outlier, bsca_outlier: relative-error outlier thresholds (official
             release: 2, 0.2, 0.5); ``None`` disables a mask.
         triangulation: ``"lsq"`` (default) or ``"paper"`` (eq. 6 as printed).
+        photometric_mean: ``"valid"``: eq. (2) averaged over the auto-mask's pixels only;
+            ``"all"``: Monodepth2's / the release's mean over every pixel of min(reprojection,
+            identity) errors (docs/fidelity.md, section 5).
         derotation: ``"homography"`` (default, exact) or ``"subtract"`` (eq. 9 as printed, first
             order in the rotation; see docs/fidelity.md).
         cgdc_grad, dpc_grad, bsca_grad: which of ``depth``, ``pose`` (the full ``T``),
@@ -80,6 +83,7 @@ class DCPIDepth(L.LightningModule):
         derotation: Literal["subtract", "homography"] = "homography",
         min_parallax: float = 0.1,
         automask: bool = True,
+        photometric_mean: Literal["valid", "all"] = "valid",
         smoothness_weight: float = 1e-3,
         ssim_alpha: float = 0.85,
         normal_weight: float = 0.0,
@@ -117,7 +121,7 @@ class DCPIDepth(L.LightningModule):
             raise ValueError(f"frame_ids must contain 0 (the target), got {frame_ids}")
         self.frame_ids = list(frame_ids)
         self.loss_cfg = LossConfig(
-            ssim_alpha=ssim_alpha, automask=automask, smoothness_weight=smoothness_weight,
+            ssim_alpha=ssim_alpha, automask=automask, photometric_mean=photometric_mean, smoothness_weight=smoothness_weight,
             min_depth=min_depth, max_depth=max_depth, cgdc=cgdc, dpc=dpc, bsca=bsca,
             cpg_weight=cpg_weight, dpc_weight=dpc_weight, bsca_weight=bsca_weight,
             cgdc_outlier=cgdc_outlier, dpc_outlier=dpc_outlier, bsca_outlier=bsca_outlier,

@@ -59,6 +59,15 @@ def test_min_reprojection_automask():
     assert loss.item() == pytest.approx(0.1)
     loss, _, mask = min_reprojection_loss(rep, None)
     assert mask.all() and loss.item() == pytest.approx(0.25)
+    # Monodepth2's mean: every pixel counts, an auto-masked one with its identity error
+    rep_g = [r.clone().requires_grad_() for r in rep]
+    loss, _, mask = min_reprojection_loss(rep_g, idt, mean_over="all")
+    assert mask.tolist() == [[[[True, False]]]]
+    assert loss.item() == pytest.approx((0.1 + (0.3 + 1e-5)) / 2)
+    loss.backward()
+    assert rep_g[0].grad.tolist() == [[[[0.5, 0.0]]]] and rep_g[1].grad.abs().sum() == 0
+    with pytest.raises(ValueError, match="mean_over"):
+        min_reprojection_loss(rep, idt, mean_over="median")
 
 
 def test_gt_substitution_photometric_floor_and_cpg_zero():

@@ -45,6 +45,7 @@ class LossConfig:
 
     ssim_alpha: float = 0.85
     automask: bool = True
+    photometric_mean: Literal["valid", "all"] = "valid"  # "all": Monodepth2's / the release's mean
     smoothness_weight: float = 1e-3  # divided by 2^scale
     mask_out_of_bounds: bool = False  # Monodepth2 keeps them (border padding)
     min_depth: float = 0.1
@@ -195,7 +196,7 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
                 err = torch.where(inb & rvalid, err, torch.full_like(err, 1e3))
                 oob = (inb & rvalid) if oob is None else (oob | (inb & rvalid))
             errors.append(err)
-        loss_s, _, automask = min_reprojection_loss(errors, identity)
+        loss_s, _, automask = min_reprojection_loss(errors, identity, mean_over=cfg.photometric_mean)
         if oob is not None:
             automask = automask & oob
             loss_s = masked_mean(torch.cat(errors, 1).min(1, keepdim=True)[0], automask)

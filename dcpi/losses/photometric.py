@@ -42,6 +42,7 @@ def min_reprojection_loss(
     reprojection: list[Tensor],
     identity: list[Tensor] | None = None,
     identity_bias: float = 1e-5,
+    mean_over: str = "valid",
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Monodepth2's per-pixel minimum over source frames, with auto-masking.
 
@@ -53,8 +54,10 @@ def min_reprojection_loss(
             deterministic and flip-invariant).
 
     Returns (loss, min_error (B,1,H,W), automask (B,1,H,W) bool). ``automask`` is True where a
-    reprojection beats every identity error; the loss is the mean of ``min_error`` over those
-    pixels (0 if there are none).
+    reprojection beats every identity error. ``mean_over="valid"``: the loss is the mean of
+    ``min_error`` over those pixels (0 if there are none). ``mean_over="all"`` (Monodepth2 and the
+    release): the mean over every pixel of the minimum over reprojection *and* identity errors,
+    so an auto-masked pixel still counts, with its identity error (which has no gradient).
     """
     rep = torch.cat(reprojection, 1)
     min_rep, _ = rep.min(1, keepdim=True)
@@ -64,6 +67,10 @@ def min_reprojection_loss(
         idt = torch.cat(identity, 1) + identity_bias
         min_idt, _ = idt.min(1, keepdim=True)
         mask = min_rep < min_idt
+        if mean_over == "all":
+            return torch.minimum(min_rep, min_idt).mean(), min_rep, mask
+    if mean_over not in ("valid", "all"):
+        raise ValueError(f"mean_over must be 'valid' or 'all', got {mean_over!r}")
     return masked_mean(min_rep, mask), min_rep, mask
 
 
