@@ -13,7 +13,7 @@
   hue shift, random order); the hue step runs through OpenCV's float32 HSV conversion, which
   equals torchvision's ``adjust_hue`` to ~1e-6 and is ~20x faster.
 * Augmentation parameters are drawn from torch's default RNG, which the training loader reseeds
-  before each sample from (seed, epoch, sample index) (``dcpi/data/datamodules.py``), so a
+  before each sample from (seed, epoch, sample index) (``dcpi/data/sampling.py``), so a
   sample's draw does not depend on the worker that loads it, and a resumed run repeats it.
 """
 from __future__ import annotations
