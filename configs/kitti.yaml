@@ -23,8 +23,7 @@ model:
       class_path: dcpi.models.LiteMono
       init_args:
         variant: lite-mono-8m
-        pretrained: false
-        weights_path: null  # Lite-Mono ImageNet weights are a separate download: set the file here
+        # weights_path: null  # Lite-Mono ImageNet weights are a separate download: set the file here
     pose_net:
       class_path: dcpi.models.PoseNet
       init_args:
@@ -32,19 +31,13 @@ model:
     flow_net:
       class_path: dcpi.models.RAFTFlowNet
       init_args:
-        variant: raft_large
         # KITTI-2015 fine-tuned torchvision weights (the paper's prior); offline, download
         # Raft_Large_Weights.C_T_SKHT_K_V2 once and set weights_path to the file instead
         weights: C_T_SKHT_K_V2
-        weights_path: null
-        num_flow_updates: 24
 data:
   class_path: dcpi.data.KittiDataModule
   init_args:
     data_root: data/kitti_raw
     split_dir: data/splits/eigen_zhou
     test_split_dir: data/splits/eigen
-    height: 192
-    width: 640
-    batch_size: 12
     num_workers: 8

@@ -9,9 +9,11 @@ test_after_fit: true
 trainer:
   accelerator: auto
   devices: 1
-  max_epochs: 6
-  limit_train_batches: 60
-  limit_val_batches: 10
+  # the budget of the README's main job (<= 10 min on 2 cores, data generation included):
+  # 5 epochs x 50 steps of batch 4; CPG on from epoch 1, DPC in the last epoch
+  max_epochs: 5
+  limit_train_batches: 50
+  limit_val_batches: 5
   log_every_n_steps: 10
   default_root_dir: logs/synthetic
   logger:
@@ -24,21 +26,18 @@ model:
   init_args:
     depth_net:
       class_path: dcpi.models.ResNet18DepthNet
-      init_args:
-        pretrained: false
     pose_net:
       class_path: dcpi.models.PoseNet
-      init_args:
-        pretrained: false
     flow_net:
       class_path: dcpi.models.DISFlowNet
       init_args:
-        preset: medium
         refine: true
+    # 3e-4 instead of the paper's 1e-4: from scratch (no ImageNet weights) the PCG stream starts to
+    # learn after ~200 steps at 3e-4 (docs/results.md, section 3); 1e-3 collapsed to a constant
+    lr: 3.0e-4
     log_images_every_n_steps: 100
 data:
   class_path: dcpi.data.SyntheticDataModule
   init_args:
-    data_root: data_cache/synthetic
     batch_size: 4
     num_workers: 2
