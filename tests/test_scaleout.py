@@ -320,14 +320,21 @@ def test_ddp_test_command_matches_one_process(probe, tmp_path):
     ``test_after_fit: true`` (configs/synthetic.yaml) runs at its end."""
     from dcpi.data import synthetic
 
+    from dcpi.models import ResNet18DepthNet
+
     root = tmp_path / "set5"
     synthetic.generate(root, scenes=1, val_scenes=1, test_scenes=1, frames=5, height=64, width=128, progress=False)
+    # `test` scores a given network only (never an untrained one): the same random weights for both
+    torch.manual_seed(0)
+    weights = tmp_path / "depth_net.pt"
+    torch.save(ResNet18DepthNet().state_dict(), weights)
     got = {}
     for tag, extra in (("1", []), ("2", [*DDP, "--trainer.strategy", "ddp"])):
         out = tmp_path / tag
         args = ["test", "--config", CONFIG, "--data.init_args.data_root", str(root),
                 "--data.init_args.num_workers", "0", "--trainer.default_root_dir", str(out),
-                "--trainer.logger.init_args.save_dir", str(out), *extra]
+                "--trainer.logger.init_args.save_dir", str(out),
+                "--model.init_args.depth_net.init_args.weights_path", str(weights), *extra]
         if extra:
             check(run_probe(probe, args))
         else:
