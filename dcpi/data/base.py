@@ -11,9 +11,8 @@ the downscaled images).
 from __future__ import annotations
 
 import logging
-import threading
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import ContextManager, Optional, Sequence
 
 import numpy as np
 import torch
@@ -21,7 +20,7 @@ from torch.utils.data import Dataset
 
 from dcpi.geometry import flip_intrinsics
 
-from .io import DatasetError, listing
+from .io import DatasetError, ThreadCollector, listing
 from .transforms import (
     K_pyramid,
     apply_jitter,
@@ -53,27 +52,20 @@ def check_frame_ids(frame_ids: Sequence[int], stride: int) -> list[int]:
     return ids
 
 
-_lenient = threading.local()
+_lenient = ThreadCollector()
 
 
-class lenient_index:
+def lenient_index() -> ContextManager[list]:
     """``with lenient_index() as problems:`` -- datasets built in this thread record the problems
     of their index (as ``(path, message)``) and leave out the samples concerned instead of
     raising at the first one. The data check (:mod:`dcpi.data.check`) builds datasets this way."""
-
-    def __enter__(self) -> list:
-        self._prev = getattr(_lenient, "problems", None)
-        _lenient.problems = []
-        return _lenient.problems
-
-    def __exit__(self, *exc) -> None:
-        _lenient.problems = self._prev
+    return _lenient.collect()
 
 
 def index_problems(problems: Sequence[tuple[str, str]]) -> bool:
-    """Inside :class:`lenient_index`: record ``problems`` and return True (the caller goes on
+    """Inside :func:`lenient_index`: record ``problems`` and return True (the caller goes on
     without the samples concerned). Otherwise False (the caller raises)."""
-    sink = getattr(_lenient, "problems", None)
+    sink = _lenient.active()
     if sink is None:
         return False
     sink.extend(problems)
@@ -88,7 +80,7 @@ def _missing_entry(entry: str, source) -> tuple[str, str]:
 def check_missing(source, missing: list, missing_nb: list, allow_missing_neighbors: bool) -> None:
     """Index-build verdict: missing target frames (or GT) always raise; missing neighbours raise
     unless ``allow_missing_neighbors`` (then a warning; the caller uses the centre frame). Inside
-    :class:`lenient_index` they are recorded instead (the caller drops the samples concerned)."""
+    :func:`lenient_index` they are recorded instead (the caller drops the samples concerned)."""
     record = list(missing) + ([] if allow_missing_neighbors else list(missing_nb))
     if record and index_problems([_missing_entry(m, source) for m in record]):
         return

@@ -16,11 +16,12 @@ fraction; :func:`check_test_gt` rejects test GT without any valid depth or not i
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import warnings
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import ContextManager, Iterator, Optional, Sequence, Union
 
 import cv2
 import numpy as np
@@ -392,31 +393,46 @@ def read_points_npy(path: PathLike) -> np.ndarray:
     return p
 
 
-_sink = threading.local()
+class ThreadCollector:
+    """A per-thread list that code deep in a call chain appends to while a ``collect()`` block of
+    the same thread is open (``active()`` is None outside one; a nested block gets its own list
+    and the outer one is restored on exit). Used by the data check, as ``warnings`` and
+    exceptions cannot report every problem of a parallel read."""
+
+    def __init__(self) -> None:
+        self._local = threading.local()
+
+    def active(self) -> Optional[list]:
+        return getattr(self._local, "items", None)
+
+    @contextlib.contextmanager
+    def collect(self) -> Iterator[list]:
+        prev, items = self.active(), []
+        self._local.items = items
+        try:
+            yield items
+        finally:
+            self._local.items = prev
+
+
+_warnings = ThreadCollector()
 
 
 def data_warning(message: str, path: Optional[PathLike] = None, stacklevel: int = 2) -> None:
     """Issue a :class:`DataWarning` about ``path``, or hand ``(path, message)`` to the collector of
     this thread (see :func:`collect_data_warnings`; the data check uses it, as ``warnings`` is
     not thread-safe)."""
-    sink = getattr(_sink, "messages", None)
+    sink = _warnings.active()
     if sink is not None:
         sink.append((os.fspath(path) if path is not None else None, message))
     else:
         warnings.warn(message, DataWarning, stacklevel=stacklevel + 1)
 
 
-class collect_data_warnings:
+def collect_data_warnings() -> ContextManager[list]:
     """``with collect_data_warnings() as msgs:`` -- data warnings of this thread go to ``msgs``
     as ``(path or None, message)``."""
-
-    def __enter__(self) -> list:
-        self._prev = getattr(_sink, "messages", None)
-        _sink.messages = []
-        return _sink.messages
-
-    def __exit__(self, *exc) -> None:
-        _sink.messages = self._prev
+    return _warnings.collect()
 
 
 def warn_nonfinite(depth: np.ndarray, path: PathLike, what: str = "GT file") -> np.ndarray:
