@@ -537,7 +537,9 @@ def main_staged(argv) -> int:
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if "--protocol" in argv and argv[argv.index("--protocol") + 1:argv.index("--protocol") + 2] == ["staged"]:
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--protocol", choices=["scratch", "staged"], default="scratch")
+    if pre.parse_known_args(argv)[0].protocol == "staged":  # also --protocol=staged
         return main_staged(argv)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--protocol", choices=["scratch", "staged"], default="scratch",

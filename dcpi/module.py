@@ -271,12 +271,11 @@ class DCPIDepth(L.LightningModule):
                 if isinstance(v, (int, float)):
                     self.log(f"test/{region}/{k}", float(v), rank_zero_only=True)
         out_dir = self.trainer.log_dir or self.trainer.default_root_dir  # a broadcast under DDP: every rank
-        if self.trainer.is_global_zero and self.trainer.fast_dev_run:
-            print(format_report(results))  # a smoke run: the table, but no report files
-        elif self.trainer.is_global_zero:
+        if self.trainer.is_global_zero:
             print(format_report(results))
-            paths = ev.write(out_dir, results)
-            print("reports:", ", ".join(str(p) for p in paths.values()))
+            if not self.trainer.fast_dev_run:  # a smoke run prints the table but writes no reports
+                paths = ev.write(out_dir, results)
+                print("reports:", ", ".join(str(p) for p in paths.values()))
 
     def predict_step(self, batch: Any, batch_idx: int) -> Tensor:
         image = batch["image"] if isinstance(batch, dict) else batch

@@ -106,6 +106,11 @@ def test_staged_budget_stops_cleanly_between_units(tiny_set, tmp_path, monkeypat
     assert rep["complete"] is False and rep["stopped_before"] == "pcg / baseline / seed 0"
     assert not (tmp_path / "rows").exists() and not (tmp_path / "cache").exists()
     assert "rerun the same command to continue" in capsys.readouterr().out
+    (tmp_path / "staged.json").unlink()  # the equals form dispatches to the staged protocol too
+    assert abl.main(["--protocol=staged", "--data-root", str(tiny_set), "--budget-minutes", "0",
+                     "--cache-dir", str(tmp_path / "cache"), "--results-dir", str(tmp_path / "rows"),
+                     "--out", str(tmp_path / "staged.json")]) == 0
+    assert json.loads((tmp_path / "staged.json").read_text())["complete"] is False
 
 
 @pytest.mark.slow
