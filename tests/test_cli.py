@@ -1,8 +1,6 @@
 """The user-facing surface: cli.py fit/validate/test/predict/export, in-process, on a tiny
 synthetic set."""
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import cv2
@@ -10,22 +8,17 @@ import numpy as np
 import pytest
 import torch
 
+from dcpi import cli
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
-spec = importlib.util.spec_from_file_location("dcpi_cli", ROOT / "cli.py")
-cli = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(cli)
 
 BACKBONES = ["resnet18", "resnet50", "diffnet", "lite-mono", "lite-mono-small", "lite-mono-tiny", "lite-mono-8m"]
 
 
 @pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    from dcpi.data import synthetic
-
-    out = tmp_path_factory.mktemp("syn") / "set"
-    synthetic.generate(out, scenes=1, val_scenes=1, test_scenes=1, frames=5, height=64, width=128, progress=False)
-    return out
+def tiny_root(tiny_synthetic):
+    return tiny_synthetic  # tests/conftest.py
 
 
 def common(root, logdir):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import errno
 import hashlib
-import importlib.util
 import json
 import re
 from pathlib import Path
@@ -14,20 +13,15 @@ import numpy as np
 import pytest
 import torch
 
+from dcpi import cli
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
-spec = importlib.util.spec_from_file_location("dcpi_cli_robust", ROOT / "cli.py")
-cli = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(cli)
 
 
 @pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    from dcpi.data import synthetic
-
-    out = tmp_path_factory.mktemp("syn") / "set"
-    synthetic.generate(out, scenes=1, val_scenes=1, test_scenes=1, frames=5, height=64, width=128, progress=False)
-    return out
+def tiny_root(tiny_synthetic):
+    return tiny_synthetic  # tests/conftest.py
 
 
 def data_args(root):

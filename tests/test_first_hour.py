@@ -20,11 +20,10 @@ import numpy as np
 import pytest
 import torch
 
+from dcpi import cli
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
-spec = importlib.util.spec_from_file_location("dcpi_cli_first_hour", ROOT / "cli.py")
-cli = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(cli)
 
 #: the reduced budget of the Quick-start job: a 1+1+1-scene set of 5 frames at 64x128 (generated
 #: by the job itself, in the default folder), 2 epochs of 1 step, 1 validation batch

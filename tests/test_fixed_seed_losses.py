@@ -1,10 +1,12 @@
 """Behaviour is unchanged by refactoring (issue #16): a fixed-seed synthetic ``fast_dev_run``
-(2 training steps with CGDC, DPC and BSCA on, 2 validation and 2 test batches) gives the losses,
+(2 training steps of batch 1 with CGDC, DPC and BSCA on, 2 validation and 2 test batches, on
+the session's tiny synthetic set of ``tests/conftest.py``) gives the losses,
 validation metrics and test metrics stored in ``tests/data/fixed_seed_losses.json``, within 1e-5
 relative.
 
 The stored values were written by the code at commit c93a79c (before the #16 refactoring):
-``python tests/test_fixed_seed_losses.py --write`` run in a worktree of that commit. If a change
+``PYTHONPATH=<worktree> python tests/test_fixed_seed_losses.py --write`` run in a worktree of that
+commit (``git worktree add /tmp/ref16 c93a79c``, with this file and ``tests/conftest.py`` copied in). If a change
 is *meant* to change the numbers, rewrite the file and say why in the commit message.
 """
 from __future__ import annotations
@@ -14,11 +16,9 @@ import math
 import sys
 from pathlib import Path
 
-import pytest
+from tests.conftest import TINY_SYNTHETIC, make_tiny_synthetic
 
 STORED = Path(__file__).resolve().parent / "data" / "fixed_seed_losses.json"
-#: the tiny set (generated once per run): 1+1+1 scenes of 7 frames at 64x128
-SET = dict(scenes=1, val_scenes=1, test_scenes=1, frames=7, height=64, width=128, seed=0)
 REL = 1e-5
 
 
@@ -59,7 +59,7 @@ def run(root: str | Path) -> dict[str, float]:
 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     L.seed_everything(0, workers=True)
-    dm = SyntheticDataModule(str(root), batch_size=2, num_workers=0)
+    dm = SyntheticDataModule(str(root), batch_size=1, num_workers=0)
     model = _model()
     rec = Record()
     kw = dict(fast_dev_run=2, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
@@ -72,22 +72,10 @@ def run(root: str | Path) -> dict[str, float]:
     return dict(sorted(values.items()))
 
 
-def make_set(out: Path) -> Path:
-    from dcpi.data import synthetic
-
-    synthetic.generate(out, progress=False, **SET)
-    return out
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return make_set(tmp_path_factory.mktemp("fixed_seed") / "set")
-
-
-def test_fixed_seed_fast_dev_run_gives_the_stored_losses(root):
+def test_fixed_seed_fast_dev_run_gives_the_stored_losses(tiny_synthetic):
     stored = json.loads(STORED.read_text())
-    assert stored["set"] == SET
-    got = run(root)
+    assert stored["set"] == TINY_SYNTHETIC
+    got = run(tiny_synthetic)
     want = stored["values"]
     assert sorted(got) == sorted(want), (sorted(set(got) ^ set(want)))
     bad = {k: (got[k], w) for k, w in want.items()
@@ -104,7 +92,7 @@ if __name__ == "__main__":  # python tests/test_fixed_seed_losses.py --write
     if "--write" not in sys.argv:
         sys.exit("usage: python tests/test_fixed_seed_losses.py --write")
     with tempfile.TemporaryDirectory() as tmp:
-        values = run(make_set(Path(tmp) / "set"))
+        values = run(make_tiny_synthetic(Path(tmp) / "set"))
     STORED.parent.mkdir(parents=True, exist_ok=True)
-    STORED.write_text(json.dumps({"set": SET, "values": values}, indent=1) + "\n")
+    STORED.write_text(json.dumps({"set": TINY_SYNTHETIC, "values": values}, indent=1) + "\n")
     print(f"wrote {len(values)} values to {STORED}")

@@ -3,7 +3,6 @@ strict loading, the stored input size, the CLI path, and agreement with the refe
 the official release's own code computed (``../shared/fixtures/reference-nets``)."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -444,19 +443,14 @@ def test_diffnet_duplicate_decoder_names_are_aliases(release_dir):
 
 # ----------------------------------------------------------------------------- CLI
 @pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    from dcpi.data import synthetic
-
-    out = tmp_path_factory.mktemp("syn") / "set"
-    synthetic.generate(out, scenes=1, val_scenes=1, test_scenes=1, frames=5, height=64, width=128, progress=False)
-    return out
+def tiny_root(tiny_synthetic):
+    return tiny_synthetic  # tests/conftest.py
 
 
 def _cli():
-    spec = importlib.util.spec_from_file_location("dcpi_cli_release", ROOT / "cli.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from dcpi import cli
+
+    return cli
 
 
 def _cli_args(tiny_root: Path, folder: Path, logdir: Path) -> list[str]:

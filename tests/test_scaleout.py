@@ -98,12 +98,9 @@ class Probe(Callback):
 
 
 if __name__ == "__main__":
-    import importlib.util
+    from dcpi.cli import main
 
-    spec = importlib.util.spec_from_file_location("dcpi_cli", Path(os.environ["DCPI_ROOT"]) / "cli.py")
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
-    sys.exit(cli.main(sys.argv[1:]))
+    sys.exit(main(sys.argv[1:]))
 '''
 
 
@@ -169,11 +166,8 @@ def events(recs, kind):
 
 
 def _load_cli():
-    import importlib.util
+    from dcpi import cli
 
-    spec = importlib.util.spec_from_file_location("dcpi_cli_scaleout", ROOT / "cli.py")
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
     return cli
 
 
@@ -319,7 +313,6 @@ def test_ddp_test_command_matches_one_process(probe, tmp_path):
     DistributedSampler pads it to 6 by repeating one). Also what ``fit`` with
     ``test_after_fit: true`` (configs/synthetic.yaml) runs at its end."""
     from dcpi.data import synthetic
-
     from dcpi.models import ResNet18DepthNet
 
     root = tmp_path / "set5"
@@ -348,8 +341,8 @@ def test_ddp_test_command_matches_one_process(probe, tmp_path):
 # ------------------------------------------------------------------------------------ 2. resume
 def _fit_args(root, d, hang_at_step=0):
     # 3 epochs of 2 steps (batch 2): warm-up in epoch 0, CGDC+BSCA from epoch 1, DPC from
-    # epoch 2 (set explicitly: the release's rule e > 2N/3 would never reach it in 3 epochs); an extra DCPICheckpoint saves every 3 steps, i.e. in the middle of
-    # epoch 1 (the default DCPICheckpoint, which saves at validation end, stays in the list:
+    # epoch 2 (set explicitly: the release's rule e > 2N/3 would never reach it in 3 epochs); an
+    # extra DCPICheckpoint saves every 3 steps, i.e. in the middle of epoch 1 (the default DCPICheckpoint, which saves at validation end, stays in the list:
     # LightningCLI appends its trainer_defaults callbacks to --trainer.callbacks)
     every = {"class_path": "dcpi.callbacks.DCPICheckpoint", "init_args": {"every_n_train_steps": 3}}
     args = ["fit", *base_args(root, d / "logs", d / "probe", batch=2, hang_at_step=hang_at_step),

@@ -1,0 +1,43 @@
+"""Shared fixtures and helpers of the test suite.
+
+* ``tiny_synthetic``: one session-scoped tiny synthetic set (1+1+1 scenes of 5 frames at
+  64x128, generator seed 0), generated once per test run. Tests that modify a set copy it first.
+* ``synthetic_cli_args``: the command-line arguments that point ``configs/synthetic.yaml`` at a
+  set and a log folder with no workers and batch 2.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SYNTHETIC_CONFIG = str(ROOT / "configs" / "synthetic.yaml")
+#: the parameters of the session's tiny synthetic set (``dcpi.data.synthetic.generate``)
+TINY_SYNTHETIC = dict(scenes=1, val_scenes=1, test_scenes=1, frames=5, height=64, width=128, seed=0)
+
+
+def make_tiny_synthetic(out: Path) -> Path:
+    """Generate the tiny synthetic set at ``out`` (a new folder)."""
+    from dcpi.data import synthetic
+
+    synthetic.generate(out, progress=False, **TINY_SYNTHETIC)
+    return out
+
+
+def synthetic_data_args(root: str | Path, batch_size: int = 2) -> list[str]:
+    """``--data.init_args...`` for the synthetic config on ``root``: no workers, small batches."""
+    return ["--data.init_args.data_root", str(root), "--data.init_args.num_workers", "0",
+            "--data.init_args.batch_size", str(batch_size)]
+
+
+def synthetic_cli_args(root: str | Path, logdir: str | Path, batch_size: int = 2) -> list[str]:
+    """``--config configs/synthetic.yaml`` on ``root``, logging (and checkpointing) into ``logdir``."""
+    return ["--config", SYNTHETIC_CONFIG, *synthetic_data_args(root, batch_size),
+            "--trainer.default_root_dir", str(logdir), "--trainer.logger.init_args.save_dir", str(logdir)]
+
+
+@pytest.fixture(scope="session")
+def tiny_synthetic(tmp_path_factory) -> Path:
+    """The session's tiny synthetic set (read-only: copy it before changing a file)."""
+    return make_tiny_synthetic(tmp_path_factory.mktemp("tiny_synthetic") / "set")
