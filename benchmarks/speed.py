@@ -1,19 +1,25 @@
-"""Speed of the training step and of inference, per backbone, in one process.
+"""Speed of the training step against its networks-only floor, and of inference, per backbone.
 
-For each DepthNet at one CPU-friendly resolution it times
+For each DepthNet and input size it times, interleaved in rounds (one call of each per round,
+so that a drift of the machine's speed affects all alike and the ratios compare like with like):
 
-* a PCG-only training step (forward, backward, AdamW step; CPG losses off),
-* a full DCPI step (PCG + CGDC + DPC + BSCA),
-* the same full step with the FlowNet's output precomputed (the flow net left out),
-* the FlowNet's own forward and backward,
+* ``pcg``: a PCG-only training step (``DCPIDepth.compute_losses`` with the CPG losses off,
+  backward, AdamW step);
+* ``nets``: the networks-only step, the floor that no loss code can beat: the same DepthNet and
+  PoseNet forward, a trivial loss (the mean of every disparity scale and of the poses), backward
+  and the same AdamW step;
+* ``full``: a full DCPI step (PCG + CGDC + DPC + BSCA, FlowNet = OpenCV DIS + refiner);
+* ``noflow``: the same full step with the FlowNet's output precomputed (the flow net left out);
+* ``nets_flow``: the networks-only step with the FlowNet (its refiner) in it too.
 
-and prints the CPG+BSCA overhead ratio ``full step without the flow net / PCG step`` (goal
-<= 1.10), the inference ms/frame of each backbone, and the ONNX Runtime / eager PyTorch ratio.
+It prints ``PCG / networks-only`` (issue 17's goal: <= 1.10 for ResNet18 at B=2, 96x320 and
+192x640) and ``full / (networks + flow)``, then the inference ms/frame of each backbone, eager
+(``torch.inference_mode``) and ONNX Runtime.
 
-    python benchmarks/speed.py [--height 96 --width 320 --batch 2 --iters 15 --backbones resnet18 lite-mono]
+    python benchmarks/speed.py --backbones resnet18 --sizes 96x320 192x640 [--batch 2 --iters 15
+                               --no-inference --out benchmarks/results/speed_run.md]
 
-Times are medians over ``--iters`` rounds; the four training-side timings of a backbone are
-interleaved (one of each per round), so the ratios compare like with like.
+Times are medians over ``--iters`` rounds after 2 warm-up rounds.
 """
 from __future__ import annotations
 
@@ -26,7 +32,6 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from dcpi.export import export_onnx
 from dcpi.models import PoseNet, create_depth_net, create_flow_net, list_depth_nets
 from dcpi.module import DCPIDepth
 
@@ -43,8 +48,7 @@ class _Cached(nn.Module):
 
 
 def _interleaved(fns: dict, iters: int, warmup: int = 2) -> dict:
-    """Median seconds per call of each function, timed in rounds (one call of each per round), so
-    that a drift of the machine's speed affects every function alike and the ratios stay fair."""
+    """Median seconds per call of each function, timed in rounds (one call of each per round)."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
@@ -70,8 +74,16 @@ def make_batch(B: int, H: int, W: int) -> dict:
     return {"frames": frames, "frames_aug": frames.clone(), "K": K, "frame_ids": torch.tensor([[0, -1, 1]] * B)}
 
 
+def build_model(backbone: str, seed: int = 0) -> DCPIDepth:
+    """The synthetic config's model with ``backbone`` as DepthNet (PoseNet, DIS + refiner)."""
+    torch.manual_seed(seed)
+    model = DCPIDepth(create_depth_net(backbone), PoseNet(), create_flow_net("opencv_dis", refine=True),
+                      log_images_every_n_steps=0)
+    return model.train()
+
+
 def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module):
-    model.flow_net = flow_net
+    """A training step as Lightning runs it: compute_losses, backward, AdamW."""
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
 
     def run():
@@ -84,60 +96,115 @@ def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module):
     return run
 
 
+def networks_only_fn(model: DCPIDepth, batch: dict, with_flow: bool = False):
+    """The floor: the same networks' forward (on the same inputs as ``compute_losses``), a trivial
+    loss on the disparities and poses (and the flow), backward and the same AdamW step."""
+    nets = [model.depth_net, model.pose_net] + ([model.flow_net] if with_flow else [])
+    opt = torch.optim.AdamW([p for n in nets for p in n.parameters() if p.requires_grad], lr=1e-4)
+    ids = model.frame_ids
+    ti, si = ids.index(0), ids.index(1)
+
+    def run():
+        frames, aug = batch["frames"], batch["frames_aug"]
+        disps = model.depth_net(aug[:, ti])
+        poses = [model.pose_net.pose(aug[:, ti], aug[:, i], fid) for i, fid in enumerate(ids) if fid != 0]
+        loss = sum(d.mean() for d in disps.values()) + sum(T.mean() for T in poses)
+        if with_flow:
+            loss = loss + model.flow_net(frames[:, ti], frames[:, si]).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return run
+
+
+def time_training(backbone: str, B: int, H: int, W: int, iters: int) -> dict:
+    batch = make_batch(B, H, W)
+    model = build_model(backbone)
+    flow_net = model.flow_net
+    with torch.no_grad():
+        cached = _Cached(flow_net(batch["frames"][:, 0], batch["frames"][:, 2]))
+    fns = {"pcg": step_fn(model, batch, False, flow_net), "nets": networks_only_fn(model, batch),
+           "full": step_fn(model, batch, True, flow_net), "noflow": step_fn(model, batch, True, cached),
+           "nets_flow": networks_only_fn(model, batch, with_flow=True)}
+    t = _interleaved(fns, iters)
+    model.flow_net = flow_net
+    return t
+
+
+def time_inference(backbone: str, H: int, W: int, iters: int) -> tuple[float, float]:
+    """ms/frame at batch 1: eager under inference_mode, and ONNX Runtime (nan if unavailable)."""
+    torch.manual_seed(0)
+    net = create_depth_net(backbone).eval()
+    x = torch.rand(1, 3, H, W)
+    with torch.inference_mode():
+        t_inf = _timeit(lambda: net(x), iters)
+    t_ort = float("nan")
+    try:
+        import onnxruntime as ort
+
+        from dcpi.export import export_onnx
+
+        with tempfile.TemporaryDirectory() as d:
+            p = export_onnx(net, Path(d) / "m.onnx", H, W)
+            sess = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
+            xn = x.numpy()
+            t_ort = _timeit(lambda: sess.run(None, {"image": xn}), iters)
+    except Exception as e:  # report, do not hide
+        print(f"[{backbone}] onnx: {type(e).__name__}: {e}")
+    return t_inf, t_ort
+
+
+def _size(s: str) -> tuple[int, int]:
+    h, w = s.lower().split("x")
+    return int(h), int(w)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", nargs="*", default=None, help="HxW sizes, e.g. 96x320 192x640 (default: --height x --width)")
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--iters", type=int, default=15)
     ap.add_argument("--backbones", nargs="*", default=list_depth_nets())
+    ap.add_argument("--no-inference", action="store_true", help="skip the inference timings")
+    ap.add_argument("--out", type=Path, default=None, help="also write the tables to this Markdown file")
     args = ap.parse_args(argv)
-    B, H, W = args.batch, args.height, args.width
-    batch = make_batch(B, H, W)
-    print(f"device cpu, threads {torch.get_num_threads()}, batch {B}, {H}x{W}, flow net opencv_dis+refiner")
-    rows = []
+    sizes = [_size(s) for s in args.sizes] if args.sizes else [(args.height, args.width)]
+    B = args.batch
+    head = (f"device cpu, threads {torch.get_num_threads()}, batch {B}, sizes "
+            f"{', '.join(f'{h}x{w}' for h, w in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
+            f"medians, torch {torch.__version__}")
+    print(head, flush=True)
+    rows, inf_rows = [], []
     for name in args.backbones:
-        torch.manual_seed(0)
-        model = DCPIDepth(create_depth_net(name), PoseNet(), create_flow_net("opencv_dis", refine=True),
-                          log_images_every_n_steps=0)
-        model.train()
-        flow_net = model.flow_net
-        ti, si = 0, 2
-
-        def flow_fb():
-            f = flow_net(batch["frames"][:, ti], batch["frames"][:, si])
-            f.abs().mean().backward()
-
-        with torch.no_grad():
-            cached = _Cached(flow_net(batch["frames"][:, ti], batch["frames"][:, si]))
-        t = _interleaved({"pcg": step_fn(model, batch, False, flow_net), "full": step_fn(model, batch, True, flow_net),
-                          "noflow": step_fn(model, batch, True, cached), "flow": flow_fb}, args.iters)
-        model.flow_net = flow_net
-        t_pcg, t_full, t_noflow, t_flow = t["pcg"], t["full"], t["noflow"], t["flow"]
-        net = model.depth_net.eval()
-        x = torch.rand(1, 3, H, W)
-        with torch.no_grad():
-            t_inf = _timeit(lambda: net(x), args.iters * 2)
-        t_ort = float("nan")
-        try:
-            import onnxruntime as ort
-
-            with tempfile.TemporaryDirectory() as d:
-                p = export_onnx(net, Path(d) / "m.onnx", H, W)
-                sess = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
-                xn = x.numpy()
-                t_ort = _timeit(lambda: sess.run(None, {"image": xn}), args.iters * 2)
-        except Exception as e:  # report, do not hide
-            print(f"[{name}] onnx: {type(e).__name__}: {e}")
-        rows.append((name, t_pcg, t_full, t_noflow, t_flow, t_inf, t_ort))
-        print(f"[{name}] pcg {t_pcg*1e3:.0f} ms, full {t_full*1e3:.0f} ms, full w/o flow net {t_noflow*1e3:.0f} ms, "
-              f"flow fwd+bwd {t_flow*1e3:.0f} ms", flush=True)
-    print("\n| backbone | PCG step ms | full step ms | full w/o flow net ms | flow fwd+bwd ms | CPG+BSCA overhead (w/o flow) | "
-          "inference ms/frame | ONNX Runtime ms/frame | ORT / eager |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name, tp, tf, tn, tfl, ti_, to in rows:
-        print(f"| {name} | {tp*1e3:.0f} | {tf*1e3:.0f} | {tn*1e3:.0f} | {tfl*1e3:.0f} | {tn/tp:.3f} | "
-              f"{ti_*1e3:.1f} | {to*1e3:.1f} | {to/ti_:.2f} |")
+        for H, W in sizes:
+            t = time_training(name, B, H, W, args.iters)
+            rows.append((name, f"{H}x{W}", t))
+            print(f"[{name} {H}x{W}] pcg {t['pcg']*1e3:.0f} ms, networks-only {t['nets']*1e3:.0f} ms "
+                  f"(PCG / networks {t['pcg']/t['nets']:.3f}); full {t['full']*1e3:.0f} ms, full w/o flow net "
+                  f"{t['noflow']*1e3:.0f} ms, networks+flow {t['nets_flow']*1e3:.0f} ms "
+                  f"(full / (networks+flow) {t['full']/t['nets_flow']:.3f})", flush=True)
+            if not args.no_inference:
+                inf_rows.append((name, f"{H}x{W}", *time_inference(name, H, W, args.iters * 2)))
+    lines = ["", "| backbone | size | PCG step ms | networks-only ms | PCG / networks-only | full step ms | "
+             "full w/o flow net ms | networks+flow ms | full / (networks+flow) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, size, t in rows:
+        lines.append(f"| {name} | {size} | {t['pcg']*1e3:.0f} | {t['nets']*1e3:.0f} | {t['pcg']/t['nets']:.3f} | "
+                     f"{t['full']*1e3:.0f} | {t['noflow']*1e3:.0f} | {t['nets_flow']*1e3:.0f} | "
+                     f"{t['full']/t['nets_flow']:.3f} |")
+    if inf_rows:
+        lines += ["", "| inference (batch 1) | backbone | eager ms/frame | ONNX Runtime ms/frame | ORT / eager |",
+                  "|---|---|---|---|---|"]
+        for name, size, ti, to in inf_rows:
+            lines.append(f"| {size} | {name} | {ti*1e3:.1f} | {to*1e3:.1f} | {to/ti:.2f} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(head + "\n" + text + "\n")
     return 0
 
 

@@ -4,8 +4,16 @@ edge-aware smoothness.
 Hand-written rather than taken from kornia: eq. (2) needs Monodepth2's exact SSIM (3x3 mean
 filter, reflection padding, C1 = 0.01^2, C2 = 0.03^2, output (1-SSIM)/2 clamped to [0,1]);
 kornia's SSIM uses a Gaussian window and different padding.
+
+Speed (issue 17; the values are unchanged bit for bit, ``tests/test_loss_equality.py`` pins
+them): the 3x3 mean is a nine-term sum of shifted slices (``box3``, ``avg_pool2d``'s own sum
+order, several times faster on the CPU), and the target's statistics (its padding, ``mu_y``,
+``sigma_y``) do not depend on the prediction, so the objective computes them once per step
+(:func:`target_stats`) and reuses them for every source frame and scale.
 """
 from __future__ import annotations
+
+from typing import NamedTuple, Optional
 
 import torch
 import torch.nn.functional as F
@@ -17,25 +25,110 @@ C1 = 0.01**2
 C2 = 0.03**2
 
 
+def box3(xp: Tensor) -> Tensor:
+    """3x3 mean of a padded (..., H+2, W+2) tensor -> (..., H, W): ``avg_pool2d(xp, 3, 1)``,
+    bit for bit (the same nine-term sum in the same order, then / 9) and several times faster
+    on the CPU, where ``avg_pool2d`` with few channels is slow."""
+    H, W = xp.shape[-2] - 2, xp.shape[-1] - 2
+    out = xp[..., :H, :W].clone()
+    for i in range(3):
+        for j in range(3):
+            if i or j:
+                out.add_(xp[..., i:i + H, j:j + W])
+    return out.div_(9.0)
+
+
+def _box3_adjoint(g: Tensor) -> Tensor:
+    """Adjoint of :func:`box3`, (..., H, W) -> (..., H+2, W+2): ``avg_pool2d_backward``'s sum
+    (each input pixel gathers ``g / 9`` of its nine outputs in raster order)."""
+    gp = F.pad(g / 9.0, (2, 2, 2, 2))
+    H, W = gp.shape[-2] - 2, gp.shape[-1] - 2
+    out = torch.zeros_like(gp[..., :H, :W])
+    for i in range(3):
+        for j in range(3):
+            out.add_(gp[..., i:i + H, j:j + W])
+    return out
+
+
+class _Box3(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, xp):
+        return box3(xp)
+
+    @staticmethod
+    def backward(ctx, g):
+        return _box3_adjoint(g)
+
+
+def mean3(xp: Tensor) -> Tensor:
+    """Differentiable :func:`box3` (its backward is :func:`_box3_adjoint`)."""
+    return _Box3.apply(xp) if (xp.requires_grad and torch.is_grad_enabled()) else box3(xp)
+
+
+def _pad(x: Tensor) -> Tensor:
+    return F.pad(x, (1, 1, 1, 1), mode="reflect")
+
+
+class TargetStats(NamedTuple):
+    """The target image's SSIM statistics, shared by every prediction compared with it."""
+
+    y: Tensor  # (B,C,H,W) the target
+    yp: Tensor  # reflection-padded target (B,C,H+2,W+2)
+    mu: Tensor  # its 3x3 mean
+    mu2: Tensor  # mu ** 2
+    sigma: Tensor  # its 3x3 variance
+
+
+@torch.no_grad()
+def target_stats(target: Tensor) -> TargetStats:
+    """:class:`TargetStats` of ``target`` (no gradient: the target is data)."""
+    y = target.detach()
+    yp = _pad(y)
+    mu = box3(yp)
+    mu2 = mu**2
+    return TargetStats(y, yp, mu, mu2, box3(yp * yp) - mu2)
+
+
+def _ssim(x: Tensor, st: TargetStats) -> Tensor:
+    """Monodepth2's SSIM dissimilarity of ``x`` against a target given by its statistics (the
+    same operations, in the same order, as :func:`ssim_dissimilarity`)."""
+    xp = _pad(x)
+    mu_x = mean3(xp)
+    mu_y = st.mu
+    sigma_x = mean3(xp * xp) - mu_x**2
+    sigma_xy = mean3(xp * st.yp) - mu_x * mu_y
+    n = (2 * mu_x * mu_y + C1) * (2 * sigma_xy + C2)
+    d = (mu_x**2 + st.mu2 + C1) * (sigma_x + st.sigma + C2)
+    return torch.clamp((1 - n / d) / 2, 0, 1)
+
+
 def ssim_dissimilarity(x: Tensor, y: Tensor) -> Tensor:
     """(1 - SSIM(x, y)) / 2 per pixel, averaged over channels' statistics: (B,C,H,W)."""
-    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
-    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x = F.avg_pool2d(x, 3, 1)
-    mu_y = F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    x = _pad(x)
+    y = _pad(y)
+    mu_x = mean3(x)
+    mu_y = mean3(y)
+    sigma_x = mean3(x * x) - mu_x**2
+    sigma_y = mean3(y * y) - mu_y**2
+    sigma_xy = mean3(x * y) - mu_x * mu_y
     n = (2 * mu_x * mu_y + C1) * (2 * sigma_xy + C2)
     d = (mu_x**2 + mu_y**2 + C1) * (sigma_x + sigma_y + C2)
     return torch.clamp((1 - n / d) / 2, 0, 1)
 
 
-def photometric_error(pred: Tensor, target: Tensor, alpha: float = 0.85) -> Tensor:
-    """Eq. (2) per pixel: ``alpha (1-SSIM)/2 + (1-alpha) |pred - target|_1`` -> (B,1,H,W)."""
+def photometric_error(pred: Tensor, target: Tensor, alpha: float = 0.85,
+                      stats: Optional[TargetStats] = None) -> Tensor:
+    """Eq. (2) per pixel: ``alpha (1-SSIM)/2 + (1-alpha) |pred - target|_1`` -> (B,1,H,W).
+
+    ``stats``: the target's :func:`target_stats`, when the caller compares several predictions
+    with one target (the objective: every source frame and scale); computed here otherwise. A
+    target that requires grad is not data: it takes the plain path."""
     l1 = (pred - target).abs().mean(1, keepdim=True)
-    ssim = ssim_dissimilarity(pred, target).mean(1, keepdim=True)
-    return alpha * ssim + (1 - alpha) * l1
+    if target.requires_grad:
+        ssim = ssim_dissimilarity(pred, target)
+    else:
+        ssim = _ssim(pred, target_stats(target) if stats is None else stats)
+    return alpha * ssim.mean(1, keepdim=True) + (1 - alpha) * l1
 
 
 def min_reprojection_loss(
@@ -43,6 +136,7 @@ def min_reprojection_loss(
     identity: list[Tensor] | None = None,
     identity_bias: float = 1e-5,
     mean_over: str = "valid",
+    min_identity: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Monodepth2's per-pixel minimum over source frames, with auto-masking.
 
@@ -52,6 +146,8 @@ def min_reprojection_loss(
         identity_bias: added to the identity errors so that exact ties go to the reprojection
             (Monodepth2 adds random noise of 1e-5 instead; a constant keeps the loss
             deterministic and flip-invariant).
+        min_identity: ``min_identity_error(identity, identity_bias)`` precomputed (the objective
+            shares it between scales); replaces ``identity``.
 
     Returns (loss, min_error (B,1,H,W), automask (B,1,H,W) bool). ``automask`` is True where a
     reprojection beats every identity error. ``mean_over="valid"``: the loss is the mean of
@@ -59,19 +155,23 @@ def min_reprojection_loss(
     release): the mean over every pixel of the minimum over reprojection *and* identity errors,
     so an auto-masked pixel still counts, with its identity error (which has no gradient).
     """
-    rep = torch.cat(reprojection, 1)
-    min_rep, _ = rep.min(1, keepdim=True)
-    if identity is None:
-        mask = torch.ones_like(min_rep, dtype=torch.bool)
-    else:
-        idt = torch.cat(identity, 1) + identity_bias
-        min_idt, _ = idt.min(1, keepdim=True)
-        mask = min_rep < min_idt
-        if mean_over == "all":
-            return torch.minimum(min_rep, min_idt).mean(), min_rep, mask
     if mean_over not in ("valid", "all"):
         raise ValueError(f"mean_over must be 'valid' or 'all', got {mean_over!r}")
+    min_rep = reprojection[0] if len(reprojection) == 1 else torch.cat(reprojection, 1).min(1, keepdim=True)[0]
+    if min_identity is None and identity is not None:
+        min_identity = min_identity_error(identity, identity_bias)
+    if min_identity is None:
+        mask = torch.ones_like(min_rep, dtype=torch.bool)
+        return min_rep.mean(), min_rep, mask
+    mask = min_rep < min_identity
+    if mean_over == "all":
+        return torch.minimum(min_rep, min_identity).mean(), min_rep, mask
     return masked_mean(min_rep, mask), min_rep, mask
+
+
+def min_identity_error(identity: list[Tensor], identity_bias: float = 1e-5) -> Tensor:
+    """The auto-mask's per-pixel minimum of the identity errors plus ``identity_bias``."""
+    return (torch.cat(identity, 1) + identity_bias).min(1, keepdim=True)[0]
 
 
 def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
