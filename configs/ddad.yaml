@@ -2,7 +2,6 @@
 # sparse .npz test GT, 200 m cap. The official recipe adds the pseudo-depth normal loss (0.01).
 seed_everything: 0
 trainer:
-  accelerator: auto
   devices: 1
   precision: 16-mixed
   max_epochs: 90
@@ -29,7 +28,8 @@ model:
         # KITTI-2015 fine-tuned torchvision weights (the paper's prior); offline, download
         # Raft_Large_Weights.C_T_SKHT_K_V2 once and set weights_path to the file instead
         weights: C_T_SKHT_K_V2
-    normal_weight: 0.01
+    loss:
+      normal_weight: 0.01
 data:
   class_path: dcpi.data.DDADDataModule
   init_args:

@@ -5,7 +5,6 @@
 # writes gt_depths.npz; or leave gt auto (velodyne).
 seed_everything: 0
 trainer:
-  accelerator: auto
   devices: 1
   precision: 16-mixed
   max_epochs: 30

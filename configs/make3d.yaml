@@ -2,7 +2,6 @@
 #   python cli.py test --config configs/make3d.yaml --ckpt_path <kitti checkpoint>
 seed_everything: 0
 trainer:
-  accelerator: auto
   devices: 1
   precision: 16-mixed
   max_epochs: 1

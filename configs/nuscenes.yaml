@@ -1,7 +1,6 @@
 # nuScenes front camera (preprocessed layout): Lite-Mono at 288x512, point-list GT at 1600x900, 75 m.
 seed_everything: 0
 trainer:
-  accelerator: auto
   devices: 1
   precision: 16-mixed
   max_epochs: 10

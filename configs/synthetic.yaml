@@ -7,7 +7,6 @@
 seed_everything: 0
 test_after_fit: true
 trainer:
-  accelerator: auto
   devices: 1
   # the budget of the README's main job (<= 10 min on 2 cores, data generation included):
   # 5 epochs x 50 steps of batch 4; CPG on from epoch 1, DPC in the last epoch
@@ -34,7 +33,8 @@ model:
         refine: true
     # 3e-4 instead of the paper's 1e-4: from scratch (no ImageNet weights) the PCG stream starts to
     # learn after ~200 steps at 3e-4 (docs/results.md, section 3); 1e-3 collapsed to a constant
-    lr: 3.0e-4
+    optim:
+      lr: 3.0e-4
     log_images_every_n_steps: 100
 data:
   class_path: dcpi.data.SyntheticDataModule

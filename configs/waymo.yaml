@@ -1,7 +1,6 @@
 # Waymo front camera (preprocessed layout): Lite-Mono at 320x480, point-list GT at 1920x1280, 75 m.
 seed_everything: 0
 trainer:
-  accelerator: auto
   devices: 1
   precision: 16-mixed
   max_epochs: 10

@@ -192,11 +192,15 @@ class DCPICLI(LightningCLI):
             cls_path = hp["_class_path"]
             try:
                 mod, _, name = cls_path.rpartition(".")
-                params = inspect.signature(getattr(importlib.import_module(mod), name).__init__).parameters
+                model_cls = getattr(importlib.import_module(mod), name)
+                params = inspect.signature(model_cls.__init__).parameters
             except (ImportError, AttributeError, ValueError) as e:
                 raise CheckpointError(f"the model class {cls_path} of {ckpt_path} cannot be imported: {e}") from None
-            if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
-                unknown = sorted(k for k in hp if k != "_class_path" and k not in params)
+            # DCPIDepth's **legacy takes the flat arguments of earlier versions, and only those
+            legacy = getattr(model_cls, "legacy_arguments", None)
+            known = set(params) | (set(legacy()) if legacy else set())
+            if legacy or not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+                unknown = sorted(k for k in hp if k != "_class_path" and k not in known)
                 if unknown:
                     raise CheckpointError(f"the hyper-parameters in {ckpt_path} do not fit this version's model "
                                           f"arguments: {name} has no {', '.join(unknown)} (a checkpoint of another "
@@ -266,8 +270,9 @@ class DCPICLI(LightningCLI):
         if sub != "fit" or trainer is None or model is None or trainer.get("strategy") != "ddp":
             return
         args = model.get("init_args") or {}
-        if args.get("bsca", True) and (args.get("cpg_warmup_epochs", 1) > 0
-                                       or "flow" not in (args.get("bsca_grad") or [])):
+        loss, schedule = args.get("loss") or {}, args.get("schedule") or {}
+        if loss.get("bsca", True) and (schedule.get("cpg_warmup_epochs", 1) > 0
+                                       or "flow" not in (loss.get("bsca_grad") or [])):
             trainer["strategy"] = "ddp_find_unused_parameters_true"
             from lightning.pytorch.utilities import rank_zero_info
 
@@ -276,6 +281,13 @@ class DCPICLI(LightningCLI):
 
     def instantiate_classes(self) -> None:
         super().instantiate_classes()
+        if isinstance(self.model, DCPIDepth):
+            # the networks' configs (class_path/init_args) are the model's hyper-parameters of a
+            # CLI run: test/predict rebuild the networks from a checkpoint (DCPIDepth leaves them out)
+            model = (getattr(self, "config_dump", None) or {}).get("model") or {}
+            args = model.get("init_args") or {} if "class_path" in model else model
+            for key in ("depth_net", "pose_net", "flow_net"):
+                self.model.hparams[key] = args.get(key)
         strategy = self.trainer.strategy
         strategy.checkpoint_io = _GuardedCheckpointIO(strategy.checkpoint_io)
         if self._ckpt is not None and self.model is not None:

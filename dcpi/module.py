@@ -12,17 +12,45 @@ Which network sees which frames (Monodepth2 / paper Sect. IV-B):
 from __future__ import annotations
 
 import logging
-from typing import Any, Literal, Optional
+from dataclasses import asdict, fields
+from typing import Any, Optional, TypeVar
 
 import lightning as L
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from dcpi.losses import LossConfig, cpg_schedule, dcpi_objective
-from dcpi.losses.objective import GradTarget
 from dcpi.geometry import disp_to_depth
+from dcpi.losses import LossConfig, dcpi_objective
+from dcpi.models import DepthNet, FlowNet, PoseNet
+from dcpi.optim import CPGSchedule, OptimConfig
 
 log = logging.getLogger(__name__)
+_C = TypeVar("_C")
+
+
+def _as(cls: type[_C], value: Any) -> _C:
+    """A private copy of a config dataclass (given as an instance or a dict of its fields)."""
+    if isinstance(value, dict):
+        return cls(**value)
+    if not isinstance(value, cls):
+        raise TypeError(f"expected a {cls.__name__} (or a dict of its fields), got {type(value).__name__}")
+    return cls(**asdict(value))
+
+
+def _with_legacy(legacy: dict[str, Any], *configs: Any) -> tuple:
+    """Apply the flat keyword arguments of earlier versions to the dataclass with that field."""
+    if not legacy:
+        return configs
+    configs = list(configs)
+    for key, value in legacy.items():
+        for i, cfg in enumerate(configs):
+            if key in {f.name for f in fields(cfg)}:
+                configs[i] = type(cfg)(**{**asdict(cfg), key: value})
+                break
+        else:
+            raise TypeError(f"DCPIDepth got an unexpected argument {key!r} (not a field of "
+                            + ", ".join(type(c).__name__ for c in configs) + ")")
+    return tuple(configs)
 
 
 class DCPIDepth(L.LightningModule):
@@ -32,110 +60,74 @@ class DCPIDepth(L.LightningModule):
         depth_net: a DepthNet (``dcpi.models``), returns ``{scale: disparity}``.
         pose_net: a PoseNet with ``pose(img_t, img_s, frame_id) -> T_{t->s}``.
         flow_net: a FlowNet, ``forward(img_t, img_s) -> F_{t->s}`` in pixels; required when any
-            of ``cgdc``, ``dpc``, ``bsca`` is on.
+            of ``loss.cgdc``, ``loss.dpc``, ``loss.bsca`` is on. With ``loss.bsca`` off the
+            FlowNet is frozen (eval mode, no gradient).
         frame_ids: frame offsets of a sample; 0 is the target, +1 is the CPG pair's source.
-        cgdc, dpc, bsca: switches of L_c (eq. 7), L_d (eq. 15) and BSCA (eq. 16). With ``bsca``
-            off the FlowNet is frozen (eval mode, no gradient) and L_b is not computed.
-        cpg_weight: lambda in ``L_pcg + lambda (L_c + dpc_weight L_d + bsca_weight L_b)``; 0.01
-            as in the official release (the paper states no value).
-        cgdc_outlier, dpc_outlier, bsca_outlier: relative-error outlier thresholds (official
-            release: 2, 0.2, 0.5); ``None`` disables a mask.
-        triangulation: ``"lsq"`` (default) or ``"paper"`` (eq. 6 as printed).
-        photometric_mean: ``"valid"``: eq. (2) averaged over the auto-mask's pixels only;
-            ``"all"``: Monodepth2's / the release's mean over every pixel of min(reprojection,
-            identity) errors (docs/fidelity.md, section 5).
-        derotation: ``"homography"`` (default, exact) or ``"subtract"`` (eq. 9 as printed, first
-            order in the rotation; see docs/fidelity.md).
-        cgdc_grad, dpc_grad, bsca_grad: which of ``depth``, ``pose`` (the full ``T``),
-            ``pose_tz`` (its ``t_z`` only, the release's L_c) and ``flow`` each loss may update
-            (paper: FlowNet only through L_b; the release's L_b is ``[flow]``).
-        cpg_warmup_epochs: CPG losses are off for this many epochs (1 in the release).
-        dpc_start_fraction: DPC starts at the first epoch ``e > fraction * max_epochs`` (the
-            release: epoch 21 of 30).
-        dpc_start_epoch: an explicit first DPC epoch (overrides the fraction).
-        lr, pose_lr, flow_lr, weight_decay: AdamW (paper: 1e-4, wd 1e-2); ``None`` = ``lr``.
-        lr_min, lr_cycle_epochs, lr_cycle_decay: cosine annealing with warm restarts
-            (paper: 1e-4 -> 5e-6, 31 epochs, decay 0.9); ``lr_min`` is one absolute floor.
-        pose_lr_min: the pose group's floor (the release: 1e-5); ``None`` = ``lr_min``.
+        loss: the objective's settings (:class:`dcpi.losses.LossConfig`: switches, weights,
+            outlier thresholds, triangulation, de-rotation, gradient routing).
+        optim: AdamW and its cosine schedule with warm restarts (:class:`dcpi.optim.OptimConfig`).
+        schedule: when the CPG losses and DPC come on (:class:`dcpi.optim.CPGSchedule`).
         eval_protocol: protocol name for ``test`` (``dcpi.eval``); ``None`` asks the DataModule.
         log_images_every_n_steps: TensorBoard image interval (0 disables).
         num_vis: qualitative test images saved in the report grid.
+        **legacy: the flat arguments of earlier versions (``cgdc=False``, ``lr=3e-4``,
+            ``cpg_warmup_epochs=0``, ...): each goes to the dataclass that has a field of its name,
+            so that old checkpoints and scripts keep working.
     """
 
     def __init__(
         self,
-        depth_net: nn.Module,
-        pose_net: nn.Module,
-        flow_net: Optional[nn.Module] = None,
-        frame_ids: list[int] = [0, -1, 1],
-        min_depth: float = 0.1,
-        max_depth: float = 100.0,
-        cgdc: bool = True,
-        dpc: bool = True,
-        bsca: bool = True,
-        cpg_weight: float = 0.01,
-        dpc_weight: float = 0.2,
-        bsca_weight: float = 0.2,
-        cgdc_outlier: Optional[float] = 2.0,
-        dpc_outlier: Optional[float] = 0.2,
-        bsca_outlier: Optional[float] = 0.5,
-        triangulation: Literal["lsq", "paper"] = "lsq",
-        derotation: Literal["subtract", "homography"] = "homography",
-        min_parallax: float = 0.1,
-        automask: bool = True,
-        photometric_mean: Literal["valid", "all"] = "valid",
-        smoothness_weight: float = 1e-3,
-        ssim_alpha: float = 0.85,
-        normal_weight: float = 0.0,
-        cgdc_grad: list[GradTarget] = ["depth", "pose"],
-        dpc_grad: list[GradTarget] = ["depth", "pose"],
-        bsca_grad: list[GradTarget] = ["depth", "pose", "flow"],
-        cpg_warmup_epochs: int = 1,
-        dpc_start_fraction: float = 2.0 / 3.0,
-        dpc_start_epoch: Optional[int] = None,
-        lr: float = 1e-4,
-        pose_lr: Optional[float] = None,
-        flow_lr: Optional[float] = None,
-        weight_decay: float = 1e-2,
-        lr_min: float = 5e-6,
-        pose_lr_min: Optional[float] = None,
-        lr_cycle_epochs: int = 31,
-        lr_cycle_decay: float = 0.9,
+        depth_net: DepthNet,
+        pose_net: PoseNet,
+        flow_net: Optional[FlowNet] = None,
+        frame_ids: list[int] = [0, -1, 1],  # noqa: B006 - LightningCLI shows the default
+        loss: LossConfig = LossConfig(),  # noqa: B008 - copied below
+        optim: OptimConfig = OptimConfig(),  # noqa: B008
+        schedule: CPGSchedule = CPGSchedule(),  # noqa: B008
         eval_protocol: Optional[str] = None,
         log_images_every_n_steps: int = 500,
         num_vis: int = 8,
+        **legacy: Any,
     ) -> None:
         super().__init__()
-        # Built by LightningCLI, the hyper-parameters are the *config* (class_path/init_args of the
-        # three networks), which is what lets `test`/`predict` rebuild the model from a checkpoint.
-        # Built directly in Python, the networks are objects: keep them out of the hparams (their
-        # weights are in the state dict already).
-        from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
-
-        by_cli = _given_hyperparameters.get() is not None
-        self.save_hyperparameters(ignore=None if by_cli else ["depth_net", "pose_net", "flow_net"])
+        loss, optim, schedule = _with_legacy(legacy, _as(LossConfig, loss), _as(OptimConfig, optim),
+                                             _as(CPGSchedule, schedule))
+        # The networks are not hyper-parameters (their weights are in the state dict); LightningCLI
+        # adds their configs (dcpi.cli), which lets `test`/`predict` rebuild them from a checkpoint.
+        # The dataclasses are stored as plain dicts (a checkpoint loads with weights_only=True), the
+        # flat arguments of earlier versions inside them.
+        self.save_hyperparameters(ignore=["depth_net", "pose_net", "flow_net"])
+        for key in legacy:
+            self.hparams.pop(key, None)
+        self.hparams.update(loss=asdict(loss), optim=asdict(optim), schedule=asdict(schedule))
         self.depth_net = depth_net
         self.pose_net = pose_net
         self.flow_net = flow_net
         if 0 not in frame_ids:
             raise ValueError(f"frame_ids must contain 0 (the target), got {frame_ids}")
         self.frame_ids = list(frame_ids)
-        self.loss_cfg = LossConfig(
-            ssim_alpha=ssim_alpha, automask=automask, photometric_mean=photometric_mean, smoothness_weight=smoothness_weight,
-            min_depth=min_depth, max_depth=max_depth, cgdc=cgdc, dpc=dpc, bsca=bsca,
-            cpg_weight=cpg_weight, dpc_weight=dpc_weight, bsca_weight=bsca_weight,
-            cgdc_outlier=cgdc_outlier, dpc_outlier=dpc_outlier, bsca_outlier=bsca_outlier,
-            triangulation=triangulation, derotation=derotation, min_parallax=min_parallax,
-            normal_weight=normal_weight, cgdc_grad=list(cgdc_grad), dpc_grad=list(dpc_grad),
-            bsca_grad=list(bsca_grad),
-        )
-        if (cgdc or dpc or bsca) and flow_net is None:
+        self.loss_cfg, self.optim_cfg, self.cpg_schedule = loss, optim, schedule
+        cpg = loss.cgdc or loss.dpc or loss.bsca
+        if cpg and flow_net is None:
             raise ValueError("DCPIDepth: cgdc/dpc/bsca need a flow_net (set model.flow_net or switch them off)")
-        if (cgdc or dpc or bsca) and 1 not in self.frame_ids:
+        if cpg and 1 not in self.frame_ids:
             raise ValueError(f"DCPIDepth: the CPG stream uses the pair (t, t+1); frame_ids {frame_ids} lacks +1")
         if flow_net is not None:
-            self._set_flow_trainable(bsca)
+            self._set_flow_trainable(loss.bsca)
         self.evaluator = None
+
+    @staticmethod
+    def legacy_arguments() -> set[str]:
+        """The flat keyword arguments of earlier versions that ``**legacy`` accepts."""
+        return {f.name for c in (LossConfig, OptimConfig, CPGSchedule) for f in fields(c)}
+
+    @property
+    def min_depth(self) -> float:
+        return self.loss_cfg.min_depth
+
+    @property
+    def max_depth(self) -> float:
+        return self.loss_cfg.max_depth
 
     # ------------------------------------------------------------------ helpers
     def _set_flow_trainable(self, flag: bool) -> None:
@@ -150,14 +142,14 @@ class DCPIDepth(L.LightningModule):
                 fn.eval()
 
     def schedule(self) -> tuple[bool, bool]:
+        """(cpg_on, dpc_on) in the current epoch."""
         max_epochs = self.trainer.max_epochs if self._trainer is not None else None
-        return cpg_schedule(self.current_epoch, max_epochs, self.hparams.cpg_warmup_epochs,
-                            self.hparams.dpc_start_fraction, self.hparams.dpc_start_epoch)
+        return self.cpg_schedule(self.current_epoch, max_epochs)
 
     def forward(self, image: Tensor) -> Tensor:
         """Depth (B,1,H,W) in [min_depth, max_depth] of images in [0,1]."""
         disp = self.depth_net(image)[0]
-        return disp_to_depth(disp, self.hparams.min_depth, self.hparams.max_depth)[1]
+        return disp_to_depth(disp, self.min_depth, self.max_depth)[1]
 
     def _check_batch(self, batch: dict[str, Any]) -> None:
         for key in ("frames", "frames_aug", "K"):
@@ -222,7 +214,7 @@ class DCPIDepth(L.LightningModule):
             gt = batch["depth_gt"]
             rels = []
             for b in range(B):
-                m = (gt[b] > self.hparams.min_depth) & (gt[b] < self.hparams.max_depth)
+                m = (gt[b] > self.min_depth) & (gt[b] < self.max_depth)
                 if "eval_mask" in batch:
                     m = m & batch["eval_mask"][b].bool()
                 if m.sum() < 10:
@@ -245,7 +237,7 @@ class DCPIDepth(L.LightningModule):
 
     def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         disp = self.depth_net(batch["image"])[0]
-        scaled, _ = disp_to_depth(disp, self.hparams.min_depth, self.hparams.max_depth)
+        scaled, _ = disp_to_depth(disp, self.min_depth, self.max_depth)
         self.evaluator.update(scaled.detach().float().cpu(), {k: (v.cpu() if torch.is_tensor(v) else v)
                                                               for k, v in batch.items()})
 
@@ -283,24 +275,11 @@ class DCPIDepth(L.LightningModule):
 
     # ------------------------------------------------------------------ optimisation
     def configure_optimizers(self) -> Any:
-        from dcpi.optim import cosine_restarts
-
-        hp = self.hparams
-        groups = [
-            {"params": [p for p in self.depth_net.parameters() if p.requires_grad], "lr": hp.lr, "name": "depth"},
-            {"params": [p for p in self.pose_net.parameters() if p.requires_grad],
-             "lr": hp.pose_lr if hp.pose_lr is not None else hp.lr, "name": "pose"},
-        ]
-        if hp.bsca and self.flow_net is not None:
-            fp = [p for p in self.flow_net.parameters() if p.requires_grad]
-            if fp:
-                groups.append({"params": fp, "lr": hp.flow_lr if hp.flow_lr is not None else hp.lr, "name": "flow"})
-        opt = torch.optim.AdamW(groups, lr=hp.lr, weight_decay=hp.weight_decay)
-        # 31-epoch cosine cycles, decay 0.9; each group anneals to its own absolute floor
-        floors = [hp.pose_lr_min if g["name"] == "pose" and hp.pose_lr_min is not None else hp.lr_min
-                  for g in groups]
-        sched = cosine_restarts(opt, floors, hp.lr_cycle_epochs, hp.lr_cycle_decay)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch", "frequency": 1}}
+        params = {"depth": [p for p in self.depth_net.parameters() if p.requires_grad],
+                  "pose": [p for p in self.pose_net.parameters() if p.requires_grad]}
+        if self.loss_cfg.bsca and self.flow_net is not None:
+            params["flow"] = [p for p in self.flow_net.parameters() if p.requires_grad]
+        return self.optim_cfg.configure(params)
 
     # ------------------------------------------------------------------ logging
     def _log_images(self, batch: dict[str, Any], out: dict[str, Any]) -> None:

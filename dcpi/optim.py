@@ -6,11 +6,15 @@ release anneals its pose optimizer to 1e-5 instead (its depth optimizer to 5e-6)
 here as a pure function of the epoch, with timm's formula (``cycle_mul=1``, ``k_decay=1``, no
 warm-up), and driven by ``torch.optim.lr_scheduler.LambdaLR`` with one factor per group. A test
 checks it against timm for a shared floor.
+
+:class:`OptimConfig` holds the optimiser and schedule settings of ``DCPIDepth`` (its ``optim``
+argument), :class:`CPGSchedule` when the CPG losses come on (its ``schedule`` argument).
 """
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Any, Optional, Sequence
 
 import torch
 
@@ -38,3 +42,65 @@ def cosine_restarts(optimizer: torch.optim.Optimizer, lr_min: Sequence[float], c
 
     return torch.optim.lr_scheduler.LambdaLR(
         optimizer, [factor(g["lr"], m) for g, m in zip(groups, lr_min)])
+
+
+@dataclass
+class OptimConfig:
+    """AdamW and its learning-rate schedule (paper Sect. IV-B; defaults are the paper's).
+
+    Args:
+        lr: learning rate of the DepthNet group (paper: 1e-4).
+        pose_lr: learning rate of the PoseNet group; ``None`` = ``lr``.
+        flow_lr: learning rate of the FlowNet group (trained by BSCA only); ``None`` = ``lr``.
+        weight_decay: AdamW weight decay (paper: 1e-2).
+        lr_min: the absolute floor of the cosine annealing (paper: 5e-6), the same for every group
+            (it does not scale with a group's lr).
+        pose_lr_min: the pose group's floor (the release: 1e-5); ``None`` = ``lr_min``.
+        lr_cycle_epochs: epochs of one cosine cycle before a warm restart (paper: 31).
+        lr_cycle_decay: factor of each restart's peak (paper: 0.9).
+    """
+
+    lr: float = 1e-4
+    pose_lr: Optional[float] = None
+    flow_lr: Optional[float] = None
+    weight_decay: float = 1e-2
+    lr_min: float = 5e-6
+    pose_lr_min: Optional[float] = None
+    lr_cycle_epochs: int = 31
+    lr_cycle_decay: float = 0.9
+
+    def configure(self, params: dict[str, list[torch.nn.Parameter]]) -> dict[str, Any]:
+        """Lightning's ``configure_optimizers`` result for the parameter groups ``params``
+        (``depth``, ``pose``, optionally ``flow``; empty groups other than depth/pose are dropped):
+        AdamW with one lr per group, annealed per epoch to each group's floor."""
+        lrs = {"depth": self.lr, "pose": self.lr if self.pose_lr is None else self.pose_lr,
+               "flow": self.lr if self.flow_lr is None else self.flow_lr}
+        groups = [{"params": ps, "lr": lrs[name], "name": name} for name, ps in params.items()
+                  if ps or name in ("depth", "pose")]
+        opt = torch.optim.AdamW(groups, lr=self.lr, weight_decay=self.weight_decay)
+        floors = [self.pose_lr_min if g["name"] == "pose" and self.pose_lr_min is not None else self.lr_min
+                  for g in groups]
+        sched = cosine_restarts(opt, floors, self.lr_cycle_epochs, self.lr_cycle_decay)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch", "frequency": 1}}
+
+
+@dataclass
+class CPGSchedule:
+    """When the CPG losses come on (the official release's schedule).
+
+    Args:
+        cpg_warmup_epochs: CGDC, DPC and BSCA are off for this many epochs (the release: 1).
+        dpc_start_fraction: DPC starts at the first epoch ``e > fraction * max_epochs`` (the
+            release: epoch 21 of 30).
+        dpc_start_epoch: an explicit first (0-based) DPC epoch; overrides the fraction.
+    """
+
+    cpg_warmup_epochs: int = 1
+    dpc_start_fraction: float = 2.0 / 3.0
+    dpc_start_epoch: Optional[int] = None
+
+    def __call__(self, epoch: int, max_epochs: Optional[int]) -> tuple[bool, bool]:
+        """(cpg_on, dpc_on) at a 0-based ``epoch`` of a run of ``max_epochs``."""
+        from dcpi.losses.objective import cpg_schedule
+
+        return cpg_schedule(epoch, max_epochs, self.cpg_warmup_epochs, self.dpc_start_fraction, self.dpc_start_epoch)

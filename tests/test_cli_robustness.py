@@ -239,7 +239,7 @@ def test_negative_numbers_after_a_space(capsys):
     assert cli.join_negative_numbers(["--a", "-1e-3", "--b", "-1", "-x", "-2", "--c=-3", "--d", "-inf", "--e", "x"]) == \
         ["--a=-1e-3", "--b=-1", "-x", "-2", "--c=-3", "--d=-inf", "--e", "x"]
     with pytest.raises(SystemExit):
-        cli.main(["fit", "--config", CONFIG, "--model.init_args.cpg_weight", "-1e-3", "--trainer.max_epochs", "-1",
+        cli.main(["fit", "--config", CONFIG, "--model.init_args.loss.cpg_weight", "-1e-3", "--trainer.max_epochs", "-1",
                   "--print_config"])
     printed = capsys.readouterr().out
     assert "cpg_weight: -0.001" in printed and "max_epochs: -1" in printed

@@ -3,7 +3,9 @@ import pytest
 import torch
 
 from dcpi.models import DISFlowNet, PoseNet, create_depth_net, create_flow_net, list_depth_nets
+from dcpi.losses import LossConfig
 from dcpi.module import DCPIDepth
+from dcpi.optim import CPGSchedule, OptimConfig
 from tests.analytic import make_scene
 
 
@@ -29,13 +31,13 @@ def make_module(depth="resnet18", flow="opencv_dis", **kw):
 
 
 def test_bsca_switch_freezes_the_flow_net():
-    m = make_module(bsca=False)
+    m = make_module(loss=LossConfig(bsca=False))
     assert all(not p.requires_grad for p in m.flow_net.parameters())
     m.train()
     assert not m.flow_net.training
     groups = m.configure_optimizers()["optimizer"].param_groups
     assert [g["name"] for g in groups] == ["depth", "pose"]
-    m = make_module(bsca=True)
+    m = make_module(loss=LossConfig(bsca=True))
     assert all(p.requires_grad for p in m.flow_net.parameters())
     groups = m.configure_optimizers()["optimizer"].param_groups
     assert [g["name"] for g in groups] == ["depth", "pose", "flow"]
@@ -45,7 +47,7 @@ def test_bsca_switch_freezes_the_flow_net():
 def test_cpg_losses_need_a_flow_net():
     with pytest.raises(ValueError, match="flow_net"):
         DCPIDepth(create_depth_net("resnet18"), PoseNet(), None)
-    DCPIDepth(create_depth_net("resnet18"), PoseNet(), None, cgdc=False, dpc=False, bsca=False)
+    DCPIDepth(create_depth_net("resnet18"), PoseNet(), None, loss=LossConfig(cgdc=False, dpc=False, bsca=False))
 
 
 def test_optimisation_steps_reduce_each_enabled_loss():
@@ -54,7 +56,7 @@ def test_optimisation_steps_reduce_each_enabled_loss():
     batch = batch_from_scene(scene)
     # a freshly initialised DepthNet predicts a nearly flat depth, so |C^D| ~ 0 and every pixel
     # is a DPC outlier (>= 0.2); the mask is widened here so that L_d is measurable at step 0
-    m = make_module(dpc_outlier=None)
+    m = make_module(loss=LossConfig(dpc_outlier=None))
     m.train()
     opt = torch.optim.Adam([p for p in m.parameters() if p.requires_grad], lr=3e-4)
     first = None
@@ -87,7 +89,7 @@ def test_training_step_every_backbone(depth):
 def test_training_step_every_flow_net(flow):
     scene = make_scene(B=1, H=128, W=128)
     # randomly initialised RAFT returns arbitrary flow: every pixel would be an L_b outlier
-    m = make_module(flow=flow, bsca_outlier=None)
+    m = make_module(flow=flow, loss=LossConfig(bsca_outlier=None))
     m.train()
     out = m.compute_losses(batch_from_scene(scene), cpg_on=True, dpc_on=True)
     assert torch.isfinite(out["loss"]) and out["terms"]["bsca"] > 0
@@ -106,7 +108,7 @@ def test_warmup_skips_the_flow_net(monkeypatch):
 
 def test_pose_group_anneals_to_its_own_floor():
     """``pose_lr_min`` (the release: 1e-5) floors only the pose group; the others keep lr_min."""
-    m = make_module(pose_lr_min=1e-5, lr_cycle_epochs=4)
+    m = make_module(optim=OptimConfig(pose_lr_min=1e-5, lr_cycle_epochs=4))
     conf = m.configure_optimizers()
     opt, sched = conf["optimizer"], conf["lr_scheduler"]["scheduler"]
     for _ in range(3):  # the last epoch of the first cycle: every group sits just above its floor
@@ -120,3 +122,33 @@ def test_pose_group_anneals_to_its_own_floor():
     opt.step()
     sched.step()  # a warm restart at epoch 4: back to 0.9 x lr
     assert {g["name"]: g["lr"] for g in opt.param_groups}["pose"] == pytest.approx(0.9e-4)
+
+
+def test_settings_are_typed_dataclasses_stored_as_plain_dicts():
+    """LossConfig / OptimConfig / CPGSchedule are init arguments; the hyper-parameters hold them
+    as dicts (a checkpoint loads with weights_only=True) and leave the networks out."""
+    m = make_module(loss=LossConfig(cpg_weight=0.05), optim=OptimConfig(lr=3e-4),
+                    schedule=CPGSchedule(cpg_warmup_epochs=0))
+    assert m.loss_cfg.cpg_weight == 0.05 and m.optim_cfg.lr == 3e-4 and m.cpg_schedule.cpg_warmup_epochs == 0
+    hp = dict(m.hparams)
+    assert hp["loss"]["cpg_weight"] == 0.05 and hp["optim"]["lr"] == 3e-4 and hp["schedule"]["dpc_start_epoch"] is None
+    assert not {"depth_net", "pose_net", "flow_net"} & set(hp)
+    assert all(isinstance(v, (dict, list, int, float, str, type(None))) for v in hp.values())
+    # dicts are accepted too (what a checkpoint's hyper-parameters hold)
+    m2 = make_module(loss=hp["loss"], optim=hp["optim"], schedule=hp["schedule"])
+    assert m2.loss_cfg == m.loss_cfg and m2.optim_cfg == m.optim_cfg and m2.cpg_schedule == m.cpg_schedule
+    # the default instances are not shared between modules
+    a, b = make_module(), make_module()
+    a.loss_cfg.cgdc_grad.append("flow")
+    assert b.loss_cfg.cgdc_grad == ["depth", "pose"] and LossConfig().cgdc_grad == ["depth", "pose"]
+
+
+def test_flat_arguments_of_earlier_versions_go_to_their_dataclass():
+    """Old scripts and checkpoints (flat ``cgdc=False, lr=..., cpg_warmup_epochs=...``) still work."""
+    m = make_module(cgdc=False, lr=3e-4, cpg_warmup_epochs=0, pose_lr_min=1e-5)
+    assert m.loss_cfg == LossConfig(cgdc=False)
+    assert m.optim_cfg == OptimConfig(lr=3e-4, pose_lr_min=1e-5)
+    assert m.cpg_schedule == CPGSchedule(cpg_warmup_epochs=0)
+    assert "cgdc" not in m.hparams and m.hparams["loss"]["cgdc"] is False
+    with pytest.raises(TypeError, match="no_such_setting"):
+        make_module(no_such_setting=1)

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from dcpi import geometry as geo
+from dcpi.optim import CPGSchedule
 from dcpi.losses import (LossConfig, bsca_loss, cgdc_loss, dcpi_objective, dpc_loss, edge_aware_smoothness,
                          min_reprojection_loss, normal_loss, photometric_error)
 from tests.analytic import make_scene
@@ -663,7 +664,7 @@ def test_module_compute_losses_under_bf16_autocast(scene):
     # default thresholds (terms exactly 0). L_d is not unmasked completely: |C^D| ~ 0 on the nearly
     # flat random depth makes its unmasked mean ill-conditioned (bf16 network noise alone moves it
     # by ~50%); below 50 it is stable to ~1%.
-    m = _make_module(cgdc_outlier=None, dpc_outlier=50.0, bsca_outlier=None, normal_weight=0.1)
+    m = _make_module(loss=LossConfig(cgdc_outlier=None, dpc_outlier=50.0, bsca_outlier=None, normal_weight=0.1))
     m.train()
     batch = _batch(scene)
     batch["pseudo_depth"] = 2.0 * scene["depth"]
@@ -706,7 +707,7 @@ def test_trainer_bf16_mixed_fit_is_finite():
     """A 2-step Lightning fit with precision="bf16-mixed" on the CPU, CPG stream on from step 0."""
     import lightning as L
 
-    m = _make_module(cpg_warmup_epochs=0)  # CPG on at once; DPC too (step-based run: max_epochs=-1)
+    m = _make_module(schedule=CPGSchedule(cpg_warmup_epochs=0))  # CPG on at once; DPC too (step-based run: max_epochs=-1)
     seen = []
 
     class Record(L.Callback):

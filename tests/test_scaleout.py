@@ -179,10 +179,10 @@ SWITCHES = {
     # gradient in epoch 0, so DDP must look for unused parameters
     "all_on": ({}, "ddp_find_unused_parameters_true"),
     # no warm-up: the flow net is used from the first step, plain DDP works with BSCA on
-    "all_on_no_warmup": ({"cpg_warmup_epochs": 0, "dpc_start_epoch": 0}, "ddp"),
+    "all_on_no_warmup": ({"schedule.cpg_warmup_epochs": 0, "schedule.dpc_start_epoch": 0}, "ddp"),
     # BSCA off: the flow net is frozen (requires_grad False), which DDP ignores
-    "bsca_off": ({"bsca": False}, "ddp"),
-    "all_off": ({"cgdc": False, "dpc": False, "bsca": False}, "ddp"),
+    "bsca_off": ({"loss.bsca": False}, "ddp"),
+    "all_off": ({"loss.cgdc": False, "loss.dpc": False, "loss.bsca": False}, "ddp"),
 }
 _DDP_RUNS: dict = {}
 
@@ -214,7 +214,7 @@ def test_ddp_two_epochs_every_switch_combination(name, tiny_root, probe, tmp_pat
     assert start["world_size"] == 2 and start["strategy"] == "DDPStrategy"
     steps = events(r0, "step")
     assert [(s["step"], s["epoch"]) for s in steps] == [(1, 0), (2, 1)]
-    warm = model.get("cpg_warmup_epochs", 1)
+    warm = model.get("schedule.cpg_warmup_epochs", 1)
     assert [s["cpg"] for s in steps] == [warm <= 0, True]
     # each rank got its own half of the data (DistributedSampler, even split)
     assert not set(steps[0]["index"]) & set(events(r1, "step")[0]["index"])
@@ -224,7 +224,7 @@ def test_ddp_two_epochs_every_switch_combination(name, tiny_root, probe, tmp_pat
             assert e0["sums"][net] == pytest.approx(e1["sums"][net], rel=1e-6, abs=1e-6), (net, e0["epoch"])
     f_start = start["sums"]["flow_net"]
     f_e0, f_e1 = (e["sums"]["flow_net"] for e in events(r0, "epoch_end"))
-    bsca = model.get("bsca", True)
+    bsca = model.get("loss.bsca", True)
     if not bsca:
         assert f_start == f_e0 == f_e1  # frozen
     elif warm > 0:
@@ -347,7 +347,7 @@ def _fit_args(root, d, hang_at_step=0):
     every = {"class_path": "dcpi.callbacks.DCPICheckpoint", "init_args": {"every_n_train_steps": 3}}
     args = ["fit", *base_args(root, d / "logs", d / "probe", batch=2, hang_at_step=hang_at_step),
             "--trainer.max_epochs", "3", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1",
-            "--model.init_args.dpc_start_epoch", "2", f"--trainer.callbacks+={json.dumps(every)}"]
+            "--model.init_args.schedule.dpc_start_epoch", "2", f"--trainer.callbacks+={json.dumps(every)}"]
     return args
 
 

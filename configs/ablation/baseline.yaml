@@ -2,6 +2,7 @@
 #   python cli.py fit --config configs/synthetic.yaml --config configs/ablation/baseline.yaml
 model:
   init_args:
-    cgdc: false
-    dpc: false
-    bsca: false
+    loss:
+      cgdc: false
+      dpc: false
+      bsca: false

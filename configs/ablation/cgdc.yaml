@@ -2,6 +2,7 @@
 #   python cli.py fit --config configs/synthetic.yaml --config configs/ablation/cgdc.yaml
 model:
   init_args:
-    cgdc: true
-    dpc: false
-    bsca: true
+    loss:
+      cgdc: true
+      dpc: false
+      bsca: true

@@ -2,6 +2,7 @@
 #   python cli.py fit --config configs/synthetic.yaml --config configs/ablation/dpc.yaml
 model:
   init_args:
-    cgdc: false
-    dpc: true
-    bsca: true
+    loss:
+      cgdc: false
+      dpc: true
+      bsca: true

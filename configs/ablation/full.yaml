@@ -2,6 +2,7 @@
 #   python cli.py fit --config configs/synthetic.yaml --config configs/ablation/full.yaml
 model:
   init_args:
-    cgdc: true
-    dpc: true
-    bsca: true
+    loss:
+      cgdc: true
+      dpc: true
+      bsca: true

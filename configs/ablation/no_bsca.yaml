@@ -2,6 +2,7 @@
 #   python cli.py fit --config configs/synthetic.yaml --config configs/ablation/no_bsca.yaml
 model:
   init_args:
-    cgdc: true
-    dpc: true
-    bsca: false
+    loss:
+      cgdc: true
+      dpc: true
+      bsca: false

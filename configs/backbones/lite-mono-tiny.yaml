@@ -2,5 +2,4 @@
 class_path: dcpi.models.LiteMono
 init_args:
   variant: lite-mono-tiny
-  pretrained: false
-  weights_path: null
+  # weights_path: FILE  (the ImageNet weights)
