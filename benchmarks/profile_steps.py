@@ -22,7 +22,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from speed import build_model, make_batch  # noqa: E402
+from speed import build_model, make_batch, networks_only_fn  # noqa: E402
 
 from dcpi.losses import dcpi_objective  # noqa: E402
 
@@ -65,6 +65,22 @@ def _table(prof, top: int, sort: str = "self_cpu_time_total") -> str:
     return "\n".join(lines)
 
 
+def _diff(prof, floor, top: int) -> str:
+    """Self CPU time per operator of ``prof`` minus that of ``floor`` (the loss code's share)."""
+    base = {e.key: e for e in floor.key_averages()}
+    rows = []
+    for e in prof.key_averages():
+        if e.key[:2] in ("1 ", "2 ", "3 ", "4 "):
+            continue
+        b = base.get(e.key)
+        rows.append((e.self_cpu_time_total - (b.self_cpu_time_total if b else 0), e.count - (b.count if b else 0), e.key))
+    rows.sort(reverse=True)
+    total = sum(e.self_cpu_time_total for e in prof.key_averages()) - sum(e.self_cpu_time_total for e in floor.key_averages())
+    lines = [f"Total: {total / 1e3:.1f} ms more.", "", "| operator | extra self CPU ms | extra calls |", "|---|---|---|"]
+    lines += [f"| `{k}` | {d / 1e3:.1f} | {c} |" for d, c, k in rows[:top]]
+    return "\n".join(lines)
+
+
 def _regions(prof) -> str:
     lines = ["| phase | CPU ms (incl. children) |", "|---|---|"]
     for e in sorted(prof.key_averages(), key=lambda e: e.key):
@@ -82,13 +98,17 @@ def main(argv=None) -> int:
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None, help="Markdown output (default: print only)")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     batch = make_batch(args.batch, args.height, args.width)
     model = build_model(args.backbone)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     sections = [f"Profiled with `python benchmarks/profile_steps.py` ({args.backbone}, batch {args.batch}, "
                 f"{args.height}x{args.width}, {torch.get_num_threads()} threads, CPU, torch {torch.__version__}); "
                 f"one step after {args.warmup} warm-up steps."]
+    profs = {}
     for name, cpg in (("PCG step", False), ("full step (PCG + CGDC + DPC + BSCA, DIS + refiner)", True)):
         for _ in range(args.warmup):
             step(model, opt, batch, cpg)
@@ -98,6 +118,18 @@ def main(argv=None) -> int:
         wall = time.perf_counter() - t
         sections.append(f"## {name}: {wall * 1e3:.0f} ms wall (profiled)\n\n{_regions(prof)}\n\n"
                         f"Top {args.top} operators by self CPU time:\n\n{_table(prof, args.top)}")
+        profs[name] = prof
+    nets = networks_only_fn(model, batch)
+    for _ in range(args.warmup):
+        nets()
+    t = time.perf_counter()
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=False) as prof:
+        nets()
+    wall = time.perf_counter() - t
+    sections.append(f"## networks-only step (the floor): {wall * 1e3:.0f} ms wall (profiled)\n\n"
+                    f"Top {args.top} operators by self CPU time:\n\n{_table(prof, args.top)}")
+    sections.append("## what the PCG step adds to the networks-only step (self CPU ms per operator)\n\n"
+                    + _diff(profs["PCG step"], prof, args.top))
     text = "\n\n".join(sections) + "\n"
     print(text)
     if args.out:

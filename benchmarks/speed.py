@@ -170,7 +170,10 @@ def main(argv=None) -> int:
     ap.add_argument("--backbones", nargs="*", default=list_depth_nets())
     ap.add_argument("--no-inference", action="store_true", help="skip the inference timings")
     ap.add_argument("--out", type=Path, default=None, help="also write the tables to this Markdown file")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     sizes = [_size(s) for s in args.sizes] if args.sizes else [(args.height, args.width)]
     B = args.batch
     head = (f"device cpu, threads {torch.get_num_threads()}, batch {B}, sizes "

@@ -31,6 +31,7 @@ from torch import Tensor
 
 __all__ = [
     "pixel_grid",
+    "pixel_rays",
     "pose_vec2mat",
     "invert_pose",
     "scale_intrinsics",
@@ -77,6 +78,34 @@ def pixel_grid(batch: int, height: int, width: int, *, device=None, dtype=torch.
         indexing="ij",
     )
     return torch.stack([u, v], 0).unsqueeze(0).expand(batch, 2, height, width)
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_grid(height: int, width: int, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """(grid (1,2,H,W), homogeneous (1,3,H*W)) for one (shape, device, dtype), built once.
+
+    Internal and read-only (callers only read them; ``pixel_grid`` stays a fresh tensor for
+    outside use). Built outside inference mode so that autograd may save them."""
+    with torch.inference_mode(False), torch.no_grad():
+        grid = pixel_grid(1, height, width, device=device, dtype=dtype).contiguous()
+        ph = torch.cat([grid, torch.ones_like(grid[:, :1])], 1).reshape(1, 3, -1)
+    return grid, ph
+
+
+def _grid(batch: int, height: int, width: int, device, dtype) -> Tensor:
+    return _cached_grid(height, width, torch.device(device), dtype)[0].expand(batch, 2, height, width)
+
+
+def _homogeneous(batch: int, height: int, width: int, device, dtype) -> Tensor:
+    return _cached_grid(height, width, torch.device(device), dtype)[1].expand(batch, 3, height * width)
+
+
+@_no_autocast
+def pixel_rays(K: Tensor, height: int, width: int) -> Tensor:
+    """``K^{-1} p~`` for every pixel, (B,3,H*W): the rays that ``backproject`` scales by depth.
+    Callers that back-project several depths with one ``K`` compute them once and pass them."""
+    K = _f32(K)
+    return torch.linalg.inv(K) @ _homogeneous(K.shape[0], height, width, K.device, K.dtype)
 
 
 def disp_to_depth(disp: Tensor, min_depth: float = 0.1, max_depth: float = 100.0) -> tuple[Tensor, Tensor]:
@@ -140,14 +169,14 @@ def flip_intrinsics(K: Tensor, width: int) -> Tensor:
 
 
 @_no_autocast
-def backproject(depth: Tensor, K: Tensor) -> Tensor:
-    """Depth (B,1,H,W) -> camera points (B,3,H,W): ``X = D K^{-1} p~``."""
+def backproject(depth: Tensor, K: Tensor, rays: Tensor | None = None) -> Tensor:
+    """Depth (B,1,H,W) -> camera points (B,3,H,W): ``X = D K^{-1} p~``.
+
+    ``rays``: ``pixel_rays(K, H, W)`` when the caller already has them."""
     depth, K = _f32(depth), _f32(K)
     B, _, H, W = depth.shape
-    pix = pixel_grid(B, H, W, device=depth.device, dtype=depth.dtype)
-    ones = torch.ones_like(pix[:, :1])
-    ph = torch.cat([pix, ones], 1).reshape(B, 3, -1)
-    rays = torch.linalg.inv(K) @ ph
+    if rays is None:
+        rays = pixel_rays(K, H, W)
     return (rays * depth.reshape(B, 1, -1)).reshape(B, 3, H, W)
 
 
@@ -177,16 +206,17 @@ def project(points: Tensor, K: Tensor, min_depth: float = 1e-3) -> tuple[Tensor,
 
 
 @_no_autocast
-def rigid_flow(depth: Tensor, K: Tensor, T: Tensor, min_depth: float = 1e-3) -> tuple[Tensor, Tensor]:
+def rigid_flow(depth: Tensor, K: Tensor, T: Tensor, min_depth: float = 1e-3,
+               rays: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Rigid flow F^R_{t->s} of eq. (1): ``p~_t + [F;0] ~ K [R|t] [D K^{-1} p~_t; 1]``.
 
     Returns (flow (B,2,H,W), valid (B,1,H,W)) where ``valid`` marks points in front of the
-    source camera.
+    source camera. ``rays``: ``pixel_rays(K, H, W)``, if the caller has them.
     """
-    pts = transform_points(backproject(depth, K), T)
+    pts = transform_points(backproject(depth, K, rays), T)
     pix, valid = project(pts, K, min_depth)
     B, _, H, W = depth.shape
-    return pix - pixel_grid(B, H, W, device=depth.device, dtype=pix.dtype), valid
+    return pix - _grid(B, H, W, depth.device, pix.dtype), valid
 
 
 @_no_autocast
@@ -200,8 +230,8 @@ def rotational_flow(K: Tensor, R: Tensor, height: int, width: int, min_depth: fl
     K, R = _f32(K), _f32(R)
     B = K.shape[0]
     Hm = K @ R @ torch.linalg.inv(K)
-    pix = pixel_grid(B, height, width, device=K.device, dtype=K.dtype)
-    ph = torch.cat([pix, torch.ones_like(pix[:, :1])], 1).reshape(B, 3, -1)
+    pix = _grid(B, height, width, K.device, K.dtype)
+    ph = _homogeneous(B, height, width, K.device, K.dtype)
     x = (Hm @ ph).reshape(B, 3, height, width)
     z = x[:, 2:3]
     valid = z > min_depth
@@ -222,7 +252,7 @@ def derotate_flow(flow: Tensor, K: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
     flow, K, R = _f32(flow), _f32(K), _f32(R)
     B, _, H, W = flow.shape
     Hinv = K @ R.transpose(1, 2) @ torch.linalg.inv(K)
-    pix = pixel_grid(B, H, W, device=flow.device, dtype=flow.dtype)
+    pix = _grid(B, H, W, flow.device, flow.dtype)
     ps = torch.cat([pix + flow, torch.ones_like(pix[:, :1])], 1).reshape(B, 3, -1)
     x = (Hinv @ ps).reshape(B, 3, H, W)
     z = x[:, 2:3]
@@ -243,7 +273,7 @@ def warp(image: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     """
     flow = _f32(flow)
     B, _, H, W = flow.shape
-    p = pixel_grid(B, H, W, device=flow.device, dtype=flow.dtype) + flow
+    p = _grid(B, H, W, flow.device, flow.dtype) + flow
     u, v = p[:, 0], p[:, 1]
     # Keep the sampling coordinates finite and bounded for grid_sample; out-of-range pixels are
     # flagged by in_bounds anyway.
@@ -265,6 +295,7 @@ def triangulate_depth(
     min_parallax: float = 0.1,
     min_depth: float = 1e-3,
     max_depth: float | None = None,
+    rays: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Geometric depth D^G_t from dense correspondences and ego-motion, eqs. (3)-(6).
 
@@ -286,14 +317,15 @@ def triangulate_depth(
     point lies behind the source camera (``D r_3^T p^_t + t_3 <= min_depth``).
 
     Returns (depth (B,1,H,W), valid (B,1,H,W)); invalid depth is set to ``min_depth`` (finite,
-    gradient-safe).
+    gradient-safe). ``rays``: ``pixel_rays(K, H, W)`` (the normalised ``p^_t``), if the caller
+    has them.
     """
     flow, K, T = _f32(flow), _f32(K), _f32(T)
     B, _, H, W = flow.shape
     Kinv = torch.linalg.inv(K)
-    pix = pixel_grid(B, H, W, device=flow.device, dtype=flow.dtype)
+    pix = _grid(B, H, W, flow.device, flow.dtype)
     ones = torch.ones_like(pix[:, :1])
-    pt = (Kinv @ torch.cat([pix, ones], 1).reshape(B, 3, -1))  # (B,3,N)
+    pt = (Kinv @ _homogeneous(B, H, W, flow.device, flow.dtype)) if rays is None else rays  # (B,3,N)
     ps = (Kinv @ torch.cat([pix + flow, ones], 1).reshape(B, 3, -1))
     R, t = T[:, :3, :3], T[:, :3, 3]
     rp = R @ pt  # rows r_i^T p^_t, (B,3,N)
@@ -401,7 +433,7 @@ def dpc_terms(
     fy = K[:, 1, 1].reshape(B, 1, 1)
     cx = K[:, 0, 2].reshape(B, 1, 1)
     cy = K[:, 1, 2].reshape(B, 1, 1)
-    pix = pixel_grid(B, H, W, device=depth.device, dtype=depth.dtype)
+    pix = _grid(B, H, W, depth.device, depth.dtype)
     t1 = t[:, 0].reshape(B, 1, 1)
     t2 = t[:, 1].reshape(B, 1, 1)
     t3s = t3_safe.reshape(B, 1, 1)

@@ -33,7 +33,8 @@ from dcpi import geometry as geo
 from dcpi.losses.common import masked_mean, valid_fraction
 from dcpi.losses.cpg import bsca_loss, cgdc_loss, dpc_loss
 from dcpi.losses.normal import normal_loss
-from dcpi.losses.photometric import edge_aware_smoothness, min_reprojection_loss, photometric_error
+from dcpi.losses.photometric import (edge_aware_smoothness, min_identity_error, min_reprojection_loss, photometric_error,
+                                     target_stats)
 
 GradTarget = Literal["depth", "pose", "pose_tz", "flow"]
 _GRAD_TARGETS = ("depth", "pose", "pose_tz", "flow")
@@ -164,103 +165,25 @@ def dcpi_objective(
 
 def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_on=True, dpc_on=True,
                         pseudo_depth=None):
-    B, _, _, H, W = frames.shape
-    tgt_idx = frame_ids.index(0)
-    target = frames[:, tgt_idx]
+    H, W = frames.shape[-2:]
+    target = frames[:, frame_ids.index(0)]
     sources = {fid: frames[:, i] for i, fid in enumerate(frame_ids) if fid != 0}
-    terms: dict[str, Tensor] = {}
-    masks: dict[str, Tensor] = {}
-    maps: dict[str, Tensor] = {}
+    rays = geo.pixel_rays(K, H, W)  # K^{-1} p~, shared by every back-projection of this step
+    terms, masks, maps = _pcg_terms(target, sources, disps, poses, K, cfg, rays)
+    depth0 = maps["depth"]
 
-    # ---- PCG stream: photometric (eq. 2) + smoothness, every scale at full resolution ----
-    identity = None
-    if cfg.automask:
-        identity = [photometric_error(src, target, cfg.ssim_alpha) for src in sources.values()]
-    photo = _zero(target)
-    smooth = _zero(target)
-    depth0 = None
-    for s in sorted(disps):
-        disp = disps[s]
-        disp_up = disp if disp.shape[-2:] == (H, W) else F.interpolate(disp, (H, W), mode="bilinear", align_corners=False)
-        _, depth = geo.disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
-        if s == 0:
-            depth0 = depth
-        errors = []
-        oob = None
-        for fid, src in sources.items():
-            rflow, rvalid = geo.rigid_flow(depth, K, poses[fid])
-            warped, inb = geo.warp(src, rflow)
-            err = photometric_error(warped, target, cfg.ssim_alpha)
-            if cfg.mask_out_of_bounds:
-                # out-of-view pixels cannot win the minimum
-                err = torch.where(inb & rvalid, err, torch.full_like(err, 1e3))
-                oob = (inb & rvalid) if oob is None else (oob | (inb & rvalid))
-            errors.append(err)
-        loss_s, _, automask = min_reprojection_loss(errors, identity, mean_over=cfg.photometric_mean)
-        if oob is not None:
-            automask = automask & oob
-            loss_s = masked_mean(torch.cat(errors, 1).min(1, keepdim=True)[0], automask)
-        if s == 0:
-            masks["automask"] = automask
-        photo = photo + loss_s
-        img_s = target if disp.shape[-2:] == (H, W) else F.interpolate(target, disp.shape[-2:], mode="area")
-        smooth = smooth + cfg.smoothness_weight / (2**s) * edge_aware_smoothness(disp, img_s)
-    n = len(disps)
-    terms["photometric"] = photo / n
-    terms["smoothness"] = smooth / n
-    maps["depth"] = depth0
-
-    # ---- CPG stream + BSCA on the pair (t, t+1) ----
     use_c = cfg.cgdc and cpg_on
     use_d = cfg.dpc and cpg_on and dpc_on
     use_b = cfg.bsca and cpg_on
-    zero = _zero(target)
-    terms["cgdc"] = terms["dpc"] = terms["bsca"] = zero
+    terms["cgdc"] = terms["dpc"] = terms["bsca"] = _zero(target)
     if use_c or use_d or use_b:
         if 1 not in poses:
             raise ValueError("the CPG stream needs frame id +1 in frame_ids (pair t, t+1)")
         if flow is None:
             raise ValueError("the CPG stream needs the FlowNet's flow F^O_{t->t+1}")
-        T = poses[1]
-        if use_c:
-            D = _route(depth0, "depth", cfg.cgdc_grad)
-            Tc = _route_pose(T, cfg.cgdc_grad)
-            Fo = _route(flow, "flow", cfg.cgdc_grad)
-            depth_geo, tri_valid = geo.triangulate_depth(Fo, K, Tc, method=cfg.triangulation,
-                                                         min_parallax=cfg.min_parallax)
-            r = cgdc_loss(depth_geo, D, tri_valid, cfg.cgdc_outlier)
-            terms["cgdc"] = r.loss
-            masks["triangulation"] = tri_valid
-            masks["cgdc"] = r.mask
-            maps["depth_geo"] = depth_geo.detach()
-        if use_d:
-            D = _route(depth0, "depth", cfg.dpc_grad)
-            Td = _route_pose(T, cfg.dpc_grad)
-            Fo = _route(flow, "flow", cfg.dpc_grad)
-            # F^Rot (eq. 10) is detached: eq. (9) only removes the rotational part of the prior
-            R = T[:, :3, :3].detach()
-            if cfg.derotation == "subtract":
-                frot, rot_valid = geo.rotational_flow(K, R, H, W)
-                ftra, t_tra = Fo - frot, Td[:, :3, 3]
-            else:
-                ftra, rot_valid = geo.derotate_flow(Fo, K, R)
-                t_tra = (R.transpose(1, 2) @ Td[:, :3, 3:]).squeeze(-1)
-            c_f, c_d, dvalid = geo.dpc_terms(D, ftra, K, t_tra)
-            r = dpc_loss(c_f, c_d, dvalid & rot_valid, cfg.dpc_outlier)
-            terms["dpc"] = r.loss
-            masks["dpc"] = r.mask
-        if use_b:
-            D = _route(depth0, "depth", cfg.bsca_grad)
-            Tb = _route_pose(T, cfg.bsca_grad)
-            Fo = _route(flow, "flow", cfg.bsca_grad)
-            frig, rvalid = geo.rigid_flow(D, K, Tb)
-            r = bsca_loss(frig, Fo, rvalid, cfg.bsca_outlier)
-            terms["bsca"] = r.loss
-            masks["bsca"] = r.mask
-            maps["flow_rigid"] = frig.detach()
-        maps["flow_opt"] = flow.detach()
+        _cpg_terms(depth0, poses[1], flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps)
 
-    terms["normal"] = zero
+    terms["normal"] = _zero(target)
     if cfg.normal_weight > 0 and pseudo_depth is not None:
         terms["normal"], masks["normal"] = normal_loss(depth0, pseudo_depth, K)
 
@@ -274,3 +197,93 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
         "fractions": {k: valid_fraction(v) for k, v in masks.items()},
         "maps": maps,
     }
+
+
+def _pcg_terms(target, sources, disps, poses, K, cfg, rays):
+    """PCG stream, eq. (2) + smoothness: every scale's disparity upsampled to full resolution,
+    min-reprojection over the source frames with auto-masking. Returns (terms, masks, maps)
+    with ``photometric``, ``smoothness``, the scale-0 ``automask`` and ``depth`` (scale 0).
+
+    Shared across scales and sources (same values, less work): the target's SSIM statistics,
+    the identity errors' minimum (auto-mask) and the back-projection rays."""
+    H, W = target.shape[-2:]
+    stats = target_stats(target)
+    min_idt = None
+    if cfg.automask:
+        min_idt = min_identity_error([photometric_error(src, target, cfg.ssim_alpha, stats) for src in sources.values()])
+    photo = _zero(target)
+    smooth = _zero(target)
+    masks: dict[str, Tensor] = {}
+    depth0 = None
+    for s in sorted(disps):
+        disp = disps[s]
+        full = disp.shape[-2:] == (H, W)
+        disp_up = disp if full else F.interpolate(disp, (H, W), mode="bilinear", align_corners=False)
+        _, depth = geo.disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
+        if s == 0:
+            depth0 = depth
+        errors = []
+        oob = None
+        for fid, src in sources.items():
+            rflow, rvalid = geo.rigid_flow(depth, K, poses[fid], rays=rays)
+            warped, inb = geo.warp(src, rflow)
+            err = photometric_error(warped, target, cfg.ssim_alpha, stats)
+            if cfg.mask_out_of_bounds:
+                # out-of-view pixels cannot win the minimum
+                err = torch.where(inb & rvalid, err, torch.full_like(err, 1e3))
+                oob = (inb & rvalid) if oob is None else (oob | (inb & rvalid))
+            errors.append(err)
+        loss_s, min_rep, automask = min_reprojection_loss(errors, mean_over=cfg.photometric_mean, min_identity=min_idt)
+        if oob is not None:
+            automask = automask & oob
+            loss_s = masked_mean(min_rep, automask)
+        if s == 0:
+            masks["automask"] = automask
+        photo = photo + loss_s
+        img_s = target if full else F.interpolate(target, disp.shape[-2:], mode="area")
+        smooth = smooth + cfg.smoothness_weight / (2**s) * edge_aware_smoothness(disp, img_s)
+    n = len(disps)
+    return {"photometric": photo / n, "smoothness": smooth / n}, masks, {"depth": depth0}
+
+
+def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps):
+    """CPG stream + BSCA on the pair (t, t+1): CGDC (eq. 7), DPC (eq. 15), BSCA (eq. 16), each
+    with the gradient routing of ``cfg``. Fills ``terms``, ``masks`` and ``maps`` in place."""
+    H, W = depth0.shape[-2:]
+    if use_c:
+        D = _route(depth0, "depth", cfg.cgdc_grad)
+        Tc = _route_pose(T, cfg.cgdc_grad)
+        Fo = _route(flow, "flow", cfg.cgdc_grad)
+        depth_geo, tri_valid = geo.triangulate_depth(Fo, K, Tc, method=cfg.triangulation,
+                                                     min_parallax=cfg.min_parallax, rays=rays)
+        r = cgdc_loss(depth_geo, D, tri_valid, cfg.cgdc_outlier)
+        terms["cgdc"] = r.loss
+        masks["triangulation"] = tri_valid
+        masks["cgdc"] = r.mask
+        maps["depth_geo"] = depth_geo.detach()
+    if use_d:
+        D = _route(depth0, "depth", cfg.dpc_grad)
+        Td = _route_pose(T, cfg.dpc_grad)
+        Fo = _route(flow, "flow", cfg.dpc_grad)
+        # F^Rot (eq. 10) is detached: eq. (9) only removes the rotational part of the prior
+        R = T[:, :3, :3].detach()
+        if cfg.derotation == "subtract":
+            frot, rot_valid = geo.rotational_flow(K, R, H, W)
+            ftra, t_tra = Fo - frot, Td[:, :3, 3]
+        else:
+            ftra, rot_valid = geo.derotate_flow(Fo, K, R)
+            t_tra = (R.transpose(1, 2) @ Td[:, :3, 3:]).squeeze(-1)
+        c_f, c_d, dvalid = geo.dpc_terms(D, ftra, K, t_tra)
+        r = dpc_loss(c_f, c_d, dvalid & rot_valid, cfg.dpc_outlier)
+        terms["dpc"] = r.loss
+        masks["dpc"] = r.mask
+    if use_b:
+        D = _route(depth0, "depth", cfg.bsca_grad)
+        Tb = _route_pose(T, cfg.bsca_grad)
+        Fo = _route(flow, "flow", cfg.bsca_grad)
+        frig, rvalid = geo.rigid_flow(D, K, Tb, rays=rays)
+        r = bsca_loss(frig, Fo, rvalid, cfg.bsca_outlier)
+        terms["bsca"] = r.loss
+        masks["bsca"] = r.mask
+        maps["flow_rigid"] = frig.detach()
+    maps["flow_opt"] = flow.detach()

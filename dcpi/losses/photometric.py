@@ -43,10 +43,11 @@ def _box3_adjoint(g: Tensor) -> Tensor:
     (each input pixel gathers ``g / 9`` of its nine outputs in raster order)."""
     gp = F.pad(g / 9.0, (2, 2, 2, 2))
     H, W = gp.shape[-2] - 2, gp.shape[-1] - 2
-    out = torch.zeros_like(gp[..., :H, :W])
+    out = gp[..., :H, :W].clone()  # = 0 + first term
     for i in range(3):
         for j in range(3):
-            out.add_(gp[..., i:i + H, j:j + W])
+            if i or j:
+                out.add_(gp[..., i:i + H, j:j + W])
     return out
 
 
@@ -157,7 +158,7 @@ def min_reprojection_loss(
     """
     if mean_over not in ("valid", "all"):
         raise ValueError(f"mean_over must be 'valid' or 'all', got {mean_over!r}")
-    min_rep = reprojection[0] if len(reprojection) == 1 else torch.cat(reprojection, 1).min(1, keepdim=True)[0]
+    min_rep = _min_of(reprojection)
     if min_identity is None and identity is not None:
         min_identity = min_identity_error(identity, identity_bias)
     if min_identity is None:
@@ -171,7 +172,17 @@ def min_reprojection_loss(
 
 def min_identity_error(identity: list[Tensor], identity_bias: float = 1e-5) -> Tensor:
     """The auto-mask's per-pixel minimum of the identity errors plus ``identity_bias``."""
-    return (torch.cat(identity, 1) + identity_bias).min(1, keepdim=True)[0]
+    return _min_of([e + identity_bias for e in identity])
+
+
+def _min_of(errors: list[Tensor]) -> Tensor:
+    """Per-pixel minimum of (B,1,H,W) maps: ``cat(errors, 1).min(1)``'s values, as elementwise
+    ``where`` (a reduction over the channel dimension is slow on the CPU); the gradient goes to
+    the first minimum, and a NaN propagates, as with ``min``."""
+    out = errors[0]
+    for e in errors[1:]:
+        out = torch.where((e < out) | torch.isnan(e), e, out)
+    return out
 
 
 def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
