@@ -1,4 +1,4 @@
-"""Lightning callbacks of dcpi-depth: checkpoints and graceful interrupts.
+"""Lightning callbacks of dcpi-depth: checkpoints, graceful interrupts and the test evaluation.
 
 Only public Lightning API is used: ``ModelCheckpoint``'s constructor options and its hooks,
 ``Trainer.save_checkpoint`` and public trainer attributes.
@@ -70,7 +70,8 @@ class DCPICheckpoint(ModelCheckpoint):
             has_gt = bool(getattr(dm, "val_has_depth_gt", False))
             self.monitor = "val/abs_rel" if has_gt else "val/photometric"
             if self.filename is None:
-                self.filename = "epoch{epoch:03d}-step{step}-" + ("absrel{val/abs_rel:.4f}" if has_gt else "photo{val/photometric:.4f}")
+                metric = "absrel{val/abs_rel:.4f}" if has_gt else "photo{val/photometric:.4f}"
+                self.filename = "epoch{epoch:03d}-step{step}-" + metric
             log.info("DCPICheckpoint monitors %s", self.monitor)
         super().setup(trainer, pl_module, stage)
         if self.last is not None:
@@ -214,3 +215,63 @@ class GracefulInterrupt(Callback):
 
     def teardown(self, trainer, pl_module, stage: str) -> None:
         self._restore()
+
+
+class DepthTestEvaluation(Callback):
+    """Scores ``test`` with :class:`dcpi.eval.DepthEvaluator`: the model's ``test_step`` returns
+    the scaled disparity of a batch (docs/batch.md, test samples), this callback accumulates the
+    per-image records, gathers them from every DDP rank (one record per dataset index: the
+    DistributedSampler pads the last shard with repeated samples), logs ``test/<region>/<metric>``,
+    prints the table and writes the reports (metrics JSON/CSV/LaTeX, qualitative grid) into the
+    run folder (not under ``fast_dev_run``). ``DCPIDepth.configure_callbacks`` adds it.
+
+    Args:
+        protocol: evaluation protocol name (``dcpi.eval``); ``None`` asks the DataModule
+            (its ``eval_protocol``), else ``kitti_eigen``.
+        num_vis: test images kept for the qualitative grid.
+    """
+
+    def __init__(self, protocol: Optional[str] = None, num_vis: int = 8) -> None:
+        super().__init__()
+        self.protocol, self.num_vis = protocol, int(num_vis)
+        self.evaluator = None
+        self.results: Optional[dict[str, Any]] = None
+
+    def on_test_epoch_start(self, trainer, pl_module) -> None:
+        from dcpi.eval.evaluate import DepthEvaluator
+
+        name = self.protocol
+        if name is None:
+            name = getattr(getattr(trainer, "datamodule", None), "eval_protocol", None) or "kitti_eigen"
+        self.evaluator = DepthEvaluator(name, pred_kind="disp", num_vis=self.num_vis)
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        import torch
+
+        if outputs is None:
+            raise RuntimeError("DepthTestEvaluation: test_step returned nothing (it must return the scaled disparity)")
+        self.evaluator.update(outputs.detach().float().cpu(),
+                              {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in batch.items()})
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        from dcpi.eval.report import format_report
+
+        ev = self.evaluator
+        if trainer.world_size > 1:
+            import torch.distributed as dist
+
+            gathered: list = [None] * trainer.world_size
+            dist.all_gather_object(gathered, ev.records)
+            ev.records = [r for part in gathered for r in part]
+            ev.dedupe()
+        self.results = results = ev.compute()
+        for region, metrics in results.get("regions", {}).items():
+            for k, v in metrics.items():
+                if isinstance(v, (int, float)):
+                    pl_module.log(f"test/{region}/{k}", float(v), rank_zero_only=True)
+        out_dir = trainer.log_dir or trainer.default_root_dir  # a broadcast under DDP: every rank
+        if trainer.is_global_zero:
+            print(format_report(results))
+            if not trainer.fast_dev_run:  # a smoke run prints the table but writes no reports
+                paths = ev.write(out_dir, results)
+                print("reports:", ", ".join(str(p) for p in paths.values()))

@@ -16,9 +16,9 @@ from dataclasses import asdict, fields
 from typing import Any, Optional, TypeVar
 
 import lightning as L
-import torch
 from torch import Tensor
 
+from dcpi.eval.evaluate import validation_evaluator
 from dcpi.geometry import disp_to_depth
 from dcpi.losses import LossConfig, dcpi_objective
 from dcpi.models import DepthNet, FlowNet, PoseNet
@@ -114,7 +114,7 @@ class DCPIDepth(L.LightningModule):
             raise ValueError(f"DCPIDepth: the CPG stream uses the pair (t, t+1); frame_ids {frame_ids} lacks +1")
         if flow_net is not None:
             self._set_flow_trainable(loss.bsca)
-        self.evaluator = None
+        self.val_evaluator = validation_evaluator(loss.min_depth, loss.max_depth)
 
     @staticmethod
     def legacy_arguments() -> set[str]:
@@ -207,67 +207,25 @@ class DCPIDepth(L.LightningModule):
         out = self.compute_losses(batch, cpg_on, dpc_on)
         B = batch["frames"].shape[0]
         self._log_out(out, "val", B)
-        if "depth_gt" in batch:
-            from dcpi.eval.metrics import compute_depth_metrics
+        if "depth_gt" in batch:  # median-scaled Abs Rel per image (dcpi.eval), averaged over the epoch
+            gt = {k: batch[k].detach().cpu() for k in ("depth_gt", "eval_mask") if k in batch}
+            records = [r for r in self.val_evaluator.update(out["maps"]["depth"].detach().float().cpu(), gt)
+                       if not r.skipped]
+            self.val_evaluator.reset()
+            if records:
+                abs_rel = sum(r.metrics["all"]["abs_rel"] for r in records) / len(records)
+                self.log("val/abs_rel", float(abs_rel), on_epoch=True, batch_size=len(records), sync_dist=True,
+                         prog_bar=True)
 
-            pred = out["maps"]["depth"].detach()
-            gt = batch["depth_gt"]
-            rels = []
-            for b in range(B):
-                m = (gt[b] > self.min_depth) & (gt[b] < self.max_depth)
-                if "eval_mask" in batch:
-                    m = m & batch["eval_mask"][b].bool()
-                if m.sum() < 10:
-                    continue
-                p, g = pred[b][m], gt[b][m]
-                p = p * (g.median() / p.median())
-                rels.append(compute_depth_metrics(g.cpu().numpy(), p.cpu().numpy())["abs_rel"])
-            if rels:
-                self.log("val/abs_rel", float(sum(rels) / len(rels)), on_epoch=True, batch_size=len(rels),
-                         sync_dist=True, prog_bar=True)
-
-    def on_test_epoch_start(self) -> None:
-        from dcpi.eval.evaluate import DepthEvaluator
-
-        name = self.hparams.eval_protocol
-        dm = getattr(self.trainer, "datamodule", None)
-        if name is None:
-            name = getattr(dm, "eval_protocol", None) or "kitti_eigen"
-        self.evaluator = DepthEvaluator(name, pred_kind="disp", num_vis=self.hparams.num_vis)
-
-    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        """The scaled disparity of a test batch; :class:`dcpi.callbacks.DepthTestEvaluation` scores it."""
         disp = self.depth_net(batch["image"])[0]
-        scaled, _ = disp_to_depth(disp, self.min_depth, self.max_depth)
-        self.evaluator.update(scaled.detach().float().cpu(), {k: (v.cpu() if torch.is_tensor(v) else v)
-                                                              for k, v in batch.items()})
+        return disp_to_depth(disp, self.min_depth, self.max_depth)[0]
 
-    def on_test_epoch_end(self) -> None:
-        from dcpi.eval.report import format_report
+    def configure_callbacks(self) -> list:
+        from dcpi.callbacks import DepthTestEvaluation
 
-        ev = self.evaluator
-        if self.trainer.world_size > 1:
-            import torch.distributed as dist
-
-            gathered = [None] * self.trainer.world_size
-            dist.all_gather_object(gathered, ev.records)
-            # the DistributedSampler pads the last shard with repeated samples: one record per
-            # dataset index (every dcpi dataset puts "index" in its test samples)
-            unique = {}
-            for r in (r for part in gathered for r in part):
-                unique.setdefault(r.index, r)
-            ev.records = [unique[i] for i in sorted(unique)]
-        results = ev.compute()
-        self.test_results = results
-        for region, metrics in results.get("regions", {}).items():
-            for k, v in metrics.items():
-                if isinstance(v, (int, float)):
-                    self.log(f"test/{region}/{k}", float(v), rank_zero_only=True)
-        out_dir = self.trainer.log_dir or self.trainer.default_root_dir  # a broadcast under DDP: every rank
-        if self.trainer.is_global_zero:
-            print(format_report(results))
-            if not self.trainer.fast_dev_run:  # a smoke run prints the table but writes no reports
-                paths = ev.write(out_dir, results)
-                print("reports:", ", ".join(str(p) for p in paths.values()))
+        return [DepthTestEvaluation(self.hparams.eval_protocol, self.hparams.num_vis)]
 
     def predict_step(self, batch: Any, batch_idx: int) -> Tensor:
         image = batch["image"] if isinstance(batch, dict) else batch

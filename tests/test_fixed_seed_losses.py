@@ -20,6 +20,12 @@ from tests.conftest import TINY_SYNTHETIC, make_tiny_synthetic
 
 STORED = Path(__file__).resolve().parent / "data" / "fixed_seed_losses.json"
 REL = 1e-5
+#: values whose definition changed on purpose since c93a79c, with the tolerance they now meet
+CHANGED = {
+    # validation goes through dcpi.eval's evaluator (issue #16): numpy's median (the mean of the two
+    # middle values, as in the test protocols) instead of torch's (the lower one): 2.7e-5 relative
+    "val/abs_rel": 1e-4,
+}
 
 
 def _model():
@@ -79,7 +85,7 @@ def test_fixed_seed_fast_dev_run_gives_the_stored_losses(tiny_synthetic):
     want = stored["values"]
     assert sorted(got) == sorted(want), (sorted(set(got) ^ set(want)))
     bad = {k: (got[k], w) for k, w in want.items()
-           if not math.isclose(got[k], w, rel_tol=REL, abs_tol=1e-12)}
+           if not math.isclose(got[k], w, rel_tol=CHANGED.get(k, REL), abs_tol=1e-12)}
     assert not bad, f"losses changed (got, stored): {bad}"
     # the run exercises every CPG term (a zero here would make the comparison vacuous)
     for term in ("photometric", "cgdc", "dpc", "bsca"):

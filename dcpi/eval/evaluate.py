@@ -130,6 +130,7 @@ def evaluate_sample(
     region_scaling: str = "shared",
     keep_maps: bool = False,
     index: Optional[int] = None,
+    min_valid_pixels: int = 1,
 ) -> SampleResult:
     """Score one prediction against one GT map.
 
@@ -142,6 +143,7 @@ def evaluate_sample(
         dynamic_mask: optional (Hg, Wg) bool marking dynamic pixels (enables static/dynamic).
         region_scaling: ``"shared"`` or ``"per_region"`` (see module doc).
         keep_maps: keep the full scaled prediction / GT / valid mask for visualisation.
+        min_valid_pixels: an image with fewer valid GT pixels is skipped.
     """
     protocol = get_protocol(protocol)
     if region_scaling not in REGION_SCALINGS:
@@ -188,7 +190,7 @@ def evaluate_sample(
         regions["static"] = valid & ~masks["dynamic_mask"]
         regions["dynamic"] = valid & masks["dynamic_mask"]
     res.num_pixels = {k: int(v.sum()) for k, v in regions.items()}
-    if res.num_pixels["all"] == 0:
+    if res.num_pixels["all"] < max(1, int(min_valid_pixels)):
         res.skipped = True
         return res
 
@@ -259,6 +261,16 @@ def aggregate(
     }
 
 
+def validation_evaluator(min_depth: float, max_depth: float) -> "DepthEvaluator":
+    """The evaluator of validation batches: depth predictions at the GT's resolution, median
+    scaling per image, GT valid in ``(min_depth, max_depth)`` (the model's depth range) and in the
+    batch's ``eval_mask``, no crop, no clamp; images with fewer than 10 valid pixels are skipped
+    without a warning."""
+    protocol = EvalProtocol(name="validation", min_depth=min_depth, max_depth=max_depth, clamp_pred=False,
+                            resize_space="depth", description="validation batches (median scaling per image)")
+    return DepthEvaluator(protocol, pred_kind="depth", min_valid_pixels=10, warn_skipped=False)
+
+
 def _gt_range(gt: Any, protocol: EvalProtocol) -> str:
     """Why a GT map has no valid pixel: the range of its positive finite values vs the protocol's."""
     g = to_numpy(gt, dtype=np.float64)
@@ -299,6 +311,8 @@ class DepthEvaluator:
             disparity) or ``"depth"``.
         num_vis: keep the first ``num_vis`` samples for the qualitative grid.
         region_scaling: ``"shared"`` or ``"per_region"``.
+        min_valid_pixels: images with fewer valid GT pixels are skipped.
+        warn_skipped: warn once per skipped image (off for validation batches).
     """
 
     def __init__(
@@ -307,6 +321,8 @@ class DepthEvaluator:
         pred_kind: str = "disp",
         num_vis: int = 0,
         region_scaling: str = "shared",
+        min_valid_pixels: int = 1,
+        warn_skipped: bool = True,
         **protocol_overrides,
     ):
         if pred_kind not in PRED_KINDS:
@@ -317,6 +333,8 @@ class DepthEvaluator:
         self.pred_kind = pred_kind
         self.num_vis = int(num_vis)
         self.region_scaling = region_scaling
+        self.min_valid_pixels = int(min_valid_pixels)
+        self.warn_skipped = bool(warn_skipped)
         self.reset()
 
     def reset(self) -> None:
@@ -341,9 +359,9 @@ class DepthEvaluator:
             index = len(self.records)
         res = evaluate_sample(
             pred, depth_gt, self.protocol, self.pred_kind, eval_mask=eval_mask, dynamic_mask=dynamic_mask,
-            region_scaling=self.region_scaling, keep_maps=keep, index=index,
+            region_scaling=self.region_scaling, keep_maps=keep, index=index, min_valid_pixels=self.min_valid_pixels,
         )
-        if res.skipped:
+        if res.skipped and self.warn_skipped:
             warnings.warn(f"sample {index}: no valid GT pixel under protocol {self.protocol.name!r} "
                           f"({_gt_range(depth_gt, self.protocol)}); skipped")
         if keep and res.maps is not None:
@@ -386,6 +404,14 @@ class DepthEvaluator:
     def merge(self, records: Iterable[SampleResult]) -> None:
         """Add records computed elsewhere (e.g. other DDP ranks)."""
         self.records.extend(records)
+
+    def dedupe(self) -> None:
+        """One record per dataset index, in index order (a DistributedSampler pads the last shard
+        with repeated samples; every dcpi dataset puts ``index`` in its test samples)."""
+        unique: Dict[int, SampleResult] = {}
+        for r in self.records:
+            unique.setdefault(r.index, r)
+        self.records = [unique[i] for i in sorted(unique)]
 
     def compute(self) -> Dict[str, Any]:
         """Results dict (see :func:`aggregate`)."""
