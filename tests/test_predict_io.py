@@ -1,4 +1,6 @@
 """predict reads and resizes images exactly as the datasets do, and rejects what they reject."""
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -38,3 +40,24 @@ def test_truncated_jpeg_is_refused_naming_the_file(tiny, tmp_path):
     bad.write_bytes(data[: len(data) // 2])
     with pytest.raises(MediaError, match="cut.jpg"):
         ImageFilesDataset([bad], 32, 96)[0]
+
+
+@pytest.mark.parametrize("size", [(32, 96), (64, 224)])  # down- and upscaled
+def test_predict_input_equals_the_training_frame(tiny, size):
+    """The training pipeline's un-augmented target frame (what the losses compare) is exactly what
+    predict feeds the network for the same file."""
+    from dcpi.data import SyntheticDataModule
+
+    dm = SyntheticDataModule(str(tiny), height=size[0], width=size[1], batch_size=1, num_workers=0)
+    dm.setup("fit")
+    ds = dm.train_dataloader().dataset
+    ds = getattr(ds, "ds", ds)  # the dataset under the keyed-augmentation wrapper
+    ds.augment = False
+    for i in range(min(len(ds), 2)):
+        item = ds._load_train(i)
+        sample = ds._build_train(item, i)
+        ti = list(ds.frame_ids).index(0)
+        got = ImageFilesDataset([Path(item.paths[ti])], *size)[0]["image"]
+        want = sample["frames"][ti]
+        assert got.shape == want.shape == (3, *size)
+        assert torch.equal(got, want), (i, (got - want).abs().max())
