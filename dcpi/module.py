@@ -68,8 +68,10 @@ class DCPIDepth(L.LightningModule):
         optim: AdamW and its cosine schedule with warm restarts (:class:`dcpi.optim.OptimConfig`).
         schedule: when the CPG losses and DPC come on (:class:`dcpi.optim.CPGSchedule`).
         eval_protocol: protocol name for ``test`` (``dcpi.eval``); ``None`` asks the DataModule.
-        log_images_every_n_steps: TensorBoard image interval (0 disables).
+        log_images_every_n_steps: K, the interval of the diagnostics images during training (0: at
+            validation only); see :mod:`dcpi.vis`.
         num_vis: qualitative test images saved in the report grid.
+        diagnostics_samples: N, the fixed validation samples of the diagnostics images (0: none).
         **legacy: the flat arguments of earlier versions (``cgdc=False``, ``lr=3e-4``,
             ``cpg_warmup_epochs=0``, ...): each goes to the dataclass that has a field of its name,
             so that old checkpoints and scripts keep working.
@@ -87,6 +89,7 @@ class DCPIDepth(L.LightningModule):
         eval_protocol: Optional[str] = None,
         log_images_every_n_steps: int = 500,
         num_vis: int = 8,
+        diagnostics_samples: int = 4,
         **legacy: Any,
     ) -> None:
         super().__init__()
@@ -197,9 +200,6 @@ class DCPIDepth(L.LightningModule):
         self._log_out(out, "train", B)
         self.log("train/cpg_on", float(cpg_on), on_step=True, on_epoch=False, batch_size=B)
         self.log("train/dpc_on", float(dpc_on), on_step=True, on_epoch=False, batch_size=B)
-        n = self.hparams.log_images_every_n_steps
-        if n and self.global_step % n == 0:
-            self._log_images(batch, out)
         return out["loss"]
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
@@ -224,8 +224,11 @@ class DCPIDepth(L.LightningModule):
 
     def configure_callbacks(self) -> list:
         from dcpi.callbacks import DepthTestEvaluation
+        from dcpi.vis import Diagnostics
 
-        return [DepthTestEvaluation(self.hparams.eval_protocol, self.hparams.num_vis)]
+        hp = self.hparams
+        return [DepthTestEvaluation(hp.eval_protocol, hp.num_vis),
+                Diagnostics(hp.diagnostics_samples, hp.log_images_every_n_steps)]
 
     def predict_step(self, batch: Any, batch_idx: int) -> Tensor:
         image = batch["image"] if isinstance(batch, dict) else batch
@@ -238,27 +241,3 @@ class DCPIDepth(L.LightningModule):
         if self.loss_cfg.bsca and self.flow_net is not None:
             params["flow"] = [p for p in self.flow_net.parameters() if p.requires_grad]
         return self.optim_cfg.configure(params)
-
-    # ------------------------------------------------------------------ logging
-    def _log_images(self, batch: dict[str, Any], out: dict[str, Any]) -> None:
-        logger = self.logger
-        exp = getattr(logger, "experiment", None)
-        if exp is None or not hasattr(exp, "add_image"):
-            return
-        from torchvision.utils import flow_to_image
-
-        step = self.global_step
-        ti = self.frame_ids.index(0)
-        exp.add_image("train/target", batch["frames"][0, ti].detach().float().clamp(0, 1), step)
-        maps = out["maps"]
-        depth = maps["depth"][0].detach().float()
-        disp = 1.0 / depth
-        exp.add_image("train/disparity", (disp / disp.max().clamp_min(1e-6)).clamp(0, 1), step)
-        if "depth_geo" in maps:
-            dg = maps["depth_geo"][0].float()
-            exp.add_image("train/depth_geo_disp", ((1.0 / dg.clamp_min(1e-3)) / disp.max().clamp_min(1e-6)).clamp(0, 1), step)
-        for key in ("flow_opt", "flow_rigid"):
-            if key in maps:
-                exp.add_image(f"train/{key}", flow_to_image(maps[key][:1].float())[0], step)
-        for name, m in out["masks"].items():
-            exp.add_image(f"train/mask_{name}", m[0].float(), step)

@@ -1,0 +1,194 @@
+"""Diagnostics you can look at: for N fixed validation samples, at every validation and every K
+training steps, the pictures of what each loss sees (issue #16).
+
+Per sample (``diagnostic_panels``):
+
+* ``target`` and ``warped_source`` (frame +1 warped into the target view by the rigid flow of the
+  predicted depth and pose, eq. 1);
+* ``disparity`` (of the DepthNet) and ``disparity_geo`` (of D^G, triangulated from the FlowNet's
+  flow, eqs. 3-6) on **one** colour scale, so that where they disagree is visible;
+* ``error_photometric`` (eq. 2 between the target and the warped frame +1),
+  ``error_cgdc`` (eq. 7) and ``error_bsca`` (eq. 16), each on its own scale [0, 95th percentile],
+  black where the loss's mask excludes the pixel;
+* ``flow_optical`` (F^O) and ``flow_rigid`` (F^R) through ``torchvision.utils.flow_to_image``
+  with one normalisation for both;
+* ``mask_<name>`` for every valid mask the objective returns (automask, triangulation, cgdc,
+  dpc, bsca, normal).
+
+The CPG maps are computed with the CPG stream and DPC on, whatever the schedule says, so that the
+prior can be inspected during the warm-up too. One colour map serves the whole package:
+:func:`dcpi.eval.report.colorize` (magma).
+
+:class:`Diagnostics` logs them to the Lightning logger: TensorBoard images (``diag/<i>/<panel>``),
+or PNG files under ``<log_dir>/diagnostics/step<step>/`` for a logger that takes no images
+(CSV). Nothing is written under ``fast_dev_run`` or without a logger.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+from torch import Tensor
+
+from dcpi import geometry as geo
+from dcpi.eval.report import colorize
+
+__all__ = ["colorize", "colorize_rgb", "diagnostic_panels", "Diagnostics"]
+
+
+def colorize_rgb(values: np.ndarray, valid: Optional[np.ndarray], vmin: float, vmax: float) -> np.ndarray:
+    """:func:`dcpi.eval.report.colorize` as RGB (H,W,3) uint8 (loggers take RGB)."""
+    return np.ascontiguousarray(colorize(values, valid, vmin, vmax)[..., ::-1])
+
+
+def _np(x: Tensor) -> np.ndarray:
+    return x.detach().float().cpu().numpy()
+
+
+def _image(x: Tensor) -> np.ndarray:
+    """(3,H,W) in [0,1] -> (H,W,3) uint8."""
+    return (np.clip(_np(x).transpose(1, 2, 0), 0, 1) * 255).round().astype(np.uint8)
+
+
+def _mask(m: Tensor) -> np.ndarray:
+    g = (_np(m.reshape(m.shape[-2:])) > 0.5).astype(np.uint8) * 255
+    return np.repeat(g[..., None], 3, axis=2)
+
+
+def _error(err: Tensor, valid: Optional[Tensor]) -> np.ndarray:
+    e = _np(err.reshape(err.shape[-2:]))
+    v = None if valid is None else _np(valid.reshape(valid.shape[-2:])) > 0.5
+    sel = e[v] if v is not None and v.any() else e.reshape(-1)
+    hi = float(np.percentile(sel, 95)) if sel.size else 1.0
+    return colorize_rgb(e, v, 0.0, hi if hi > 0 else 1.0)
+
+
+@torch.no_grad()
+def diagnostic_panels(model, batch: dict[str, Any]) -> list[dict[str, np.ndarray]]:
+    """The panels (name -> RGB uint8 (H,W,3)) of every sample of ``batch`` (a training/validation
+    batch, docs/batch.md) under ``model`` (a :class:`dcpi.module.DCPIDepth`), in eval mode."""
+    from torchvision.utils import flow_to_image
+
+    from dcpi.losses.cpg import bsca_loss, cgdc_loss
+    from dcpi.losses.photometric import photometric_error
+
+    was_training = model.training
+    model.eval()
+    try:
+        out = model.compute_losses(batch, cpg_on=True, dpc_on=True)
+        cfg, ids = model.loss_cfg, model.frame_ids
+        frames, K = batch["frames"].float(), batch["K"].float()
+        ti = ids.index(0)
+        si = ids.index(1) if 1 in ids else next(i for i, f in enumerate(ids) if f != 0)
+        target, source = frames[:, ti], frames[:, si]
+        aug = batch["frames_aug"].float()
+        T = model.pose_net.pose(aug[:, ti], aug[:, si], ids[si]).float()
+    finally:
+        model.train(was_training)
+    maps, masks = out["maps"], out["masks"]
+    depth = maps["depth"].float()
+    rflow, rvalid = geo.rigid_flow(depth, K, T)
+    warped, _ = geo.warp(source, rflow)
+    photo = photometric_error(warped, target, cfg.ssim_alpha)
+    cgdc = bsca = None
+    if "depth_geo" in maps:
+        cgdc = cgdc_loss(maps["depth_geo"].float(), depth, masks["triangulation"], cfg.cgdc_outlier)
+    if "flow_opt" in maps:
+        fr = maps.get("flow_rigid", rflow).float()
+        bsca = bsca_loss(fr, maps["flow_opt"].float(), rvalid, cfg.bsca_outlier)
+    disp = 1.0 / depth.clamp_min(1e-6)
+    panels = []
+    for b in range(frames.shape[0]):
+        d = _np(disp[b, 0])
+        lo, hi = float(d.min()), float(np.percentile(d, 95))
+        hi = hi if hi > lo else lo + 1e-6
+        p = {"target": _image(target[b]), "warped_source": _image(warped[b]),
+             "disparity": colorize_rgb(d, None, lo, hi)}
+        if "depth_geo" in maps:
+            tri = _np(masks["triangulation"][b, 0]) > 0.5
+            p["disparity_geo"] = colorize_rgb(1.0 / np.maximum(_np(maps["depth_geo"][b, 0]), 1e-6), tri, lo, hi)
+        p["error_photometric"] = _error(photo[b], None)
+        if cgdc is not None:
+            p["error_cgdc"] = _error(cgdc.error[b], cgdc.mask[b])
+        if bsca is not None:
+            p["error_bsca"] = _error(bsca.error[b], bsca.mask[b])
+        if "flow_opt" in maps:
+            fr = maps.get("flow_rigid", rflow)[b].float()
+            imgs = flow_to_image(torch.stack([maps["flow_opt"][b].float(), fr]).cpu())  # one normalisation
+            p["flow_optical"], p["flow_rigid"] = (i.permute(1, 2, 0).numpy() for i in imgs)
+        for name, m in masks.items():
+            p[f"mask_{name}"] = _mask(m[b])
+        panels.append(p)
+    return panels
+
+
+class Diagnostics(L.Callback):
+    """Logs :func:`diagnostic_panels` of ``num_samples`` fixed validation samples (evenly spaced
+    over the validation set; the training set when there is none) at the end of every validation
+    and every ``every_n_steps`` training steps (0: at validation only). Rank 0 only.
+
+    Args:
+        num_samples: N, the fixed samples (0 disables the callback).
+        every_n_steps: K, the training-step interval (0: validation only).
+    """
+
+    def __init__(self, num_samples: int = 4, every_n_steps: int = 500) -> None:
+        super().__init__()
+        self.num_samples, self.every_n_steps = int(num_samples), int(every_n_steps)
+        self._batch: Optional[dict[str, Any]] = None
+        self.written: list[str] = []  # what was logged (tags or PNG paths), for tests
+
+    # ------------------------------------------------------------------ samples
+    def _samples(self, trainer, pl_module) -> Optional[dict[str, Any]]:
+        if self._batch is not None:
+            return self._batch
+        dm = getattr(trainer, "datamodule", None)
+        ds = getattr(dm, "val_set", None) or getattr(dm, "train_set", None)
+        if ds is None or len(ds) == 0:
+            return None
+        n = min(self.num_samples, len(ds))
+        idx = sorted({int(round(i)) for i in np.linspace(0, len(ds) - 1, n)})
+        batch = torch.utils.data.default_collate([ds[i] for i in idx])
+        self._batch = {k: v.to(pl_module.device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        return self._batch
+
+    def _active(self, trainer) -> bool:
+        return (self.num_samples > 0 and trainer.is_global_zero and not trainer.fast_dev_run
+                and trainer.logger is not None and not trainer.sanity_checking)
+
+    # ------------------------------------------------------------------ hooks
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if self._active(trainer) and trainer.state.fn == "fit":
+            self.log_panels(trainer, pl_module, "val")
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        k = self.every_n_steps
+        if k and self._active(trainer) and trainer.global_step % k == 0:
+            self.log_panels(trainer, pl_module, "train")
+
+    def log_panels(self, trainer, pl_module, stage: str) -> None:
+        batch = self._samples(trainer, pl_module)
+        if batch is None:
+            return
+        panels = diagnostic_panels(pl_module, batch)
+        step = trainer.global_step
+        exp = getattr(trainer.logger, "experiment", None)
+        if hasattr(exp, "add_image"):  # TensorBoard
+            for i, p in enumerate(panels):
+                for name, img in p.items():
+                    tag = f"diag_{stage}/{i}/{name}"
+                    exp.add_image(tag, img, step, dataformats="HWC")
+                    self.written.append(tag)
+            return
+        root = trainer.log_dir or trainer.default_root_dir
+        out = Path(root) / "diagnostics" / f"{stage}-step{step:07d}"
+        out.mkdir(parents=True, exist_ok=True)
+        for i, p in enumerate(panels):
+            for name, img in p.items():
+                path = out / f"{i}_{name}.png"
+                cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]))
+                self.written.append(str(path))
