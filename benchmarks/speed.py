@@ -47,6 +47,9 @@ class _Cached(nn.Module):
         return self.flow
 
 
+CLOCK = time.perf_counter
+
+
 def _interleaved(fns: dict, iters: int, warmup: int = 2) -> dict:
     """Median seconds per call of each function, timed in rounds (one call of each per round)."""
     for _ in range(warmup):
@@ -55,9 +58,9 @@ def _interleaved(fns: dict, iters: int, warmup: int = 2) -> dict:
     ts = {k: [] for k in fns}
     for _ in range(iters):
         for k, fn in fns.items():
-            t = time.perf_counter()
+            t = CLOCK()
             fn()
-            ts[k].append(time.perf_counter() - t)
+            ts[k].append(CLOCK() - t)
     return {k: statistics.median(v) for k, v in ts.items()}
 
 
@@ -171,14 +174,19 @@ def main(argv=None) -> int:
     ap.add_argument("--no-inference", action="store_true", help="skip the inference timings")
     ap.add_argument("--out", type=Path, default=None, help="also write the tables to this Markdown file")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="cpu: process CPU time, steadier than wall time on a busy machine; only with --threads 1 "
+                         "(with more threads it counts their spinning)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    global CLOCK
+    CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
     sizes = [_size(s) for s in args.sizes] if args.sizes else [(args.height, args.width)]
     B = args.batch
     head = (f"device cpu, threads {torch.get_num_threads()}, batch {B}, sizes "
             f"{', '.join(f'{h}x{w}' for h, w in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
-            f"medians, torch {torch.__version__}")
+            f"medians of {args.clock} time, torch {torch.__version__}")
     print(head, flush=True)
     rows, inf_rows = [], []
     for name in args.backbones:

@@ -90,6 +90,27 @@ def target_stats(target: Tensor) -> TargetStats:
     return TargetStats(y, yp, mu, mu2, box3(yp * yp) - mu2)
 
 
+def _ssim_l1(x: Tensor, y: Tensor, yp: Tensor, mu: Tensor, mu2: Tensor, sigma: Tensor, alpha: float) -> Tensor:
+    """The objective's per-pair kernel: eq. (2) of ``x`` against a target given by its
+    statistics (the operations of ``photometric_error``, in its order)."""
+    l1 = (x - y).abs().mean(1, keepdim=True)
+    ssim = _ssim(x, TargetStats(y, yp, mu, mu2, sigma))
+    return alpha * ssim.mean(1, keepdim=True) + (1 - alpha) * l1
+
+
+#: ``_ssim_l1`` compiled by ``set_compiled`` (None: eager)
+_COMPILED = None
+
+
+def set_compiled(enabled: bool = True, **compile_kwargs) -> None:
+    """Opt-in: run the per-pair SSIM + L1 kernel through ``torch.compile`` (one fused loop
+    instead of some thirty memory-bound passes; the first call compiles, tens of seconds on a
+    CPU). Its forward values are the eager ones bit for bit (the same operations in the same
+    order; ``tests/test_speed_opts.py``); gradients agree to float32 rounding."""
+    global _COMPILED
+    _COMPILED = torch.compile(_ssim_l1, **{"dynamic": False, **compile_kwargs}) if enabled else None
+
+
 def _ssim(x: Tensor, st: TargetStats) -> Tensor:
     """Monodepth2's SSIM dissimilarity of ``x`` against a target given by its statistics (the
     same operations, in the same order, as :func:`ssim_dissimilarity`)."""
@@ -124,12 +145,11 @@ def photometric_error(pred: Tensor, target: Tensor, alpha: float = 0.85,
     ``stats``: the target's :func:`target_stats`, when the caller compares several predictions
     with one target (the objective: every source frame and scale); computed here otherwise. A
     target that requires grad is not data: it takes the plain path."""
-    l1 = (pred - target).abs().mean(1, keepdim=True)
     if target.requires_grad:
-        ssim = ssim_dissimilarity(pred, target)
-    else:
-        ssim = _ssim(pred, target_stats(target) if stats is None else stats)
-    return alpha * ssim.mean(1, keepdim=True) + (1 - alpha) * l1
+        l1 = (pred - target).abs().mean(1, keepdim=True)
+        return alpha * ssim_dissimilarity(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
+    st = target_stats(target) if stats is None else stats
+    return (_COMPILED or _ssim_l1)(pred, *st, alpha)
 
 
 def min_reprojection_loss(

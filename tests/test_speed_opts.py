@@ -1,0 +1,60 @@
+"""Opt-in speed options of issue 17: torch.compile of the networks and of the photometric loss
+kernel, checked against eager on the CPU (slow: each compiles for tens of seconds)."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+
+from dcpi.models import PoseNet, create_depth_net
+from dcpi.models.compile import compile_losses, compile_networks
+
+
+@pytest.mark.slow
+def test_compiled_networks_equal_eager():
+    torch.manual_seed(0)
+    depth, pose = create_depth_net("resnet18"), PoseNet()
+    model = torch.nn.Module()
+    model.depth_net, model.pose_net = depth, pose
+    x, y = torch.rand(2, 3, 64, 192), torch.rand(2, 3, 64, 192)
+    depth.train()
+
+    def run():
+        depth.zero_grad(set_to_none=True)
+        out = depth(x)
+        sum(d.mean() for d in out.values()).backward()
+        return {s: d.detach() for s, d in out.items()}, [p.grad.clone() for p in depth.parameters()]
+
+    ref_out, ref_grad = run()
+    pose.eval()
+    with torch.no_grad():
+        ref_pose = pose.pose(x, y, 1)
+    keys = (list(depth.state_dict()), list(pose.state_dict()))
+    assert compile_networks(model) == [depth, pose]
+    got_out, got_grad = run()
+    with torch.no_grad():
+        got_pose = pose.pose(x, y, 1)
+    assert (list(depth.state_dict()), list(pose.state_dict())) == keys  # checkpoints unaffected
+    for s in ref_out:
+        torch.testing.assert_close(got_out[s], ref_out[s], rtol=1e-4, atol=1e-5)
+    for g, r in zip(got_grad, ref_grad):
+        torch.testing.assert_close(g, r, rtol=1e-3, atol=1e-5 * r.abs().max().item() + 1e-8)
+    torch.testing.assert_close(got_pose, ref_pose, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_loss_kernel_equals_the_reference():
+    """With the compiled SSIM + L1 kernel the objective still matches the pinned reference."""
+    spec = importlib.util.spec_from_file_location("loss_eq", Path(__file__).with_name("test_loss_equality.py"))
+    le = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(le)
+    import json
+
+    ref = json.loads(le.REF.read_text())
+    compile_losses()
+    try:
+        for name in ("full", "full_variants"):
+            errs = le.compare_case(le.run_case(name), ref["cases"][name])
+            assert not errs, "\n".join(errs)
+    finally:
+        compile_losses(False)
