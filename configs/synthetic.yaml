@@ -27,17 +27,10 @@ model:
       class_path: dcpi.models.ResNet18DepthNet
     pose_net:
       class_path: dcpi.models.PoseNet
-    flow_net:
-      class_path: dcpi.models.DISFlowNet
-      init_args:
-        refine: true
+    flow_net: model/dis-refine.yaml
     # 3e-4 instead of the paper's 1e-4: from scratch (no ImageNet weights) the PCG stream starts to
     # learn after ~200 steps at 3e-4 (docs/results.md, section 3); 1e-3 collapsed to a constant
     optim:
       lr: 3.0e-4
     log_images_every_n_steps: 100
-data:
-  class_path: dcpi.data.SyntheticDataModule
-  init_args:
-    batch_size: 4
-    num_workers: 2
+data: data/synthetic.yaml

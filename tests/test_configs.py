@@ -71,20 +71,41 @@ def _trainer_restated(node: dict) -> list[str]:
     import lightning as L
 
     params = inspect.signature(L.Trainer.__init__).parameters
-    out = [f"trainer.{k}: {v!r}" for k, v in node.items()
+    out = [f"trainer.{k}: {v!r}" for k, v in node.items() if k != "logger"
            if k in params and params[k].default is not inspect.Parameter.empty and _equal(v, params[k].default)]
     logger = node.get("logger")
-    if isinstance(logger, dict) and "class_path" in logger:
-        out += _restated(logger, "trainer.logger")
+    if isinstance(logger, dict):  # without class_path: the CLI's default TensorBoardLogger
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        out += _restated(logger, "trainer.logger", TensorBoardLogger)
+    return out
+
+
+def _nest(doc: dict) -> dict:
+    """Dotted keys (``trainer.max_epochs: 30``, as the configs write what they add to a fragment)
+    as nested dicts; ``config:`` (the fragment a config starts from) is dropped."""
+    out: dict = {}
+    for key, value in doc.items():
+        if key == "config":
+            continue
+        *path, last = key.split(".")
+        node = out
+        for part in path:
+            node = node.setdefault(part, {})
+        if isinstance(value, dict) and isinstance(node.get(last), dict):
+            node[last].update(value)
+        else:
+            node[last] = value
     return out
 
 
 def restated_defaults(cfg: Path) -> list[str]:
     """What ``cfg`` restates. A fragment is a whole config (``trainer:``/``model:``/``data:``
-    sections) or one object (``class_path`` + ``init_args``: a network, a DataModule)."""
+    sections) or one object (``class_path`` + ``init_args``: a network, a DataModule); a section
+    given as a file name is that fragment, checked on its own."""
     from dcpi.module import DCPIDepth
 
-    doc = yaml.safe_load(cfg.read_text()) or {}
+    doc = _nest(yaml.safe_load(cfg.read_text()) or {})
     if "class_path" in doc:
         return _restated(doc, cfg.stem)
     found = []
@@ -120,6 +141,8 @@ def test_the_check_can_fail(tmp_path):
     assert restated_defaults(frag) == ["frag.preset: 'medium'"]
     frag.write_text("trainer:\n  devices: auto\n  max_epochs: 5\n")
     assert restated_defaults(frag) == ["trainer.devices: 'auto'"]
+    frag.write_text("config: trainer/gpu.yaml\ntrainer.max_epochs: 5\ntrainer.num_nodes: 1\ndata: data/x.yaml\n")
+    assert restated_defaults(frag) == ["trainer.num_nodes: 1"]
 
 
 @pytest.mark.parametrize("cfg", TOP, ids=lambda p: p.name)

@@ -11,8 +11,6 @@ import torch
 
 from dcpi.data import (
     DatasetError,
-    DDADDataModule,
-    DIMLDataModule,
     FolderDataModule,
     FolderDataset,
     KittiCalib,
@@ -20,7 +18,6 @@ from dcpi.data import (
     KittiRawDataset,
     Make3DDataModule,
     Make3DDataset,
-    NuScenesDataModule,
     SyntheticDataModule,
     export_gt_depths,
     generate_depth_map,
@@ -670,12 +667,23 @@ def test_kitti_datamodule_batches(kitti_root, tmp_path):
     assert len(dm.predict_dataloader()) == 1
 
 
-@pytest.mark.parametrize("cls,fmt,gt_hw", [(DDADDataModule, "sparse_npz", (FH, FW)), (NuScenesDataModule, "points", (900, 1600)),
-                                          (DIMLDataModule, "npy", (FH, FW))])
-def test_folder_datamodules_batches(tmp_path, cls, fmt, gt_hw):
+def _preset(name: str, **kw) -> FolderDataModule:
+    """``configs/data/<name>.yaml`` (a preset of FolderDataModule) with ``kw`` on top."""
+    import yaml
+
+    doc = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "data" / f"{name}.yaml").read_text())
+    assert doc["class_path"] == "dcpi.data.FolderDataModule"
+    return FolderDataModule(**{**doc["init_args"], **kw})
+
+
+@pytest.mark.parametrize("name,fmt,gt_hw", [("ddad", "sparse_npz", (FH, FW)), ("nuscenes", "points", (900, 1600)),
+                                           ("waymo", "points", (1280, 1920)), ("diml", "npy", (FH, FW))])
+def test_folder_presets_batches(tmp_path, name, fmt, gt_hw):
     root = make_folder(tmp_path / "f", fmt, gt_hw=gt_hw)
-    dm = cls(str(root), height=16, width=48, batch_size=2, num_workers=0)
-    assert dm.ds_kwargs["gt_format"] == fmt
+    dm = _preset(name, data_root=str(root), height=16, width=48, batch_size=2, num_workers=0, pseudo_depth=None)
+    assert dm.ds_kwargs["gt_format"] == fmt and dm.eval_protocol == name
+    if fmt == "points":
+        assert dm.ds_kwargs["gt_size"] == gt_hw
     dm.setup("fit")
     dm.setup("test")
     _check_train_batch(next(iter(dm.train_dataloader())), 2, 3, 16, 48)
@@ -727,15 +735,18 @@ def test_make3d_datamodule_batches(tmp_path):
 def test_datamodule_signatures_are_lightningcli_readable():
     jsonargparse = pytest.importorskip("jsonargparse")
     p = jsonargparse.ArgumentParser()
-    p.add_class_arguments(NuScenesDataModule, "data")
-    cfg = p.parse_args(["--data.data_root=/x", "--data.frame_ids=[0,-2,2]"])
-    assert cfg.data.gt_size == (900, 1600) and cfg.data.height == 288 and cfg.data.frame_ids == [0, -2, 2]
+    p.add_class_arguments(FolderDataModule, "data")
+    cfg = p.parse_args(["--data.data_root=/x", "--data.frame_ids=[0,-2,2]", "--data.gt_format=points",
+                        "--data.gt_size=[900,1600]", "--data.eval_protocol=nuscenes"])
+    assert cfg.data.gt_size == (900, 1600) and cfg.data.height == 192 and cfg.data.frame_ids == [0, -2, 2]
+    with pytest.raises(SystemExit):  # the GT formats are a Literal: a typo is a parse error
+        p.parse_args(["--data.data_root=/x", "--data.gt_format=npz"])
     assert cfg.data.batch_size == 12 and cfg.data.allow_missing_neighbors is False
     p = jsonargparse.ArgumentParser()
     p.add_class_arguments(KittiDataModule, "data")
     cfg = p.parse_args(["--data.data_root=/x", "--data.split_dir=/y"])
     assert (cfg.data.height, cfg.data.width, cfg.data.frame_ids) == (192, 640, [0, -1, 1])
-    for cls in (FolderDataModule, DDADDataModule, DIMLDataModule, SyntheticDataModule, Make3DDataModule):
+    for cls in (FolderDataModule, SyntheticDataModule, Make3DDataModule):
         q = jsonargparse.ArgumentParser()
         q.add_class_arguments(cls, "data")
 

@@ -6,7 +6,8 @@
 * :mod:`dcpi.data.make3d` -- Make3D Test134.
 * :mod:`dcpi.data.splits` -- split files and scene lists.
 * :mod:`dcpi.data.transforms` -- resizing, K scaling, flip, colour jitter.
-* :mod:`dcpi.data.datamodules` -- one LightningDataModule per dataset.
+* :mod:`dcpi.data.datamodules` -- the DataModules (KITTI raw, the folder format with one preset per
+  dataset in ``configs/data/``, synthetic, Make3D).
 * :mod:`dcpi.data.loaders` -- the loader plumbing all DataModules share.
 * :mod:`dcpi.data.sampling` -- the resumable training order and per-sample seeding.
 * :mod:`dcpi.data.synthetic` -- the synthetic set generator (a subpackage).
@@ -32,10 +33,6 @@ _EXPORTS = {
     "worker_init_fn": "datamodules",
     "KittiDataModule": "datamodules",
     "FolderDataModule": "datamodules",
-    "DDADDataModule": "datamodules",
-    "NuScenesDataModule": "datamodules",
-    "WaymoDataModule": "datamodules",
-    "DIMLDataModule": "datamodules",
     "SyntheticDataModule": "datamodules",
     "Make3DDataModule": "datamodules",
 }

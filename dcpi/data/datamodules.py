@@ -34,7 +34,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 from torch.utils.data import Dataset
 
@@ -59,10 +59,6 @@ __all__ = [
     "worker_init_fn",
     "KittiDataModule",
     "FolderDataModule",
-    "DDADDataModule",
-    "NuScenesDataModule",
-    "WaymoDataModule",
-    "DIMLDataModule",
     "SyntheticDataModule",
     "Make3DDataModule",
 ]
@@ -162,6 +158,12 @@ class FolderDataModule(_DataModuleBase):
         allow_missing_neighbors: see :class:`~dcpi.data.folder.FolderDataset` (missing frames).
         check: read every file of the stage in ``setup`` first and raise all problems at once
             (:func:`dcpi.data.check.check_data`).
+        eval_protocol: the test protocol (``dcpi.eval``: ``ddad``, ``nuscenes``, ``waymo``,
+            ``diml``, ...); ``None``: ``kitti_eigen``.
+
+    The datasets in this format are presets of this class, ``configs/data/<name>.yaml``: DDAD
+    (384x640, sparse ``.npz`` GT), nuScenes (288x512, point lists at 1600x900), Waymo (320x480,
+    point lists at 1920x1280), DIML (dense ``.npy``, zero-shot).
     """
 
     def __init__(
@@ -179,7 +181,7 @@ class FolderDataModule(_DataModuleBase):
         train_split: Optional[str] = None,
         val_split: Optional[str] = None,
         test_split: Optional[str] = None,
-        gt_format: str = "npy",
+        gt_format: Literal["npy", "sparse_npz", "points"] = "npy",
         gt_size: Optional[tuple[int, int]] = None,
         pseudo_depth: Optional[str] = None,
         use_frame_index: bool = True,
@@ -192,9 +194,12 @@ class FolderDataModule(_DataModuleBase):
         seed: Optional[int] = None,
         pin_memory: bool = True,
         check: bool = False,
+        eval_protocol: Optional[str] = None,
     ):
         super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory, check)
         self.save_hyperparameters()
+        if eval_protocol is not None:
+            self.eval_protocol = eval_protocol
         self.data_root = data_root
         self.height, self.width = height, width
         self.train_split, self.val_split, self.test_split = train_split, val_split, test_split
@@ -225,74 +230,6 @@ class FolderDataModule(_DataModuleBase):
                 return None
         h, w = self._size()
         return FolderDataset(self.data_root, split, h, w, split_file=split_file, **self.ds_kwargs)
-
-
-class DDADDataModule(FolderDataModule):
-    """DDAD (preprocessed): 384x640, sparse ``.npz`` test GT at its own resolution."""
-
-    eval_protocol = "ddad"
-
-    def __init__(
-        self,
-        data_root: str,
-        height: int = 384,
-        width: int = 640,
-        gt_format: str = "sparse_npz",
-        gt_size: Optional[tuple[int, int]] = None,
-        **kwargs,
-    ):
-        super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
-
-
-class NuScenesDataModule(FolderDataModule):
-    """nuScenes (preprocessed): 288x512, point-list test GT at 1600x900 (gt_size = (900, 1600))."""
-
-    eval_protocol = "nuscenes"
-
-    def __init__(
-        self,
-        data_root: str,
-        height: int = 288,
-        width: int = 512,
-        gt_format: str = "points",
-        gt_size: Optional[tuple[int, int]] = (900, 1600),
-        **kwargs,
-    ):
-        super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
-
-
-class WaymoDataModule(FolderDataModule):
-    """Waymo (preprocessed): 320x480, point-list test GT at 1920x1280 (gt_size = (1280, 1920))."""
-
-    eval_protocol = "waymo"
-
-    def __init__(
-        self,
-        data_root: str,
-        height: int = 320,
-        width: int = 480,
-        gt_format: str = "points",
-        gt_size: Optional[tuple[int, int]] = (1280, 1920),
-        **kwargs,
-    ):
-        super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
-
-
-class DIMLDataModule(FolderDataModule):
-    """DIML (zero-shot test set): dense ``.npy`` GT, network input 192x640 (the KITTI models')."""
-
-    eval_protocol = "diml"
-
-    def __init__(
-        self,
-        data_root: str,
-        height: int = 192,
-        width: int = 640,
-        gt_format: str = "npy",
-        gt_size: Optional[tuple[int, int]] = None,
-        **kwargs,
-    ):
-        super().__init__(data_root, height=height, width=width, gt_format=gt_format, gt_size=gt_size, **kwargs)
 
 
 #: Where ``configs/synthetic.yaml`` keeps the synthetic set (generated there on first use).
