@@ -13,4 +13,7 @@ model:
     depth_net: backbones/lite-mono-8m.yaml
     pose_net: model/posenet-imagenet.yaml
     flow_net: model/raft-kitti.yaml
+    # the release's KITTI script: the pseudo-depth normal loss (SC-DepthV3), weight 0.01
+    loss:
+      normal_weight: 0.01
 data: data/kitti.yaml

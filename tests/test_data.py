@@ -667,6 +667,56 @@ def test_kitti_datamodule_batches(kitti_root, tmp_path):
     assert len(dm.predict_dataloader()) == 1
 
 
+def test_kitti_datamodule_reads_the_release_pseudo_depth(tmp_path, capsys):
+    """Issue #14: ``pseudo_depth: leres_depth`` reads ``image_0X/data/leres_depth/<frame>.png``
+    (the release's LeReS output next to the images), flipped with the frames; configs/kitti.yaml
+    turns it and the normal loss (0.01) on."""
+    import shutil
+
+    import yaml
+
+    root = make_kitti(tmp_path / "kitti")
+    rng = np.random.default_rng(3)
+    pd = {}
+    for cam in (2, 3):
+        d = root / DATE / DRIVE / f"image_0{cam}" / "data" / "leres_depth"
+        d.mkdir()
+        for i in range(5):
+            pd[cam, i] = rng.integers(1, 60000, (KH, KW)).astype(np.uint16)
+            cv2.imwrite(str(d / f"{i:010d}.png"), pd[cam, i])
+    sd = tmp_path / "eigen_zhou"
+    write_lines(sd / "train_files.txt", [f"{FOLDER} {i} {s}" for i in (1, 2, 3) for s in "lr"])
+    write_lines(sd / "val_files.txt", [f"{FOLDER} 2 r"])
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs/data/kitti.yaml").read_text())["init_args"]
+    assert cfg["pseudo_depth"] == "leres_depth"
+    dm = KittiDataModule(str(root), str(sd), height=KH, width=KW, batch_size=2, num_workers=0, seed=0,
+                         pseudo_depth=cfg["pseudo_depth"], flip_p=0.0)
+    dm.setup("fit")
+    val = dm.val_set[0]  # frame 2 of camera 3, at the stored size: the file as it is
+    assert val["pseudo_depth"].shape == (1, KH, KW) and val["pseudo_depth"].dtype == torch.float32
+    assert torch.equal(val["pseudo_depth"][0], torch.from_numpy(pd[3, 2].astype(np.float32)))
+    b = next(iter(dm.train_dataloader()))
+    assert b["pseudo_depth"].shape == (2, 1, KH, KW) and (b["pseudo_depth"] > 0).all()
+    # flipped samples flip their pseudo depth with the frames
+    flipped = KittiDataModule(str(root), str(sd), height=KH, width=KW, num_workers=0, pseudo_depth="leres_depth",
+                              flip_p=1.0, jitter_p=0.0)
+    flipped.setup("fit")
+    i = next(k for k in range(len(flipped.train_set)) if flipped.train_set[k]["flipped"])
+    assert torch.equal(flipped.train_set[i]["pseudo_depth"], dm.train_set[i]["pseudo_depth"].flip(-1))
+    # a missing file is an error naming it
+    shutil.rmtree(root / DATE / DRIVE / "image_02" / "data" / "leres_depth")
+    with pytest.raises(DatasetError, match="leres_depth"):
+        dm.train_set[0]
+    # the config: the release's KITTI script (normal loss 0.01 on the leres_depth pseudo depth)
+    with pytest.raises(SystemExit):
+        from dcpi import cli
+
+        cli.main(["fit", "--config", str(Path(__file__).resolve().parents[1] / "configs/kitti.yaml"), "--print_config"])
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["model"]["init_args"]["loss"]["normal_weight"] == 0.01
+    assert printed["data"]["init_args"]["pseudo_depth"] == "leres_depth"
+
+
 def _preset(name: str, **kw) -> FolderDataModule:
     """``configs/data/<name>.yaml`` (a preset of FolderDataModule) with ``kw`` on top."""
     import yaml

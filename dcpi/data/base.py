@@ -101,6 +101,17 @@ def check_missing(source, missing: list, missing_nb: list, allow_missing_neighbo
         )
 
 
+def read_pseudo_depth(path) -> np.ndarray:
+    """A pseudo-depth PNG (the release's ``leres_depth/<stem>.png``, 16-bit, one channel used) as
+    float32 (h,w); a missing or unreadable file is a DatasetError naming it."""
+    from .io import read_png_unchanged
+
+    arr = read_png_unchanged(path, "pseudo-depth")
+    if arr.ndim == 3:
+        arr = arr[..., 0]
+    return arr.astype(np.float32)
+
+
 @dataclass
 class TrainItem:
     """What a subclass loads for a train/val sample (source resolution)."""

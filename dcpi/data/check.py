@@ -112,8 +112,8 @@ def check_data(datamodule: Any, stages: Sequence[str] = ("fit", "test"), num_wor
 
     Datasets the DataModule has already built are used as they are; the others are built here
     (not stored on the DataModule) with a lenient index: a scene, date or split line that cannot
-    be indexed is reported and left out, and the rest is still checked. ``prepare_data`` runs first (the synthetic set is generated
-    when a run would generate it).
+    be indexed is reported and left out, and the rest is still checked. ``prepare_data`` runs first
+    (the synthetic set is generated when a run would generate it).
     """
     for s in stages:
         if s not in STAGE_SPLITS:

@@ -78,6 +78,8 @@ class KittiDataModule(_DataModuleBase):
         test_gt: ``"auto"`` | ``"velodyne"`` | ``"benchmark"`` | ``"npz"`` (see
             :class:`~dcpi.data.kitti.KittiRawDataset`).
         gt_depths_path: exported ``gt_depths.npz`` (``python -m dcpi.data.kitti export-gt``).
+        pseudo_depth: pseudo-depth folder inside each image folder (the release's ``leres_depth``:
+            ``<date>/<drive>_sync/image_0X/data/leres_depth/<frame>.png``) for the normal loss.
         check: read every file of the stage in ``setup`` first and raise all problems at once
             (:func:`dcpi.data.check.check_data`).
     """
@@ -107,6 +109,7 @@ class KittiDataModule(_DataModuleBase):
         seed: Optional[int] = None,
         pin_memory: bool = True,
         check: bool = False,
+        pseudo_depth: Optional[str] = None,
     ):
         super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory, check)
         self.save_hyperparameters()
@@ -117,6 +120,7 @@ class KittiDataModule(_DataModuleBase):
         self.ds_kwargs = dict(
             height=height, width=width, frame_ids=list(frame_ids), stride=stride, num_scales=num_scales,
             img_ext=img_ext, flip_p=flip_p, jitter_p=jitter_p, allow_missing_neighbors=allow_missing_neighbors,
+            pseudo_depth=pseudo_depth,
         )
         self.test_gt = test_gt
         bench = test_gt == "benchmark" or "eigen_benchmark" in str(test_split_dir or split_dir)

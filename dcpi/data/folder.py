@@ -39,24 +39,23 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_problems
+from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_problems, read_pseudo_depth
 from .io import (
     IMAGE_EXTS,
     DatasetError,
+    check_test_gt,
+    data_warning,
     list_dir,
     listing,
+    rasterize_points,
     read_dense_npy,
     read_image,
     read_intrinsics_txt,
     read_mask,
     read_points_npy,
-    read_png_unchanged,
     read_pose_txt,
     read_sparse_npz,
     read_text_file,
-    rasterize_points,
-    check_test_gt,
-    data_warning,
 )
 from .splits import numbering_problems, read_scene_list, read_split_file
 
@@ -344,11 +343,7 @@ class FolderDataset(SequenceDataset):
         item = TrainItem(images=[read_image(p) for p in paths], K=K, paths=[str(p) for p in paths])
         stem = os.path.splitext(names[0])[0]
         if self.pseudo_depth:
-            pd = d / self.pseudo_depth / f"{stem}.png"
-            arr = read_png_unchanged(pd, "pseudo-depth")
-            if arr.ndim == 3:
-                arr = arr[..., 0]
-            item.pseudo_depth = arr.astype(np.float32)
+            item.pseudo_depth = read_pseudo_depth(d / self.pseudo_depth / f"{stem}.png")
         if self.load_gt_extras:
             self._load_extras(item, d, stem)
         return item

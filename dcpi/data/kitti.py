@@ -26,16 +26,16 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_problems
+from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_problems, read_pseudo_depth
 from .io import (
     DatasetError,
     calib_array,
     check_test_gt,
-    warn_nonfinite,
     read_depth_png,
     read_image,
     read_kitti_calib,
     read_velodyne,
+    warn_nonfinite,
 )
 from .splits import SplitLine, read_split_file
 
@@ -204,6 +204,10 @@ class KittiRawDataset(SequenceDataset):
         gt_depths_path: the exported ``gt_depths.npz`` for ``gt="npz"``.
         allow_missing_neighbors: use the centre frame where a neighbour is missing (the official
             DCPI behaviour, with a logged warning) instead of raising at index build time.
+        pseudo_depth: the pseudo-depth folder inside each image folder (train/val samples), e.g.
+            ``"leres_depth"``: ``<date>/<drive>_sync/image_0X/data/leres_depth/<frame>.png``, where
+            the release's LeReS script (run on a folder of images) writes it; the layout
+            :class:`~dcpi.data.folder.FolderDataset` reads for its scene folders. ``None``: none.
     """
 
     def __init__(
@@ -223,9 +227,11 @@ class KittiRawDataset(SequenceDataset):
         flip_p: float = 0.5,
         jitter_p: float = 0.5,
         allow_missing_neighbors: bool = False,
+        pseudo_depth: Optional[str] = None,
     ):
         super().__init__(split, height, width, frame_ids, stride, num_scales, augment, flip_p, jitter_p)
         self.root = Path(data_root)
+        self.pseudo_depth = pseudo_depth
         self.split_file = Path(split_file)
         if img_ext not in ("auto", ".jpg", ".png", "jpg", "png"):
             raise ValueError(f"img_ext must be 'auto', '.jpg' or '.png', got {img_ext!r}")
@@ -323,7 +329,11 @@ class KittiRawDataset(SequenceDataset):
 
     def _load_train(self, index: int) -> TrainItem:
         ln, date, cam, K, paths, _ = self.samples[index]
-        return TrainItem(images=[read_image(p) for p in paths], K=K, paths=[str(p) for p in paths])
+        item = TrainItem(images=[read_image(p) for p in paths], K=K, paths=[str(p) for p in paths])
+        if self.pseudo_depth:
+            target = Path(paths[0])
+            item.pseudo_depth = read_pseudo_depth(target.parent / self.pseudo_depth / f"{target.stem}.png")
+        return item
 
     def _load_test(self, index: int) -> TestItem:
         ln, date, cam, K, paths, gt_path = self.samples[index]
