@@ -38,3 +38,20 @@ def test_no_package_file_is_over_500_lines():
     big = {str(p.relative_to(ROOT)): n for p in (ROOT / "dcpi").rglob("*.py")
            if (n := len(p.read_text().splitlines())) > 500}
     assert not big, f"split these by job: {big}"
+
+
+def test_each_layer_imports_only_the_layers_above_it():
+    """docs/architecture.md: geometry -> losses -> models -> data -> eval -> module. The data layer
+    does not import the evaluation (its crop and rasterisation helpers live in dcpi.data)."""
+    import ast
+
+    below = {"data": ("dcpi.eval", "dcpi.module", "dcpi.cli"), "losses": ("dcpi.models", "dcpi.data", "dcpi.eval"),
+             "models": ("dcpi.data", "dcpi.eval", "dcpi.module")}
+    bad = []
+    for layer, forbidden in below.items():
+        for p in (ROOT / "dcpi" / layer).rglob("*.py"):
+            for node in ast.walk(ast.parse(p.read_text())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                         else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+                bad += [f"{p.relative_to(ROOT)}: {n}" for n in names if n.startswith(forbidden)]
+    assert not bad, bad

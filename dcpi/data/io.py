@@ -438,7 +438,7 @@ def collect_data_warnings() -> ContextManager[list]:
 def warn_nonfinite(depth: np.ndarray, path: PathLike, what: str = "GT file") -> np.ndarray:
     """``depth`` (float) with NaN / inf set to 0 (invalid); a :class:`DataWarning` names
     ``path`` and the fraction of such pixels."""
-    from dcpi.eval.gt import nonfinite_fraction
+    from .gt import nonfinite_fraction
 
     frac = nonfinite_fraction(depth)
     if frac > 0:
@@ -451,7 +451,7 @@ def warn_nonfinite(depth: np.ndarray, path: PathLike, what: str = "GT file") -> 
 def check_test_gt(depth: np.ndarray, path: PathLike) -> np.ndarray:
     """``depth`` if it can be test GT; otherwise a :class:`DatasetError` naming ``path``: no
     valid depth at all, or values not in metres (see :func:`dcpi.eval.gt.gt_problem`)."""
-    from dcpi.eval.gt import gt_problem
+    from .gt import gt_problem
 
     why = gt_problem(depth)
     if why is not None:
@@ -465,6 +465,6 @@ def rasterize_points(points: np.ndarray, height: int, width: int) -> np.ndarray:
     Uses :func:`dcpi.eval.gt.points_to_depth_map` (one convention for the whole project:
     coordinates rounded to the nearest pixel centre, out-of-image and non-positive depths dropped).
     """
-    from dcpi.eval.gt import points_to_depth_map
+    from .gt import points_to_depth_map
 
     return points_to_depth_map(points, height, width)

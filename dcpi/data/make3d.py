@@ -55,7 +55,7 @@ def read_make3d_depth(path: os.PathLike | str, gt_size: Optional[Sequence[int]] 
 
 
 def _centre_crop_2to1(h: int, w: int) -> tuple[int, int, int, int]:
-    from dcpi.eval.protocols import make3d_crop_box
+    from .crops import make3d_crop_box
 
     return make3d_crop_box(h, w)
 

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional
 
 import numpy as np
-
-import warnings
 
 from .evaluate import PRED_KINDS, DepthEvaluator, check_prediction_shape, check_prediction_values
 from .gt import gt_problem, is_point_list, nonfinite_fraction

@@ -23,11 +23,12 @@ Pipeline applied per image (see :func:`dcpi.eval.evaluate.evaluate_sample`):
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
+
+from dcpi.data.crops import GARG_CROP_FRACTIONS, garg_crop_box, make3d_crop_box  # noqa: F401 - re-exported
 
 from .metrics import METRIC_NAMES
 
@@ -38,9 +39,6 @@ MAKE3D_METRICS: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log10")
 
 CROPS = (None, "garg", "make3d_center")
 SCALINGS = ("median", "none", "fixed")
-
-# Garg et al. (ECCV 2016) crop as fractions of the GT size (Monodepth2 evaluate_depth.py).
-GARG_CROP_FRACTIONS = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 
 #: Make3D test images are 1704 (W) x 2272 (H); the laser GT grid (55 x 305) spans the full image.
 MAKE3D_IMAGE_HW = (2272, 1704)
@@ -136,40 +134,6 @@ class EvalProtocol:
 # --------------------------------------------------------------------------------------------
 # Crops
 # --------------------------------------------------------------------------------------------
-def garg_crop_box(height: int, width: int) -> Tuple[int, int, int, int]:
-    """Garg crop ``(top, bottom, left, right)`` for slicing ``[top:bottom, left:right]``.
-
-    Same arithmetic as Monodepth2 (fractions times size, truncated with ``astype(int32)``):
-    375 x 1242 gives ``(153, 371, 44, 1197)``.
-    """
-    f = GARG_CROP_FRACTIONS
-    box = np.array([f[0] * height, f[1] * height, f[2] * width, f[3] * width]).astype(np.int32)
-    return tuple(int(v) for v in box)  # type: ignore[return-value]
-
-
-def make3d_crop_box(
-    height: int, width: int, image_hw: Optional[Sequence[int]] = None
-) -> Tuple[int, int, int, int]:
-    """Centre crop to a 2:1 (W:H) frame, as ``(top, bottom, left, right)``.
-
-    The GT grid (``height x width``) is assumed to span a physical image of ``image_hw``
-    (``None``: the GT grid itself, i.e. square pixels). For a frame taller than 2:1 a centred
-    band of ``round(height * (W_img / 2) / H_img)`` rows is kept (all columns); for a wider frame
-    a band of columns. This reproduces the Monodepth2 (issue #392) / DCPI Make3D crop: the image
-    1704 x 2272 -> rows 710:1562, the raw 55 x 305 laser grid -> rows 17:38.
-    """
-    img_h, img_w = (height, width) if image_hw is None else (float(image_hw[0]), float(image_hw[1]))
-    if img_w / img_h <= 2.0:
-        n = int(math.floor(height * (img_w / 2.0) / img_h + 0.5))
-        n = max(1, min(height, n))
-        top = (height - n) // 2
-        return top, top + n, 0, width
-    n = int(math.floor(width * (2.0 * img_h) / img_w + 0.5))
-    n = max(1, min(width, n))
-    left = (width - n) // 2
-    return 0, height, left, left + n
-
-
 def crop_box(protocol: EvalProtocol, height: int, width: int) -> Optional[Tuple[int, int, int, int]]:
     """The protocol's crop on a ``height x width`` GT map, or ``None`` for no crop."""
     if protocol.crop is None:
