@@ -158,6 +158,49 @@ def time_inference(backbone: str, H: int, W: int, iters: int) -> tuple[float, fl
     return t_inf, t_ort
 
 
+def time_predict(folder: Path, backbone: str, H: int, W: int, batch_size: int = 8) -> dict:
+    """Frames/s of predict on a folder of images, end to end as ``cli.py predict --input`` runs it
+    (MediaDataModule: read + resize; the network; DepthWriter: resize back, .npy + .png), eager
+    (Lightning's predict loop, under torch.inference_mode) and with ONNX Runtime in place of the
+    network (same reader and writer)."""
+    import lightning as L
+
+    from dcpi.predict import DepthWriter, MediaDataModule
+
+    out = {}
+    model = build_model(backbone).eval()
+    with tempfile.TemporaryDirectory() as d:
+        dm = MediaDataModule(str(folder), H, W, batch_size=batch_size)
+        writer = DepthWriter(str(Path(d) / "eager"))
+        trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, callbacks=[writer], enable_progress_bar=False,
+                            enable_model_summary=False)
+        t = time.perf_counter()
+        trainer.predict(model, datamodule=dm, return_predictions=False)
+        out["eager"] = writer.count / (time.perf_counter() - t)
+        out["frames"] = writer.count
+        try:
+            import onnxruntime as ort
+
+            from dcpi.export import export_onnx
+            from dcpi.geometry import disp_to_depth
+
+            p = export_onnx(model.depth_net, Path(d) / "m.onnx", H, W, dynamic_batch=True)
+            sess = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
+            dm = MediaDataModule(str(folder), H, W, batch_size=batch_size)
+            dm.setup("predict")
+            writer = DepthWriter(str(Path(d) / "ort"))
+            t = time.perf_counter()
+            for i, batch in enumerate(dm.predict_dataloader()):
+                disp = torch.from_numpy(sess.run(None, {"image": batch["image"].numpy()})[0])
+                depth = disp_to_depth(disp, model.loss_cfg.min_depth, model.loss_cfg.max_depth)[1]
+                writer.write_on_batch_end(None, None, depth, None, batch, i)
+            out["onnx"] = writer.count / (time.perf_counter() - t)
+        except Exception as e:  # report, do not hide
+            print(f"[{backbone}] predict onnx: {type(e).__name__}: {e}")
+            out["onnx"] = float("nan")
+    return out
+
+
 def _size(s: str) -> tuple[int, int]:
     h, w = s.lower().split("x")
     return int(h), int(w)
@@ -177,7 +220,16 @@ def main(argv=None) -> int:
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="cpu: process CPU time, steadier than wall time on a busy machine; only with --threads 1 "
                          "(with more threads it counts their spinning)")
+    ap.add_argument("--compile-losses", action="store_true",
+                    help="compile the photometric kernel (dcpi.models.compile.compile_losses; warm-up compiles)")
+    ap.add_argument("--predict", type=Path, default=None, metavar="DIR",
+                    help="also time predict on this folder of images (frames/s, eager and ONNX Runtime)")
+    ap.add_argument("--predict-batch", type=int, default=8)
     args = ap.parse_args(argv)
+    if args.compile_losses:
+        from dcpi.models.compile import compile_losses
+
+        compile_losses()
     if args.threads:
         torch.set_num_threads(args.threads)
     global CLOCK
@@ -186,7 +238,8 @@ def main(argv=None) -> int:
     B = args.batch
     head = (f"device cpu, threads {torch.get_num_threads()}, batch {B}, sizes "
             f"{', '.join(f'{h}x{w}' for h, w in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
-            f"medians of {args.clock} time, torch {torch.__version__}")
+            f"medians of {args.clock} time, torch {torch.__version__}"
+            + (", compiled photometric kernel" if args.compile_losses else ""))
     print(head, flush=True)
     rows, inf_rows = [], []
     for name in args.backbones:
@@ -211,6 +264,13 @@ def main(argv=None) -> int:
                   "|---|---|---|---|---|"]
         for name, size, ti, to in inf_rows:
             lines.append(f"| {size} | {name} | {ti*1e3:.1f} | {to*1e3:.1f} | {to/ti:.2f} |")
+    if args.predict:
+        lines += ["", f"| predict {args.predict.name} (batch {args.predict_batch}, read + write) | backbone | frames | "
+                  "eager frames/s | ONNX Runtime frames/s |", "|---|---|---|---|---|"]
+        for name in args.backbones:
+            for H, W in sizes:
+                r = time_predict(args.predict, name, H, W, args.predict_batch)
+                lines.append(f"| {H}x{W} | {name} | {r['frames']} | {r['eager']:.1f} | {r['onnx']:.1f} |")
     text = "\n".join(lines)
     print(text)
     if args.out:
