@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from dcpi.data import DatasetError, FolderDataModule, FolderDataset, KittiRawDataset, SyntheticDataModule, export_gt_depths
+from dcpi.data import DatasetError, FolderDataModule, FolderDataset, FolderTestDataset, KittiRawDataset, KittiTestDataset, SyntheticDataModule, export_gt_depths
 from dcpi.data.io import DataWarning, read_image, read_intrinsics_txt, read_kitti_calib, read_velodyne
 from dcpi.data.splits import read_scene_list, read_split_file
 from dcpi.eval import DepthEvaluator, EvalInputError, evaluate_saved_predictions
@@ -44,7 +44,7 @@ def test_truncated_jpeg_is_an_error_naming_the_file_in_train_and_test(tmp_path):
     assert str(bad) in str(ei.value) and ei.value.path == str(bad)
     tbad = root / "testing/color/000001.jpg"
     _truncate(tbad, 0.5)
-    ds = FolderDataset(str(root), "test", FH, FW, test_intrinsics=[0.5, 1.6, 0.5, 0.5])
+    ds = FolderTestDataset(str(root), FH, FW, test_intrinsics=[0.5, 1.6, 0.5, 0.5])
     ds[0]
     with pytest.raises(DatasetError, match="truncated image") as ei:
         ds[1]
@@ -147,7 +147,7 @@ def test_nan_and_inf_in_gt_depth_warn_with_file_and_fraction(tmp_path):
     g.flat[: FH * FW // 4] = np.nan
     g.flat[-FH * FW // 4:] = np.inf
     np.save(p, g)
-    ds = FolderDataset(str(root), "test", FH, FW, test_intrinsics=[0.5, 1.6, 0.5, 0.5])
+    ds = FolderTestDataset(str(root), FH, FW, test_intrinsics=[0.5, 1.6, 0.5, 0.5])
     with pytest.warns(DataWarning, match="50.00% of the depth values are NaN or inf") as rec:
         s = ds[1]
     assert str(p) in str(rec[0].message)
@@ -159,7 +159,7 @@ def test_nan_and_inf_in_gt_depth_warn_with_file_and_fraction(tmp_path):
 
 def test_unusable_test_gt_is_an_error_naming_the_file(tmp_path):
     root = make_folder(tmp_path / "f")
-    ds = FolderDataset(str(root), "test", FH, FW, test_intrinsics=[0.5, 1.6, 0.5, 0.5])
+    ds = FolderTestDataset(str(root), FH, FW, test_intrinsics=[0.5, 1.6, 0.5, 0.5])
     p = root / "testing/depth/000000.npy"
     np.save(p, np.zeros((FH, FW), np.float32))
     with pytest.raises(DatasetError, match="no valid depth") as ei:
@@ -253,7 +253,7 @@ def test_empty_and_cut_short_velodyne_files_name_the_file(tmp_path):
             export_gt_depths(root, split, tmp_path / "gt.npz")
         assert str(velo) in str(ei.value)
         with pytest.raises(DatasetError, match=match):
-            KittiRawDataset(str(root), str(split), "test", 16, 48, gt="velodyne")[0]
+            KittiTestDataset(str(root), str(split), 16, 48, gt="velodyne")[0]
     velo.write_bytes(data[:32] + data[32:48])  # a whole number of points: fine
     assert read_velodyne(velo).shape == (3, 4)
     np.asarray([[-5.0, 0.0, 0.0, 0.5]], np.float32).tofile(velo)  # one point, behind: an all-zero GT map

@@ -13,9 +13,11 @@ from dcpi.data import (
     DatasetError,
     FolderDataModule,
     FolderDataset,
+    FolderTestDataset,
     KittiCalib,
     KittiDataModule,
     KittiRawDataset,
+    KittiTestDataset,
     Make3DDataModule,
     Make3DDataset,
     SyntheticDataModule,
@@ -291,7 +293,7 @@ def test_export_gt_depths_eigen_and_benchmark(kitti_root, tmp_path):
     b = np.load(tmp_path / "b.npz", allow_pickle=True)["data"]
     assert b[1][10, 20] == 12.25 and np.count_nonzero(b[1]) == 1
     # the exported file drives the test set (gt='npz')
-    ds = KittiRawDataset(str(kitti_root), str(split), "test", 20, 60, gt_depths_path=str(out))
+    ds = KittiTestDataset(str(kitti_root), str(split), 20, 60, gt_depths_path=str(out))
     assert ds.gt_source == "npz"
     np.testing.assert_array_equal(ds[0]["depth_gt"][0].numpy(), data[0])
 
@@ -432,11 +434,11 @@ def test_augmentation_is_deterministic_under_seed(kitti_root, tmp_path):
 
 def test_kitti_test_samples_velodyne_and_benchmark(kitti_root, tmp_path):
     eig = write_lines(tmp_path / "eigen" / "test_files.txt", [f"{FOLDER} 0000000002 l"])
-    s = KittiRawDataset(str(kitti_root), str(eig), "test", 32, 96)[0]
+    s = KittiTestDataset(str(kitti_root), str(eig), 32, 96)[0]
     assert TEST_KEYS <= set(s) and s["image"].shape == (3, 32, 96) and s["depth_gt"].shape == (1, KH, KW)
     assert s["depth_gt"][0, 19, 59] == 9.0
     ben = write_lines(tmp_path / "eigen_benchmark" / "test_files.txt", [f"{FOLDER} 2 l"])
-    sb = KittiRawDataset(str(kitti_root), str(ben), "test", 32, 96)[0]
+    sb = KittiTestDataset(str(kitti_root), str(ben), 32, 96)[0]
     assert sb["depth_gt"][0, 10, 20] == 12.25
 
 
@@ -473,7 +475,7 @@ def test_folder_snippets_frame_index_and_pseudo_depth(tmp_path):
 def test_folder_test_gt_formats(tmp_path, fmt):
     gt_hw = (48, 160) if fmt == "points" else (FH, FW)
     root = make_folder(tmp_path / fmt, fmt, gt_hw=gt_hw)
-    ds = FolderDataset(str(root), "test", 16, 40, gt_format=fmt, gt_size=gt_hw if fmt == "points" else None,
+    ds = FolderTestDataset(str(root), 16, 40, gt_format=fmt, gt_size=gt_hw if fmt == "points" else None,
                        test_intrinsics=[0.5, 1.6, 0.5, 0.5])
     s = ds[1]
     assert TEST_KEYS <= set(s) and s["image"].shape == (3, 16, 40) and s["depth_gt"].shape == (1, *gt_hw)
@@ -565,7 +567,7 @@ def test_malformed_cam_txt_and_calibration(tmp_path):
     (kroot / FOLDER / "velodyne_points/data").mkdir(parents=True, exist_ok=True)
     np.zeros((1, 4), np.float32).tofile(kroot / FOLDER / "velodyne_points/data/0000000001.bin")
     with pytest.raises(DatasetError, match="'R'") as ei:
-        KittiRawDataset(str(kroot), str(split), "test", 16, 48, gt="velodyne")[0]
+        KittiTestDataset(str(kroot), str(split), 16, 48, gt="velodyne")[0]
     assert str(velo) in str(ei.value)
 
 
@@ -573,19 +575,19 @@ def test_gt_of_the_wrong_size_names_the_file(tmp_path):
     root = make_folder(tmp_path / "p", "points", gt_hw=(48, 160))
     bad = root / "testing/depth/000001.npy"
     np.save(bad, np.zeros((5, 2)))
-    ds = FolderDataset(str(root), "test", 16, 40, gt_format="points", gt_size=(48, 160))
+    ds = FolderTestDataset(str(root), 16, 40, gt_format="points", gt_size=(48, 160))
     ds[0]
     with pytest.raises(DatasetError, match=r"\(N,3\)") as ei:
         ds[1]
     assert str(bad) in str(ei.value)
     root = make_folder(tmp_path / "d", "npy")
-    ds = FolderDataset(str(root), "test", 16, 40, gt_format="npy", gt_size=(FH + 1, FW))
+    ds = FolderTestDataset(str(root), 16, 40, gt_format="npy", gt_size=(FH + 1, FW))
     with pytest.raises(DatasetError, match="gt_size") as ei:
         ds[0]
     assert str(root / "testing/depth/000000.npy") in str(ei.value)
     np.save(root / "testing/depth/000001.npy", np.zeros((FW, FH), np.float32))  # transposed
     with pytest.raises(DatasetError, match="aspect ratio") as ei:
-        FolderDataset(str(root), "test", 16, 40, gt_format="npy")[1]
+        FolderTestDataset(str(root), 16, 40, gt_format="npy")[1]
     assert str(root / "testing/depth/000001.npy") in str(ei.value)
     m = make_make3d(tmp_path / "m")
     from scipy.io import savemat
@@ -615,7 +617,7 @@ def test_empty_splits_name_the_file(tmp_path, kitti_root):
     for p in (root / "testing/color").iterdir():
         p.unlink()
     with pytest.raises(DatasetError, match="empty test set") as ei:
-        FolderDataset(str(root), "test", FH, FW)
+        FolderTestDataset(str(root), FH, FW)
     assert str(root / "testing/color") in str(ei.value)
 
 
@@ -972,3 +974,19 @@ def test_keyed_augment_leaves_the_cuda_generators_alone(resumable_root, monkeypa
     monkeypatch.setattr(torch.cuda, "manual_seed", lambda *a: called.append(a))
     _epoch(_train_loader(resumable_root), 0, n=1)
     assert called == []
+
+
+def test_train_and_test_datasets_are_separate_classes(tmp_path, kitti_root):
+    """docs/batch.md: train/val samples and test samples have different contracts, so each has
+    its class (FolderDataset / FolderTestDataset, KittiRawDataset / KittiTestDataset)."""
+    root = make_folder(tmp_path / "f")
+    train, test = FolderDataset(str(root), "train", 16, 48), FolderTestDataset(str(root), 16, 48)
+    assert {"frames", "frames_aug", "K_scales"} <= set(train[0]) and "image" not in train[0]
+    with pytest.warns(UserWarning, match="nominal K"):
+        assert {"image", "depth_gt"} <= set(test[0]) and "frames" not in test[0]
+    with pytest.raises(ValueError, match="FolderTestDataset"):
+        FolderDataset(str(root), "test", 16, 48)
+    split = write_lines(tmp_path / "k" / "test_files.txt", [f"{FOLDER} 2 l"])
+    assert "depth_gt" in KittiTestDataset(str(kitti_root), str(split), 16, 48)[0]
+    with pytest.raises(ValueError, match="KittiTestDataset"):
+        KittiRawDataset(str(kitti_root), str(split), "test")

@@ -38,9 +38,9 @@ from typing import Literal, Optional
 
 from torch.utils.data import Dataset
 
-from .folder import FolderDataset
+from .folder import FolderDataset, FolderTestDataset
 from .io import DatasetError
-from .kitti import KittiRawDataset
+from .kitti import KittiRawDataset, KittiTestDataset
 from .loaders import GTSizeCollate, _DataModuleBase  # noqa: F401 - GTSizeCollate re-exported
 from .make3d import MAKE3D_GT_SIZE, Make3DDataset
 from .sampling import (  # noqa: F401 - re-exported: they lived here before dcpi.data.sampling
@@ -137,8 +137,8 @@ class KittiDataModule(_DataModuleBase):
                 return None
             return KittiRawDataset(self.data_root, str(f), "val", **self.ds_kwargs)
         d = self.test_split_dir or self.split_dir
-        return KittiRawDataset(
-            self.data_root, str(d / "test_files.txt"), "test", gt=self.test_gt, gt_depths_path=self.gt_depths_path,
+        return KittiTestDataset(
+            self.data_root, str(d / "test_files.txt"), gt=self.test_gt, gt_depths_path=self.gt_depths_path,
             **self.ds_kwargs,
         )
 
@@ -233,6 +233,8 @@ class FolderDataModule(_DataModuleBase):
                 self._val_off_reason = f"empty scene list {lists[0]}"
                 return None
         h, w = self._size()
+        if split == "test":
+            return FolderTestDataset(self.data_root, h, w, split_file=split_file, **self.ds_kwargs)
         return FolderDataset(self.data_root, split, h, w, split_file=split_file, **self.ds_kwargs)
 
 

@@ -35,7 +35,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Literal, Optional, Sequence
 
 import numpy as np
 
@@ -93,12 +93,14 @@ def _stem_index(names: Sequence[str], where: Path) -> dict[int, str]:
     return out
 
 
-class FolderDataset(SequenceDataset):
-    """Dataset for the preprocessed folder layout (see the module docstring).
+class _FolderData(SequenceDataset):
+    """What :class:`FolderDataset` (train/val snippets) and :class:`FolderTestDataset` (the test
+    set) share: the arguments, their checks and the layout (see the module docstring).
 
     Args:
         data_root: dataset root (holding ``training/`` and/or ``testing/``).
-        split: ``"train"``, ``"val"`` (snippets from ``training/``) or ``"test"`` (``testing/``).
+        split: ``"train"``, ``"val"`` (snippets from ``training/``) or ``"test"`` (``testing/``);
+            set by the subclass.
         height, width, frame_ids, stride, num_scales, augment, flip_p, jitter_p: see
             :class:`~dcpi.data.base.SequenceDataset`.
         split_file: optional split file. train/val: ``<scene> <frame> [side]`` lines relative to
@@ -167,12 +169,35 @@ class FolderDataset(SequenceDataset):
         self.test_intrinsics = list(test_intrinsics) if test_intrinsics is not None else None
         self.allow_missing_neighbors = allow_missing_neighbors
         self._warned_nominal_K = False
-        if split == "test":
-            self._build_test_index()
-        else:
-            self._build_train_index()
+        self._build_index()
 
-    # -- train / val ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def _build_index(self) -> None:  # pragma: no cover - each subclass builds its own
+        raise NotImplementedError
+
+
+class FolderDataset(_FolderData):
+    """Training and validation snippets of the folder layout (``split`` ``"train"`` or ``"val"``):
+    the train/val sample contract of ``docs/batch.md`` (``frames``, ``frames_aug``, ``K``,
+    ``K_scales``, optional ``pseudo_depth`` and GT extras). The arguments are those of
+    :class:`_FolderData` without the test-only ones; the test set is :class:`FolderTestDataset`.
+    """
+
+    def __init__(self, data_root: str, split: Literal["train", "val"] = "train", *args, **kwargs):
+        if split not in ("train", "val"):
+            raise ValueError(f"FolderDataset holds the train/val snippets (split 'train' or 'val', got {split!r}); "
+                             "the test set is FolderTestDataset")
+        super().__init__(data_root, split, *args, **kwargs)
+
+    def _build_index(self) -> None:
+        self._build_train_index()
+
+    def sample_paths(self, index: int) -> list[str]:
+        d, names, _ = self.samples[index]
+        return [str(d / n) for n in names]
+
     def _scene(self, name: str, cache: dict) -> Optional[dict]:
         if name in cache:
             return cache[name]
@@ -327,16 +352,6 @@ class FolderDataset(SequenceDataset):
                             if f"{smp[0]}/{os.path.splitext(smp[1][0])[0]}" not in broken]
         return common
 
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def sample_paths(self, index: int) -> list[str]:
-        if self.split == "test":
-            rec = self.samples[index]
-            return [str(rec["image"]), str(rec["depth"])]
-        d, names, _ = self.samples[index]
-        return [str(d / n) for n in names]
-
     def _load_train(self, index: int) -> TrainItem:
         d, names, K = self.samples[index]
         paths = [d / n for n in names]
@@ -371,7 +386,22 @@ class FolderDataset(SequenceDataset):
         if "pose" in kinds:
             item.pose_gt = read_pose_txt(d / "pose" / f"{stem}.txt")
 
-    # -- test ----------------------------------------------------------------------------------
+
+class FolderTestDataset(_FolderData):
+    """The test set of the folder layout (``testing/``): the test sample contract of
+    ``docs/batch.md`` (``image``, ``depth_gt`` at the GT's resolution, optional ``eval_mask`` /
+    ``dynamic_mask``, ``K``). Arguments as :class:`_FolderData` (without ``split``)."""
+
+    def __init__(self, data_root: str, height: int = 192, width: int = 640, *args, **kwargs):
+        super().__init__(data_root, "test", height, width, *args, **kwargs)
+
+    def _build_index(self) -> None:
+        self._build_test_index()
+
+    def sample_paths(self, index: int) -> list[str]:
+        rec = self.samples[index]
+        return [str(rec["image"]), str(rec["depth"])]
+
     def _build_test_index(self) -> None:
         test = self.root / "testing"
         if self.split_file is None:

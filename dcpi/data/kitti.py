@@ -22,7 +22,7 @@ import argparse
 import logging
 import os
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Literal, Optional, Sequence
 
 import numpy as np
 
@@ -187,13 +187,16 @@ def _gt_source_for(split_file: Path, gt: str, gt_depths_path: Optional[str]) -> 
     return "benchmark" if "benchmark" in split_file.parent.name else "velodyne"
 
 
-class KittiRawDataset(SequenceDataset):
-    """KITTI raw (Monodepth2 layout) for training, validation and Eigen testing.
+class _KittiData(SequenceDataset):
+    """What :class:`KittiRawDataset` (train/val snippets) and :class:`KittiTestDataset` (Eigen
+    test images with GT) share: the split file, the calibration and the index. KITTI raw
+    (Monodepth2 layout).
 
     Args:
         data_root: the KITTI raw root (date folders).
         split_file: a Monodepth2 split file (e.g. ``splits/eigen_zhou/train_files.txt``).
-        split: ``"train"`` / ``"val"`` (snippets, batch-contract train keys) or ``"test"``.
+        split: ``"train"`` / ``"val"`` (snippets, batch-contract train keys) or ``"test"``; set
+            by the subclass.
         height, width, frame_ids, stride, num_scales, augment, flip_p, jitter_p: see
             :class:`~dcpi.data.base.SequenceDataset`.
         img_ext: ``"auto"`` (``.jpg`` if present, else ``.png``, per file), ``".jpg"`` or ``".png"``.
@@ -327,6 +330,18 @@ class KittiRawDataset(SequenceDataset):
     def __len__(self) -> int:
         return len(self.samples)
 
+
+class KittiRawDataset(_KittiData):
+    """KITTI raw training and validation snippets (``split`` ``"train"`` or ``"val"``): the
+    train/val sample contract of ``docs/batch.md`` (optional ``pseudo_depth``). The arguments are
+    those of :class:`_KittiData`; the Eigen test set is :class:`KittiTestDataset`."""
+
+    def __init__(self, data_root: str, split_file: str, split: Literal["train", "val"] = "train", *args, **kwargs):
+        if split not in ("train", "val"):
+            raise ValueError(f"KittiRawDataset holds the train/val snippets (split 'train' or 'val', got {split!r}); "
+                             "the test set is KittiTestDataset")
+        super().__init__(data_root, split_file, split, *args, **kwargs)
+
     def _load_train(self, index: int) -> TrainItem:
         ln, date, cam, K, paths, _ = self.samples[index]
         item = TrainItem(images=[read_image(p) for p in paths], K=K, paths=[str(p) for p in paths])
@@ -334,6 +349,17 @@ class KittiRawDataset(SequenceDataset):
             target = Path(paths[0])
             item.pseudo_depth = read_pseudo_depth(target.parent / self.pseudo_depth / f"{target.stem}.png")
         return item
+
+    def sample_paths(self, index: int) -> list[str]:
+        return [str(p) for p in self.samples[index][4]]
+
+
+class KittiTestDataset(_KittiData):
+    """KITTI raw test images with their GT (``gt``: velodyne / benchmark / npz): the test sample
+    contract of ``docs/batch.md``. Arguments as :class:`_KittiData` (without ``split``)."""
+
+    def __init__(self, data_root: str, split_file: str, *args, **kwargs):
+        super().__init__(data_root, split_file, "test", *args, **kwargs)
 
     def _load_test(self, index: int) -> TestItem:
         ln, date, cam, K, paths, gt_path = self.samples[index]
@@ -367,10 +393,7 @@ class KittiRawDataset(SequenceDataset):
 
     def sample_paths(self, index: int) -> list[str]:
         _, _, _, _, paths, gt_path = self.samples[index]
-        out = [str(p) for p in (paths if self.split != "test" else paths[:1])]
-        if self.split == "test":
-            out.append(str(gt_path) if gt_path is not None else str(getattr(self, "gt_depths_path", "")))
-        return out
+        return [str(paths[0]), str(gt_path) if gt_path is not None else str(getattr(self, "gt_depths_path", ""))]
 
 
 def export_gt_depths(
