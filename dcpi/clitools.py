@@ -15,6 +15,7 @@ from typing import Any, Optional, Sequence
 from jsonargparse import Namespace
 from lightning.fabric.plugins.io.checkpoint_io import CheckpointIO
 
+
 # ------------------------------------------------------------------------------------- errors
 class CLIError(Exception):
     """A bad command line or config value; the message names the argument or the file."""

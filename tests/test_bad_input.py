@@ -10,11 +10,20 @@ import numpy as np
 import pytest
 import torch
 
-from dcpi.data import DatasetError, FolderDataModule, FolderDataset, FolderTestDataset, KittiRawDataset, KittiTestDataset, SyntheticDataModule, export_gt_depths
+from dcpi.data import (
+    DatasetError,
+    FolderDataModule,
+    FolderDataset,
+    FolderTestDataset,
+    KittiRawDataset,
+    KittiTestDataset,
+    SyntheticDataModule,
+    export_gt_depths,
+)
 from dcpi.data.io import DataWarning, read_image, read_intrinsics_txt, read_kitti_calib, read_velodyne
 from dcpi.data.splits import read_scene_list, read_split_file
 from dcpi.eval import DepthEvaluator, EvalInputError, evaluate_saved_predictions
-from tests.test_data import DATE, FH, FOLDER, FOLDER_K, FW, KH, KW, VELO_POINTS, _texture, make_folder, make_kitti, write_lines
+from tests.test_data import DATE, FH, FOLDER, FOLDER_K, FW, VELO_POINTS, _texture, make_folder, make_kitti, write_lines
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +192,8 @@ def test_score_rejects_unusable_gt_and_explains_out_of_range(tmp_path):
     with pytest.raises(EvalInputError, match="GT item 0 .* no valid depth"):
         evaluate_saved_predictions(pred, [np.zeros((8, 24)), ok], "kitti_eigen")
     far = np.full((8, 24), 120.0, np.float32)
-    with pytest.warns(UserWarning, match=r"sample 1: no valid GT pixel .*GT depths span 120\.\.120; the protocol keeps depths in \(0.001, 80\)"):
+    why = r"sample 1: no valid GT pixel .*GT depths span 120\.\.120; the protocol keeps depths in \(0.001, 80\)"
+    with pytest.warns(UserWarning, match=why):
         evaluate_saved_predictions(pred, [ok, far], "kitti_eigen")
 
 

@@ -285,7 +285,8 @@ def test_export_gt_depths_eigen_and_benchmark(kitti_root, tmp_path):
     out = export_gt_depths(kitti_root, split, tmp_path / "gt.npz", split="eigen")
     data = np.load(out, allow_pickle=True)["data"]
     assert data.dtype == object and len(data) == 2 and data[0].dtype == np.float32
-    np.testing.assert_array_equal(data[0], generate_depth_map(kitti_root / DATE, kitti_root / FOLDER / "velodyne_points/data/0000000002.bin"))
+    velo = kitti_root / FOLDER / "velodyne_points/data/0000000002.bin"
+    np.testing.assert_array_equal(data[0], generate_depth_map(kitti_root / DATE, velo))
     from dcpi.data.kitti import main
 
     assert main(["export-gt", "--data-root", str(kitti_root), "--split-file", str(split),
@@ -660,7 +661,8 @@ def test_kitti_datamodule_batches(kitti_root, tmp_path):
     write_lines(sd / "val_files.txt", [f"{FOLDER} 2 l"])
     td = tmp_path / "eigen"
     write_lines(td / "test_files.txt", [f"{FOLDER} 2 l"])
-    dm = KittiDataModule(str(kitti_root), str(sd), height=32, width=96, batch_size=4, num_workers=0, test_split_dir=str(td), seed=0)
+    dm = KittiDataModule(str(kitti_root), str(sd), height=32, width=96, batch_size=4, num_workers=0,
+                         test_split_dir=str(td), seed=0)
     dm.setup("fit")
     dm.setup("test")
     _check_train_batch(next(iter(dm.train_dataloader())), 4, 3, 32, 96)

@@ -6,7 +6,7 @@ import pytest
 
 from dcpi.data import DatasetError, FolderDataModule, KittiDataModule, SyntheticDataModule
 from dcpi.data.check import DataProblem, check_data
-from tests.test_data import DATE, FH, FOLDER, FW, make_folder, make_kitti, write_lines
+from tests.test_data import FH, FOLDER, FW, make_folder, make_kitti, write_lines
 
 
 def _break_folder(root):

@@ -2,8 +2,8 @@
 import pytest
 import torch
 
-from dcpi.models import DISFlowNet, PoseNet, create_depth_net, create_flow_net, list_depth_nets
 from dcpi.losses import LossConfig
+from dcpi.models import DISFlowNet, PoseNet, create_depth_net, create_flow_net, list_depth_nets
 from dcpi.module import DCPIDepth
 from dcpi.optim import CPGSchedule, OptimConfig
 from tests.analytic import make_scene

@@ -17,9 +17,18 @@ import torch
 import torch.nn.functional as F
 
 from dcpi import geometry as geo
+from dcpi.losses import (
+    LossConfig,
+    bsca_loss,
+    cgdc_loss,
+    dcpi_objective,
+    dpc_loss,
+    edge_aware_smoothness,
+    min_reprojection_loss,
+    normal_loss,
+    photometric_error,
+)
 from dcpi.optim import CPGSchedule
-from dcpi.losses import (LossConfig, bsca_loss, cgdc_loss, dcpi_objective, dpc_loss, edge_aware_smoothness,
-                         min_reprojection_loss, normal_loss, photometric_error)
 from tests.analytic import make_scene
 
 # ----------------------------------------------------------------------------------------------

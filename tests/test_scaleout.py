@@ -342,8 +342,9 @@ def test_ddp_test_command_matches_one_process(probe, tmp_path):
 def _fit_args(root, d, hang_at_step=0):
     # 3 epochs of 2 steps (batch 2): warm-up in epoch 0, CGDC+BSCA from epoch 1, DPC from
     # epoch 2 (set explicitly: the release's rule e > 2N/3 would never reach it in 3 epochs); an
-    # extra DCPICheckpoint saves every 3 steps, i.e. in the middle of epoch 1 (the default DCPICheckpoint, which saves at validation end, stays in the list:
-    # LightningCLI appends its trainer_defaults callbacks to --trainer.callbacks)
+    # extra DCPICheckpoint saves every 3 steps, i.e. in the middle of epoch 1 (the default
+    # DCPICheckpoint, which saves at validation end, stays in the list: LightningCLI appends its
+    # trainer_defaults callbacks to --trainer.callbacks)
     every = {"class_path": "dcpi.callbacks.DCPICheckpoint", "init_args": {"every_n_train_steps": 3}}
     args = ["fit", *base_args(root, d / "logs", d / "probe", batch=2, hang_at_step=hang_at_step),
             "--trainer.max_epochs", "3", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1",

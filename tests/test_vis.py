@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from dcpi.data import SyntheticDataModule
-from dcpi.losses import LossConfig
 from dcpi.models import DISFlowNet, PoseNet, ResNet18DepthNet
 from dcpi.module import DCPIDepth
 from dcpi.optim import CPGSchedule
