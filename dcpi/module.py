@@ -146,7 +146,10 @@ class DCPIDepth(L.LightningModule):
 
     def schedule(self) -> tuple[bool, bool]:
         """(cpg_on, dpc_on) in the current epoch."""
-        max_epochs = self.trainer.max_epochs if self._trainer is not None else None
+        try:  # a module outside a Trainer (e.g. tests calling compute_losses) has no max_epochs
+            max_epochs = self.trainer.max_epochs
+        except RuntimeError:
+            max_epochs = None
         return self.cpg_schedule(self.current_epoch, max_epochs)
 
     def forward(self, image: Tensor) -> Tensor:
