@@ -46,9 +46,9 @@ import torch
 from dcpi.data import SyntheticDataModule
 from dcpi.eval.evaluate import DepthEvaluator
 from dcpi.eval.stats import Interval, paired_bootstrap
-from dcpi.models import PoseNet, create_depth_net, create_flow_net
+from dcpi.geometry import disp_to_depth
 from dcpi.losses import dpc_start_epoch
-from dcpi.models.common import disp_to_depth
+from dcpi.models import PoseNet, create_depth_net, create_flow_net
 from dcpi.module import DCPIDepth
 
 ROWS = {
@@ -118,7 +118,8 @@ def _parse_set(items: list[str]) -> dict:
 
     import yaml
 
-    params = inspect.signature(DCPIDepth.__init__).parameters
+    # DCPIDepth's own arguments and the flat names of its dataclass fields (loss/optim/schedule)
+    params = set(inspect.signature(DCPIDepth.__init__).parameters) | DCPIDepth.legacy_arguments()
     out = {}
     for item in items:
         key, sep, val = item.partition("=")
@@ -138,7 +139,7 @@ def evaluate(model: DCPIDepth, dm: SyntheticDataModule, per_image: bool = False)
     ev = DepthEvaluator("synthetic", pred_kind="disp")
     for batch in dm.test_dataloader():
         disp = model.depth_net(batch["image"])[0]
-        scaled, _ = disp_to_depth(disp, model.hparams.min_depth, model.hparams.max_depth)
+        scaled, _ = disp_to_depth(disp, model.min_depth, model.max_depth)
         ev.update(scaled, batch)
     res = ev.compute()
     if per_image:
@@ -178,7 +179,8 @@ def diagnose(dm: SyntheticDataModule, max_batches: int = 20) -> dict:
                 tag = f"{fname}_{method}"
                 acc.setdefault(f"{tag}_absrel_static_median", []).append(rel.median().item() if m.any() else float("nan"))
                 acc.setdefault(f"{tag}_absrel_static_mean", []).append(rel.mean().item() if m.any() else float("nan"))
-                acc.setdefault(f"{tag}_within10pct_static", []).append((rel < 0.1).float().mean().item() if m.any() else float("nan"))
+                within = (rel < 0.1).float().mean().item() if m.any() else float("nan")
+                acc.setdefault(f"{tag}_within10pct_static", []).append(within)
                 acc.setdefault(f"{tag}_valid_fraction_static", []).append(valid[static].float().mean().item())
     return {k: float(np.nanmean(v)) for k, v in acc.items()}
 

@@ -72,6 +72,10 @@ class DCPIDepth(L.LightningModule):
             validation only); see :mod:`dcpi.vis`.
         num_vis: qualitative test images saved in the report grid.
         diagnostics_samples: N, the fixed validation samples of the diagnostics images (0: none).
+        compile: opt-in ``torch.compile`` for ``fit``: the DepthNet and PoseNet in place and the
+            photometric SSIM + L1 kernel (:mod:`dcpi.models.compile`; values equal to eager, the
+            first steps are slow while it compiles, and a C++ compiler must be installed). Only
+            ``fit`` compiles: the ``test``, ``predict`` and ``export`` commands run eager.
         **legacy: the flat arguments of earlier versions (``cgdc=False``, ``lr=3e-4``,
             ``cpg_warmup_epochs=0``, ...): each goes to the dataclass that has a field of its name,
             so that old checkpoints and scripts keep working.
@@ -90,6 +94,7 @@ class DCPIDepth(L.LightningModule):
         log_images_every_n_steps: int = 500,
         num_vis: int = 8,
         diagnostics_samples: int = 4,
+        compile: bool = False,
         **legacy: Any,
     ) -> None:
         super().__init__()
@@ -118,6 +123,19 @@ class DCPIDepth(L.LightningModule):
         if flow_net is not None:
             self._set_flow_trainable(loss.bsca)
         self.val_evaluator = validation_evaluator(loss.min_depth, loss.max_depth)
+
+    def setup(self, stage: str) -> None:
+        if stage == "fit" and self.hparams.get("compile"):
+            from dcpi.models.compile import compile_losses, compile_networks
+
+            compile_networks(self)
+            compile_losses(True)
+
+    def teardown(self, stage: str) -> None:
+        if stage == "fit" and self.hparams.get("compile"):
+            from dcpi.models.compile import compile_losses
+
+            compile_losses(False)  # a process-global switch: leave later runs eager
 
     @staticmethod
     def legacy_arguments() -> set[str]:

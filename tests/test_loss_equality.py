@@ -18,7 +18,6 @@ reference commit)::
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import sys

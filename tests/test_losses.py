@@ -6,8 +6,19 @@ import torch
 from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
 from dcpi import geometry as geo
-from dcpi.losses import (LossConfig, bsca_loss, cgdc_loss, cpg_schedule, dcpi_objective, dpc_loss, dpc_start_epoch,
-                         masked_mean, min_reprojection_loss, photometric_error, ssim_dissimilarity)
+from dcpi.losses import (
+    LossConfig,
+    bsca_loss,
+    cgdc_loss,
+    cpg_schedule,
+    dcpi_objective,
+    dpc_loss,
+    dpc_start_epoch,
+    masked_mean,
+    min_reprojection_loss,
+    photometric_error,
+    ssim_dissimilarity,
+)
 from tests.analytic import make_scene
 
 

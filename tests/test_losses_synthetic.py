@@ -1,6 +1,5 @@
 """Losses against the synthetic set's exact GT (GT depth, pose and flow substituted)."""
 import pytest
-import torch
 
 from dcpi import geometry as geo
 from dcpi.losses import LossConfig, bsca_loss, cgdc_loss, dcpi_objective, photometric_error

@@ -152,3 +152,28 @@ def test_flat_arguments_of_earlier_versions_go_to_their_dataclass():
     assert "cgdc" not in m.hparams and m.hparams["loss"]["cgdc"] is False
     with pytest.raises(TypeError, match="no_such_setting"):
         make_module(no_such_setting=1)
+
+
+def test_compile_option_compiles_for_fit_only(monkeypatch):
+    """``compile: true`` compiles the DepthNet and PoseNet and the loss kernel when ``fit`` sets the
+    module up, restores the eager kernel at its teardown, and leaves test/predict eager."""
+    import dcpi.models.compile as comp
+
+    calls = []
+    monkeypatch.setattr(comp, "compile_networks", lambda m: calls.append(("nets", m)))
+    monkeypatch.setattr(comp, "compile_losses", lambda on: calls.append(("losses", on)))
+    model = DCPIDepth(create_depth_net("resnet18", pretrained=False), PoseNet(pretrained=False), compile=True,
+                      loss=LossConfig(cgdc=False, dpc=False, bsca=False))
+    assert model.hparams.compile is True
+    for stage in ("test", "predict", "validate"):
+        model.setup(stage)
+        model.teardown(stage)
+    assert calls == []
+    model.setup("fit")
+    assert calls == [("nets", model), ("losses", True)]
+    model.teardown("fit")
+    assert calls[-1] == ("losses", False)
+    eager = DCPIDepth(create_depth_net("resnet18", pretrained=False), PoseNet(pretrained=False),
+                      loss=LossConfig(cgdc=False, dpc=False, bsca=False))
+    eager.setup("fit")
+    assert len(calls) == 3

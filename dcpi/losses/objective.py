@@ -33,8 +33,13 @@ from dcpi import geometry as geo
 from dcpi.losses.common import masked_mean, valid_fraction
 from dcpi.losses.cpg import bsca_loss, cgdc_loss, dpc_loss
 from dcpi.losses.normal import normal_loss
-from dcpi.losses.photometric import (edge_aware_smoothness, min_identity_error, min_reprojection_loss, photometric_error,
-                                     target_stats)
+from dcpi.losses.photometric import (
+    edge_aware_smoothness,
+    min_identity_error,
+    min_reprojection_loss,
+    photometric_error,
+    target_stats,
+)
 
 GradTarget = Literal["depth", "pose", "pose_tz", "flow"]
 _GRAD_TARGETS = ("depth", "pose", "pose_tz", "flow")

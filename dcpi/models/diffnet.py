@@ -54,7 +54,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from .common import ConvBlock, Conv3x3, DepthNet
+from .common import Conv3x3, ConvBlock, DepthNet
 from .weights import download_or_explain
 
 __all__ = ["DIFFNet", "HRDepthDecoder", "FusionModule", "build_hrnet18", "hrnet_multistage_features"]

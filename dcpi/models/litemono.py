@@ -75,7 +75,7 @@ from timm.layers import DropPath, trunc_normal_
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from .common import ConvBlock, Conv3x3, DepthNet
+from .common import Conv3x3, ConvBlock, DepthNet
 
 log = logging.getLogger("dcpi.models")
 

@@ -36,7 +36,7 @@ import torchvision
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from .common import ConvBlock, Conv3x3, DepthNet
+from .common import Conv3x3, ConvBlock, DepthNet
 from .weights import download_or_explain, load_state_dict_into
 
 __all__ = ["ResNetDepthNet", "ResNet18DepthNet", "ResNet50DepthNet", "MonodepthDecoder", "build_resnet"]

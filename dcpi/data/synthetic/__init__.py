@@ -111,10 +111,30 @@ one frame past the end.  The same seed gives byte-identical files.
 from __future__ import annotations
 
 from .cli import main
-from .constants import (_INCOMPLETE, CAMERA_HEIGHT, DEFAULT_EXT, DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_SCENES,
-                        DEFAULT_SEED, DEFAULT_TEST_SCENES, DEFAULT_VAL_SCENES, DEFAULT_WIDTH, DEFAULT_WORKERS,
-                        DYNAMIC_THRESHOLD_PX, EDGE_FILTER_PX, FADE_HI_PX, FADE_LO_PX, FPS, GENERATOR_VERSION,
-                        JPEG_QUALITY, PNG_COMPRESSION, SAMPLING, SKY_DEPTH, PathLike)
+from .constants import (
+                        _INCOMPLETE,
+                        CAMERA_HEIGHT,
+                        DEFAULT_EXT,
+                        DEFAULT_FRAMES,
+                        DEFAULT_HEIGHT,
+                        DEFAULT_SCENES,
+                        DEFAULT_SEED,
+                        DEFAULT_TEST_SCENES,
+                        DEFAULT_VAL_SCENES,
+                        DEFAULT_WIDTH,
+                        DEFAULT_WORKERS,
+                        DYNAMIC_THRESHOLD_PX,
+                        EDGE_FILTER_PX,
+                        FADE_HI_PX,
+                        FADE_LO_PX,
+                        FPS,
+                        GENERATOR_VERSION,
+                        JPEG_QUALITY,
+                        PNG_COMPRESSION,
+                        SAMPLING,
+                        SKY_DEPTH,
+                        PathLike,
+)
 from .render import render_frame, render_scene
 from .scene import Box, Scene, make_scene
 from .textures import Ground, Material, Noise, Painted, Rect, Uniform

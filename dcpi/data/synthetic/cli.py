@@ -5,8 +5,17 @@ import argparse
 import sys
 from typing import Optional, Sequence
 
-from .constants import (DEFAULT_EXT, DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_SCENES, DEFAULT_SEED,
-                        DEFAULT_TEST_SCENES, DEFAULT_VAL_SCENES, DEFAULT_WIDTH, DEFAULT_WORKERS)
+from .constants import (
+    DEFAULT_EXT,
+    DEFAULT_FRAMES,
+    DEFAULT_HEIGHT,
+    DEFAULT_SCENES,
+    DEFAULT_SEED,
+    DEFAULT_TEST_SCENES,
+    DEFAULT_VAL_SCENES,
+    DEFAULT_WIDTH,
+    DEFAULT_WORKERS,
+)
 from .write import generate
 
 

@@ -3,11 +3,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import (_NEAR, DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_SEED, DEFAULT_WIDTH, DYNAMIC_THRESHOLD_PX,
-                        SAMPLING, SKY_DEPTH)
+from .constants import (
+    _NEAR,
+    DEFAULT_FRAMES,
+    DEFAULT_HEIGHT,
+    DEFAULT_SEED,
+    DEFAULT_WIDTH,
+    DYNAMIC_THRESHOLD_PX,
+    SAMPLING,
+    SKY_DEPTH,
+)
 from .scene import Scene, make_scene
 from .textures import _sky_colour
-
 
 # ----------------------------------------------------------------------------------------------
 # Rendering

@@ -9,10 +9,26 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .constants import (_INCOMPLETE, CAMERA_HEIGHT, DEFAULT_EXT, DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_SCENES,
-                        DEFAULT_SEED, DEFAULT_TEST_SCENES, DEFAULT_VAL_SCENES, DEFAULT_WIDTH, DEFAULT_WORKERS,
-                        DYNAMIC_THRESHOLD_PX, FPS, GENERATOR_VERSION, JPEG_QUALITY, PNG_COMPRESSION, SKY_DEPTH,
-                        PathLike)
+from .constants import (
+    _INCOMPLETE,
+    CAMERA_HEIGHT,
+    DEFAULT_EXT,
+    DEFAULT_FRAMES,
+    DEFAULT_HEIGHT,
+    DEFAULT_SCENES,
+    DEFAULT_SEED,
+    DEFAULT_TEST_SCENES,
+    DEFAULT_VAL_SCENES,
+    DEFAULT_WIDTH,
+    DEFAULT_WORKERS,
+    DYNAMIC_THRESHOLD_PX,
+    FPS,
+    GENERATOR_VERSION,
+    JPEG_QUALITY,
+    PNG_COMPRESSION,
+    SKY_DEPTH,
+    PathLike,
+)
 from .render import render_frame
 from .scene import make_scene
 
