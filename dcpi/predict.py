@@ -18,6 +18,8 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
+from dcpi.eval.report import colorize
+
 log = logging.getLogger(__name__)
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -196,8 +198,7 @@ def colorize_depth(depth: np.ndarray) -> np.ndarray:
     """Magma-colourised inverse depth (BGR uint8), normalised to its 95th percentile."""
     disp = 1.0 / np.maximum(depth, 1e-6)
     lo, hi = float(disp.min()), float(np.percentile(disp, 95))
-    x = np.clip((disp - lo) / max(hi - lo, 1e-12), 0, 1)
-    return cv2.applyColorMap((x * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
+    return colorize(disp, None, lo, hi)  # the package's one colour map
 
 
 class DepthWriter(BasePredictionWriter):

@@ -55,3 +55,11 @@ def test_each_layer_imports_only_the_layers_above_it():
                          else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
                 bad += [f"{p.relative_to(ROOT)}: {n}" for n in names if n.startswith(forbidden)]
     assert not bad, bad
+
+
+def test_one_colour_map_serves_the_package():
+    """Every colourised image comes from dcpi.eval.report.colorize (issue #16): no other module of
+    the package calls OpenCV's colour maps itself."""
+    root = Path(__file__).resolve().parents[1] / "dcpi"
+    callers = sorted(str(p.relative_to(root)) for p in root.rglob("*.py") if "applyColorMap" in p.read_text())
+    assert callers == ["eval/report.py"], callers
