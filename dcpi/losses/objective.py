@@ -47,7 +47,38 @@ _GRAD_TARGETS = ("depth", "pose", "pose_tz", "flow")
 
 @dataclass
 class LossConfig:
-    """Hyper-parameters of the objective. Defaults are the paper's / the official release's."""
+    """Hyper-parameters of the objective (``DCPIDepth(loss=...)``; YAML ``model.init_args.loss``).
+
+    Defaults are the paper's or, where it states none, the official release's (docs/fidelity.md,
+    section 5).
+
+    Args:
+        ssim_alpha: weight of SSIM against L1 in the photometric error, eq. (2) (0.85).
+        automask: Monodepth2's auto-mask (pixels where the unwarped source fits better are left out).
+        photometric_mean: ``"valid"``: mean over the auto-mask's pixels; ``"all"``: Monodepth2's /
+            the release's mean over every pixel of min(reprojection, identity) errors.
+        smoothness_weight: edge-aware disparity smoothness, divided by 2^scale (1e-3).
+        mask_out_of_bounds: leave out pixels that reproject outside the source (Monodepth2 keeps
+            them, border padding).
+        min_depth, max_depth: the range of ``disp_to_depth`` (the release: 0.1 / 80).
+        cgdc, dpc, bsca: switches of L_c (eq. 7), L_d (eq. 15) and L_b (eq. 16).
+        cpg_weight: lambda in ``L_pcg + lambda (L_c + dpc_weight L_d + bsca_weight L_b)``; the
+            release's 0.01 (the paper states none).
+        dpc_weight, bsca_weight: the release's 0.2 each.
+        cgdc_outlier, dpc_outlier, bsca_outlier: relative-error outlier thresholds of L_c, L_d,
+            L_b (2, 0.2, 0.5); ``None`` disables that mask.
+        triangulation: ``"lsq"`` (least squares over both image axes) or ``"paper"`` (eq. 6 as
+            printed); see docs/fidelity.md, section 2.
+        derotation: ``"homography"`` (exact) or ``"subtract"`` (eq. 9 as printed, first order in
+            the rotation).
+        min_parallax: pixels whose translational parallax per unit depth ratio is below this
+            many pixels are left out of the triangulation mask (``geometry.triangulate_depth``).
+        normal_weight: weight of the SC-DepthV3-style normal loss on a pseudo depth (0: off; the
+            release's KITTI script: 0.01).
+        cgdc_grad, dpc_grad, bsca_grad: what each loss may update, a subset of ``depth``,
+            ``pose`` (the full T), ``pose_tz`` (its t_z only, the release's L_c) and ``flow``
+            (the release's L_b is ``[flow]``).
+    """
 
     ssim_alpha: float = 0.85
     automask: bool = True
