@@ -310,3 +310,29 @@ def test_cli_and_ensure_generated(tmp_path):
     S.ensure_generated(out, progress=False, **dict(kw, frames=3))  # other parameters: regenerated
     assert (out / "training" / "train_000" / "000002.png").exists()
     assert not (out / "training" / "train_000" / "flow" / "000002.npy").exists()
+
+
+def test_texture_contrast_changes_only_the_textures(tmp_path):
+    """``texture_contrast`` scales the textured surfaces only: the same geometry, motion, GT and
+    masks, uniform surfaces unchanged, textured ones with more contrast; recorded in meta.json."""
+    a, b = S.make_scene(3, "train", 0, 3), S.make_scene(3, "train", 0, 3, texture_contrast=3.0)
+    fa, fb = S.render_frame(a, 1, 48, 160), S.render_frame(b, 1, 48, 160)
+    for k in ("depth", "flow", "T", "moving", "dynamic", "sky", "textureless"):
+        np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+    tl = cv2.erode(fa["textureless"].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert tl.sum() > 50
+    np.testing.assert_allclose(fa["image"][tl], fb["image"][tl], atol=1e-6)
+    # the texture is linear in its amplitude: I(3) - I(1) = 2 (I(2) - I(1)) (up to clipping to [0, 1])
+    f2 = S.render_frame(S.make_scene(3, "train", 0, 3, texture_contrast=2.0), 1, 48, 160)
+    road = (~fa["textureless"]) & (~fa["sky"]) & (fa["instance"] == 1)
+    assert road.sum() > 500
+    d3, d2 = (fb["image"] - fa["image"])[road], (f2["image"] - fa["image"])[road]
+    assert np.abs(d3).mean() > 0.02  # the road's texture got stronger
+    assert np.mean(np.abs(d3 - 2 * d2) < 1e-4) > 0.95
+    out = S.generate(tmp_path / "c3", scenes=1, frames=2, height=24, width=64, test_scenes=0, val_scenes=0,
+                     progress=False, texture_contrast=3.0)
+    assert json.loads((out / "meta.json").read_text())["texture_contrast"] == 3.0
+    assert S.is_generated(out, 1, 2, 24, 64, test_scenes=0, val_scenes=0, texture_contrast=3.0)
+    assert not S.is_generated(out, 1, 2, 24, 64, test_scenes=0, val_scenes=0)
+    with pytest.raises(ValueError, match="texture_contrast"):
+        S.generate(tmp_path / "bad", scenes=1, frames=2, height=24, width=64, progress=False, texture_contrast=0.0)

@@ -203,7 +203,32 @@ def _overlap(a: Box, b: Box, frames: int, margin: float = 0.6) -> bool:
     return False
 
 
-def make_scene(seed: int, split: str = "train", index: int = 0, frames: int = DEFAULT_FRAMES) -> Scene:
+def scale_textures(scene: Scene, contrast: float) -> Scene:
+    """Multiply the amplitude of every textured (:class:`Noise`) material of ``scene`` by
+    ``contrast``, in place. Uniform-colour surfaces stay uniform, so the texture-less cases and
+    their masks are unchanged; the random draws are the same, so geometry, motion and GT are too."""
+    seen: set[int] = set()
+
+    def walk(obj) -> None:
+        if id(obj) in seen:
+            return
+        seen.add(id(obj))
+        if isinstance(obj, Noise):
+            obj.amps = obj.amps * float(contrast)
+        elif isinstance(obj, (list, tuple)):
+            for x in obj:
+                walk(x)
+        elif isinstance(obj, (Material, Box)):
+            for x in vars(obj).values():
+                walk(x)
+
+    walk(scene.boxes)
+    walk(scene.ground)
+    return scene
+
+
+def make_scene(seed: int, split: str = "train", index: int = 0, frames: int = DEFAULT_FRAMES,
+               texture_contrast: float = 1.0) -> Scene:
     """Build the scene ``index`` of ``split`` for ``seed`` (independent of the image size)."""
     if frames < 2:
         raise ValueError(f"make_scene: need at least 2 frames, got {frames}")
@@ -438,4 +463,5 @@ def make_scene(seed: int, split: str = "train", index: int = 0, frames: int = DE
            "cloud_amp": rng.uniform(0.1, 0.5)}
     info = {"lanes": lanes, "stop": bool(stop), "lead_near_ego_speed": bool(near_speed),
             "moving_vehicles": len(movers), "z_cross": float(z_cross)}
-    return Scene(f"{split}_{index:03d}", M, K_norm, R, c, movers + statics, ground, sky, info)
+    scene = Scene(f"{split}_{index:03d}", M, K_norm, R, c, movers + statics, ground, sky, info)
+    return scale_textures(scene, texture_contrast) if texture_contrast != 1.0 else scene

@@ -59,9 +59,9 @@ def _savetxt(path: Path, a: np.ndarray) -> None:
 
 def _write_scene(job: tuple) -> list[dict]:
     """Render one scene and write it; returns per-frame summaries. Runs in worker processes."""
-    out, seed, split, index, frames, height, width, ext, test_offset, queue = job
+    out, seed, split, index, frames, height, width, ext, test_offset, contrast, queue = job
     out = Path(out)
-    scene = make_scene(seed, split, index, frames)
+    scene = make_scene(seed, split, index, frames, texture_contrast=contrast)
     K = scene.K(height, width)
     summaries = []
     if split != "test":
@@ -96,30 +96,33 @@ def _write_scene(job: tuple) -> list[dict]:
     return summaries
 
 
-def _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes) -> dict:
-    return {"generator": "dcpi.data.synthetic", "version": GENERATOR_VERSION, "seed": int(seed),
-            "scenes": int(scenes), "val_scenes": int(val_scenes), "test_scenes": int(test_scenes),
-            "frames": int(frames), "height": int(height), "width": int(width), "ext": ext}
+def _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes, texture_contrast=1.0) -> dict:
+    p = {"generator": "dcpi.data.synthetic", "version": GENERATOR_VERSION, "seed": int(seed),
+         "scenes": int(scenes), "val_scenes": int(val_scenes), "test_scenes": int(test_scenes),
+         "frames": int(frames), "height": int(height), "width": int(width), "ext": ext}
+    if texture_contrast != 1.0:  # sets of the default contrast keep their meta.json as before
+        p["texture_contrast"] = float(texture_contrast)
+    return p
 
 
 def is_generated(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_FRAMES,
                  height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH, seed: int = DEFAULT_SEED,
                  ext: str = DEFAULT_EXT, test_scenes: int = DEFAULT_TEST_SCENES,
-                 val_scenes: int = DEFAULT_VAL_SCENES) -> bool:
+                 val_scenes: int = DEFAULT_VAL_SCENES, texture_contrast: float = 1.0) -> bool:
     """Whether ``out/meta.json`` records a complete set generated with these parameters."""
     try:
         meta = json.loads((Path(out) / "meta.json").read_text())
     except (OSError, ValueError):
         return False
     want = _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes)
-    return all(meta.get(k) == v for k, v in want.items())
+    return all(meta.get(k) == v for k, v in want.items()) and meta.get("texture_contrast", 1.0) == texture_contrast
 
 
 def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_FRAMES,
              height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH, seed: int = DEFAULT_SEED,
              ext: str = DEFAULT_EXT, test_scenes: int = DEFAULT_TEST_SCENES,
              val_scenes: int = DEFAULT_VAL_SCENES, progress: bool = True,
-             workers: int = DEFAULT_WORKERS) -> Path:
+             workers: int = DEFAULT_WORKERS, texture_contrast: float = 1.0) -> Path:
     """Generate the dataset under ``out`` (see the module docstring for the format); returns
     ``Path(out)``.
 
@@ -127,7 +130,12 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
     ``test_scenes`` more to ``testing/``.  A previous output of this generator in ``out``
     (recognised by its ``meta.json``) is replaced; ``meta.json`` is written last.  ``workers``
     > 1 renders scenes in that many processes (the files are identical either way).
+    ``texture_contrast`` multiplies the amplitude of every textured surface (road, walls,
+    vehicles; uniform surfaces stay uniform): the same scenes, motion and GT, with more
+    photometric signal (docs/results.md, section 3).
     """
+    if not texture_contrast > 0:
+        raise ValueError(f"generate: texture_contrast must be > 0, got {texture_contrast}")
     ext = ext.lower().lstrip(".")
     if ext not in ("jpg", "png"):
         raise ValueError(f"generate: ext must be 'jpg' or 'png', got {ext!r}")
@@ -155,7 +163,8 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
     for split, count in (("train", scenes), ("val", val_scenes), ("test", test_scenes)):
         for k in range(count):
             off = k * frames if split == "test" else 0
-            jobs.append([str(out), int(seed), split, k, int(frames), int(height), int(width), ext, off, None])
+            jobs.append([str(out), int(seed), split, k, int(frames), int(height), int(width), ext, off,
+                         float(texture_contrast), None])
     names = {s: [f"{s}_{k:03d}" for k in range(n)] for s, n in (("train", scenes), ("val", val_scenes),
                                                                 ("test", test_scenes))}
     total = len(jobs) * frames
@@ -193,7 +202,7 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
         bar.close()
     (out / "train.txt").write_text("".join(n + "\n" for n in names["train"]))
     (out / "val.txt").write_text("".join(n + "\n" for n in names["val"]))
-    meta = _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes)
+    meta = _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes, texture_contrast)
     stats = {}
     for j, s in zip(jobs, summaries):
         name = f"{j[2]}_{j[3]:03d}"
