@@ -439,3 +439,24 @@ def test_raft_weight_names_validated_and_trainable_switch(tmp_path):
     net.eval()
     with torch.no_grad():
         assert torch.equal(net(t, s), other(t, s))
+
+
+def test_pose_init_translation_shifts_the_untrained_prediction_exactly():
+    """``init_translation`` replaces the translation bias of the last layer (before its 0.01
+    scale): the untrained t is the weights' part plus exactly that vector, the rotation is
+    unchanged, and the source-before-target pose is still the inverse."""
+    torch.manual_seed(0)
+    a, b = torch.rand(2, 3, 64, 96), torch.rand(2, 3, 64, 96)
+    torch.manual_seed(1)
+    plain = M.PoseNet().eval()
+    torch.manual_seed(1)
+    moved = M.PoseNet(init_translation=[0.0, 0.0, -0.05]).eval()
+    with torch.no_grad():
+        Tp, Tm = plain.pose(a, b, 1), moved.pose(a, b, 1)
+        back = moved.pose(b, a, -1)
+    torch.testing.assert_close(Tm[:, :3, :3], Tp[:, :3, :3])
+    weights_part = Tp[:, :3, 3] - 0.01 * plain.decoder.pose2.bias[3:].detach()
+    torch.testing.assert_close(Tm[:, :3, 3] - weights_part, torch.tensor([[0.0, 0.0, -0.05]] * 2), atol=1e-6, rtol=0)
+    torch.testing.assert_close(back @ Tm, torch.eye(4).expand(2, 4, 4), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="init_translation"):
+        M.PoseNet(init_translation=[0.0, -0.05])

@@ -87,12 +87,19 @@ class PoseNet(nn.Module):
             strict for a release folder or list, a warning for a partial load of a single file;
             False: accept a partial load.
         num_layers: ResNet depth of the encoder (18 in the paper).
+        init_translation: the translation ``t`` (3 values, ``T_{a->b}`` of a pair in temporal
+            order) that the untrained network predicts, set through the bias of its last layer
+            (Monodepth2 and the release start from ~0). A forward-driving prior such as
+            ``[0, 0, -0.05]`` (the camera moves along +z, so points come 0.05 closer per frame)
+            starts the depth scale where near objects fit in ``[min_depth, max_depth]``; see
+            docs/results.md, section 3. Loaded weights replace it.
     """
 
     release_files: tuple[str, ...] = ("pose_encoder.pth", "pose.pth")
 
     def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
-                 strict_load: Optional[bool] = None, num_layers: int = 18) -> None:
+                 strict_load: Optional[bool] = None, num_layers: int = 18,
+                 init_translation: Optional[list[float]] = None) -> None:
         super().__init__()
         self.load_report: Optional[LoadReport] = None
         resnet, channels = build_resnet(num_layers, pretrained=pretrained)
@@ -103,6 +110,11 @@ class PoseNet(nn.Module):
                 resnet.conv1.weight.copy_(torch.cat([w3, w3], 1) / 2)
         self.encoder = resnet
         self.decoder = PoseDecoder(channels[-1])
+        if init_translation is not None:
+            if len(init_translation) != 3:
+                raise ValueError(f"PoseNet: init_translation needs 3 values (t_x, t_y, t_z), got {init_translation}")
+            with torch.no_grad():  # the decoder's output is 0.01 * conv: undo the scale
+                self.decoder.pose2.bias[3:] = torch.as_tensor(init_translation, dtype=torch.float32) / 0.01
         if weights_path is not None:
             self.load_weights(weights_path, strict=strict_load)
 
