@@ -81,10 +81,12 @@ class OracleFeed(L.Callback):
         pl_module.flow_net.flow = batch["flow_gt"]
 
 
-def build(switches: dict, seed: int, overrides: dict | None = None, prior: str = "dis") -> DCPIDepth:
+def build(switches: dict, seed: int, overrides: dict | None = None, prior: str = "dis",
+          pose_kwargs: dict | None = None) -> DCPIDepth:
     L.seed_everything(seed, workers=True)
     # in this order (depth, pose, flow) the initial weights do not depend on the prior
-    depth_net, pose_net = create_depth_net("resnet18", pretrained=False), PoseNet(pretrained=False)
+    depth_net = create_depth_net("resnet18", pretrained=False)
+    pose_net = PoseNet(pretrained=False, **(pose_kwargs or {}))
     flow_net = {"gt": OracleFlow, "none": lambda: None}.get(prior, lambda: create_flow_net("opencv_dis", refine=True))()
     return DCPIDepth(depth_net, pose_net, flow_net, log_images_every_n_steps=0, **switches, **(overrides or {}))
 

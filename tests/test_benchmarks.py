@@ -159,3 +159,27 @@ def test_staged_ablation_end_to_end_resumes_and_caches(tiny_set, tmp_path, monke
     assert any((tiny_set / "training").glob("*/leres_depth/*.png"))
     rep = json.loads((tmp_path / "staged.json").read_text())
     assert rep["families"]["pcg+normal"]["rows"]["baseline"]["0"]["schedule"][0]["normal"] > 0
+
+
+def test_baseline_curve_script_resumes_and_stops_on_budget(tiny_set, tmp_path, capsys):
+    """benchmarks/baseline.py: a curve point (and a resumable checkpoint) every --every steps; a
+    rerun with more steps continues from the checkpoint and keeps the earlier points; CSV/PNG."""
+    base = _load("baseline")
+    out = tmp_path / "curve"
+    args = ["--data-root", str(tiny_set), "--batch-size", "2", "--lr", "1e-4", "--clip", "1.0",
+            "--pose-init-tz", "-0.05", "--every", "2", "--threads", "1", "--out", str(out)]
+    assert base.main(args + ["--steps", "4"]) == 0
+    rows = base.read_curve(out)
+    assert [r["step"] for r in rows] == [2, 4]
+    assert all(0 < r["abs_rel_static"] < 10 and 0 <= r["a1_static"] <= 1 and r["t_pred"] > 0 for r in rows)
+    assert abs(rows[0]["t_pred"] - 0.05) < 0.03  # the pose prior is in effect
+    assert base.main(args + ["--steps", "6"]) == 0
+    assert "resuming from" in capsys.readouterr().out
+    rows2 = base.read_curve(out)
+    assert [r["step"] for r in rows2] == [2, 4, 6] and rows2[:2] == rows
+    assert (out / "curve.csv").read_text().count("\n") == 4 and (out / "curve.png").stat().st_size > 0
+    assert base.main(args + ["--steps", "10", "--budget-minutes", "0"]) == 0  # stops at the next point
+    assert "budget of 0.0 min reached at step 8" in capsys.readouterr().out
+    assert [r["step"] for r in base.read_curve(out)] == [2, 4, 6, 8]
+    with pytest.raises(SystemExit, match="another configuration"):
+        base.main([a if a != "1e-4" else "3e-4" for a in args] + ["--steps", "6"])
