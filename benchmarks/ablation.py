@@ -400,8 +400,9 @@ def write_curve(curve: list[dict], path: Path) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     keys = ["step", "abs_rel_all", "abs_rel_static", "a1_static"]
+    keys += sorted({k for r in curve for k in r} - set(keys))  # extra columns (probes) after those
     path.with_suffix(".csv").write_text(",".join(keys) + "\n" + "".join(
-        ",".join(f"{r[k]}" for k in keys) + "\n" for r in curve))
+        ",".join(f"{r.get(k, '')}" for k in keys) + "\n" for r in curve))
     W, H, m = 640, 360, 50
     img = np.full((H, W, 3), 255, np.uint8)
     steps = [r["step"] for r in curve] or [0]
@@ -413,10 +414,10 @@ def write_curve(curve: list[dict], path: Path) -> None:
         cv2.putText(img, f"{y:.1f}", (8, py + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
     for key, colour in (("abs_rel_static", (200, 60, 0)), ("abs_rel_all", (0, 120, 220))):
         pts = np.array([[int(m + r["step"] / smax * (W - 1.5 * m)), int(H - m - min(r[key], ymax) / ymax * (H - 1.5 * m))]
-                        for r in curve], np.int32)
+                        for r in curve if np.isfinite(r.get(key, np.nan))], np.int32)
         if len(pts):
             cv2.polylines(img, [pts], False, colour, 2)
-    cv2.putText(img, f"Abs Rel vs step (0..{smax}); blue: full image, orange: static", (m, H - 15),
+    cv2.putText(img, f"Abs Rel vs step (0..{smax}); blue: static, orange: full image", (m, H - 15),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     if not cv2.imwrite(str(path.with_suffix(".png")), img):
         raise OSError(f"could not write {path.with_suffix('.png')}")

@@ -138,8 +138,16 @@ def read_curve(out: Path, upto: int | None = None) -> list[dict]:
 
 def main(argv=None) -> int:
     a = parse(argv)
+    threads = torch.get_num_threads()
     if a.threads:
         torch.set_num_threads(a.threads)
+    try:
+        return run(a)
+    finally:
+        torch.set_num_threads(threads)  # callable from Python: leave the process as it was
+
+
+def run(a: argparse.Namespace) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps")}

@@ -184,7 +184,8 @@ class Diagnostics(L.Callback):
                     exp.add_image(tag, img, step, dataformats="HWC")
                     self.written.append(tag)
             return
-        root = trainer.log_dir or trainer.default_root_dir
+        # the logger's own folder: Trainer.log_dir is a broadcast under DDP, and only rank 0 is here
+        root = getattr(trainer.logger, "log_dir", None) or trainer.default_root_dir
         out = Path(root) / "diagnostics" / f"{stage}-step{step:07d}"
         out.mkdir(parents=True, exist_ok=True)
         for i, p in enumerate(panels):

@@ -41,3 +41,15 @@ def synthetic_cli_args(root: str | Path, logdir: str | Path, batch_size: int = 2
 def tiny_synthetic(tmp_path_factory) -> Path:
     """The session's tiny synthetic set (read-only: copy it before changing a file)."""
     return make_tiny_synthetic(tmp_path_factory.mktemp("tiny_synthetic") / "set")
+
+
+@pytest.fixture(autouse=True)
+def _two_torch_threads():
+    """Every test starts with 2 torch threads and cannot leak another count into the next: the
+    stored-value tests (test_fixed_seed_losses, test_loss_equality) were written with 2, and a
+    parallel reduction's rounding depends on the thread count."""
+    import torch
+
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(2)

@@ -63,7 +63,7 @@ def run(root: str | Path) -> dict[str, float]:
                 if k.startswith("val/") and not k.endswith("_step"):
                     self.values[k.removesuffix("_epoch")] = float(v)
 
-    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    torch.set_num_threads(2)  # the stored values were written with 2 threads
     L.seed_everything(0, workers=True)
     dm = SyntheticDataModule(str(root), batch_size=1, num_workers=0)
     model = _model()

@@ -201,7 +201,9 @@ class FolderDataModule(_DataModuleBase):
         eval_protocol: Optional[str] = None,
     ):
         super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory, check)
-        self.save_hyperparameters()
+        # not a hyper-parameter: the model's own eval_protocol may differ (it wins), and Lightning
+        # refuses to log two different values under one key; the run's config.yaml keeps it
+        self.save_hyperparameters(ignore=["eval_protocol"])
         if eval_protocol is not None:
             self.eval_protocol = eval_protocol
         self.data_root = data_root
@@ -274,7 +276,7 @@ class SyntheticDataModule(FolderDataModule):
         **kwargs,
     ):
         super().__init__(data_root, height=height, width=width, load_gt_extras=load_gt_extras, **kwargs)
-        self.save_hyperparameters()
+        self.save_hyperparameters(ignore=["eval_protocol"])
         self.scenes, self.val_scenes, self.test_scenes = scenes, val_scenes, test_scenes
         self.frames, self.gen_seed = frames, gen_seed
         self.generate = bool(generate)
