@@ -337,6 +337,7 @@ RULES = [
      "elsewhere:tests/test_benchmarks.py::test_staged_ablation_end_to_end_resumes_and_caches"),
     (r"benchmarks/ablation\.py", "elsewhere:tests/test_benchmarks.py::test_ablation_script_end_to_end"),
     (r"benchmarks/speed\.py", "elsewhere:tests/test_benchmarks.py::test_speed_script_end_to_end"),
+    (r"benchmarks/baseline\.py", "elsewhere:tests/test_benchmarks.py::test_baseline_curve_script_resumes_and_stops_on_budget"),
     (r"cli\.py fit --config configs/synthetic\.yaml$", "job"),
     (r"--trainer\.devices [24]", "parse"),  # multi-device: tests/test_scaleout.py runs DDP on the CPU
     (r"cli\.py fit --config (CFG|configs/synthetic\.yaml)", "fast"),
