@@ -65,18 +65,18 @@ def data_root(a: argparse.Namespace) -> Path:
 
 
 def ensure_data(a: argparse.Namespace) -> Path:
+    """The set to train on: generated (or regenerated) under the default root; a set the user
+    points at is used as it is, but must have the asked texture contrast (it is never replaced)."""
     from dcpi.data import synthetic
 
     root = data_root(a)
-    if not synthetic.is_generated(root, texture_contrast=a.texture_contrast):
-        if (root / "meta.json").exists() and a.data_root:
-            meta = json.loads((root / "meta.json").read_text())
-            if meta.get("texture_contrast", 1.0) != a.texture_contrast:
-                raise SystemExit(f"{root}/meta.json: texture_contrast {meta.get('texture_contrast', 1.0)}, "
-                                 f"not --texture-contrast {a.texture_contrast}")
-        else:
-            print(f"generating the synthetic set (texture contrast {a.texture_contrast:g}) in {root}", flush=True)
-            synthetic.generate(root, progress=False, workers=2, texture_contrast=a.texture_contrast)
+    meta = root / "meta.json"
+    if a.data_root and meta.exists():
+        contrast = json.loads(meta.read_text()).get("texture_contrast", 1.0)
+        if contrast != a.texture_contrast:
+            raise SystemExit(f"{meta}: texture_contrast {contrast}, not --texture-contrast {a.texture_contrast}")
+    else:
+        synthetic.ensure_generated(root, workers=2, texture_contrast=a.texture_contrast)
     if ab.FAMILIES[a.family].get("normal_weight"):
         from dcpi.data.pseudo_depth import write_pseudo_depth
 
@@ -166,7 +166,8 @@ def run(a: argparse.Namespace) -> int:
                      {**ab.FAMILIES[a.family], **ab._parse_set(a.set), "lr": a.lr}, prior="none", pose_kwargs=pose_kwargs)
     ckpt = out / "last.ckpt"
     resume = str(ckpt) if ckpt.exists() else None
-    done_step = torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"] if resume else 0
+    # mmap: only the step is read here (the Trainer loads the checkpoint itself)
+    done_step = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True)["global_step"] if resume else 0
     rows = read_curve(out, upto=done_step)
     (out / "curve.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))  # drop points past the ckpt
     if done_step >= a.steps:

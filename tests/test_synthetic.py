@@ -334,5 +334,12 @@ def test_texture_contrast_changes_only_the_textures(tmp_path):
     assert json.loads((out / "meta.json").read_text())["texture_contrast"] == 3.0
     assert S.is_generated(out, 1, 2, 24, 64, test_scenes=0, val_scenes=0, texture_contrast=3.0)
     assert not S.is_generated(out, 1, 2, 24, 64, test_scenes=0, val_scenes=0)
+    same = dict(scenes=1, frames=2, height=24, width=64, test_scenes=0, val_scenes=0, progress=False)
+    S.ensure_generated(out, **same, texture_contrast=3.0)  # kept: the same set
+    assert json.loads((out / "meta.json").read_text())["texture_contrast"] == 3.0
+    S.ensure_generated(out, **same)  # another contrast: regenerated
+    assert "texture_contrast" not in json.loads((out / "meta.json").read_text())
+    S.ensure_generated(out, **same, texture_contrast=3.0)  # and back
+    assert json.loads((out / "meta.json").read_text())["texture_contrast"] == 3.0
     with pytest.raises(ValueError, match="texture_contrast"):
         S.generate(tmp_path / "bad", scenes=1, frames=2, height=24, width=64, progress=False, texture_contrast=0.0)

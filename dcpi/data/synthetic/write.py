@@ -241,7 +241,7 @@ def _write_scene_bar(job: list, bar) -> list[dict]:
 
 def ensure_generated(out: PathLike, **kwargs) -> Path:
     """:func:`generate` unless ``out`` already holds a complete set with the same parameters."""
-    keys = ("scenes", "frames", "height", "width", "seed", "ext", "test_scenes", "val_scenes")
+    keys = ("scenes", "frames", "height", "width", "seed", "ext", "test_scenes", "val_scenes", "texture_contrast")
     if is_generated(out, **{k: kwargs[k] for k in keys if k in kwargs}):
         return Path(out)
     return generate(out, **kwargs)
