@@ -46,6 +46,7 @@ from dcpi.callbacks import DCPICheckpoint, GracefulInterrupt, TrainingInterrupte
 from dcpi.clitools import (  # noqa: F401 - re-exported: the names the tests and benchmarks use
     CheckpointError,
     CLIError,
+    HelpParser,
     _check_not_file,
     _check_output_file,
     _GuardedCheckpointIO,
@@ -95,6 +96,8 @@ class DCPICLI(LightningCLI):
     build_as: str = "predict"
 
     def add_arguments_to_parser(self, parser) -> None:
+        if isinstance(parser, HelpParser) and self.model_class is not None:
+            parser.help_classes = {"model": self.model_class}  # --help lists DCPIDepth's arguments
         parser.add_argument("--test_after_fit", type=bool, default=False,
                             help="after `fit`, run `test` on the best checkpoint and print the table")
         if self.accept_ckpt_path:
@@ -351,6 +354,7 @@ def make_cli(args: Optional[Sequence[str]] = None, run: bool = True, build_as: s
             datamodule_class=L.LightningDataModule,
             subclass_mode_model=True,
             subclass_mode_data=True,
+            parser_class=HelpParser,
             trainer_defaults={"callbacks": _default_callbacks()},
             save_config_callback=SaveConfigCallback if run else None,
             save_config_kwargs={"overwrite": True},

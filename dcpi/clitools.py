@@ -12,8 +12,9 @@ import warnings
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
-from jsonargparse import Namespace
+from jsonargparse import ArgumentParser, Namespace
 from lightning.fabric.plugins.io.checkpoint_io import CheckpointIO
+from lightning.pytorch.cli import LightningArgumentParser
 
 
 # ------------------------------------------------------------------------------------- errors
@@ -221,6 +222,37 @@ class _GuardedCheckpointIO(CheckpointIO):
 
     def teardown(self) -> None:
         self.inner.teardown()
+
+
+# ------------------------------------------------------------------------------------ --help
+def class_arguments_help(cls: type, key: str) -> str:
+    """The help of ``cls``'s init arguments under ``--key.*`` (jsonargparse's ``--key.help CLASS``
+    text without its usage block): every argument with its type, default and, for ``Literal`` and
+    ``bool`` arguments, the valid values."""
+    sub = ArgumentParser(add_help=False)
+    sub.add_class_arguments(cls, key)
+    text = sub.format_help()
+    _, sep, groups = text.partition("\n\n")  # the usage block ends at the first blank line
+    return groups if sep else text
+
+
+class HelpParser(LightningArgumentParser):
+    """LightningCLI's parser, whose ``--help`` ends with the init arguments of the default classes
+    of subclass-mode keys (``help_classes``: key -> class). In subclass mode ``fit --help`` shows
+    ``--model`` as one ``CONFIG | CLASS_PATH_OR_NAME`` option; the text added here lists the
+    default model's arguments, their ``Literal`` choices and the networks' known subclasses, as
+    ``--model.help CLASS`` does, without changing what is parsed."""
+
+    help_classes: dict[str, type] = {}
+
+    def format_help(self, *args, **kwargs) -> str:
+        text = super().format_help(*args, **kwargs)
+        for key, cls in self.help_classes.items():
+            name = f"{cls.__module__}.{cls.__qualname__}"
+            text += (f"\nArguments of the default --{key} class, {name} (as --{key}.init_args.NAME or "
+                     f"--{key}.NAME; --{key}.help CLASS for another class):\n\n"
+                     + class_arguments_help(cls, key))
+        return text
 
 
 # ------------------------------------------------------------------------------ argv helpers

@@ -151,3 +151,26 @@ def test_score_command_dispatch(tmp_path, capsys):
                    "--protocol", "ddad", "--kind", "disp"])
     assert rc == 0
     assert "Abs Rel" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("sub", ["fit", "test"])
+def test_help_lists_the_model_arguments_and_their_choices(sub, capsys):
+    """Subclass mode shows --model as one CONFIG | CLASS_PATH option; --help appends the default
+    model's init arguments, each Literal with its valid values and the networks' subclasses."""
+    from typing import get_args, get_type_hints
+
+    from dcpi.losses import LossConfig
+
+    with pytest.raises(SystemExit) as exit_:
+        cli.main([sub, "--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    assert "Arguments of the default --model class, dcpi.module.DCPIDepth" in out
+    hints = get_type_hints(LossConfig)
+    for name in ("triangulation", "derotation", "photometric_mean"):
+        choices = ",".join(get_args(hints[name]))
+        assert f"--model.loss.{name} {{{choices}}}" in out, name
+    assert "--model.optim.lr LR" in out and "--model.schedule.cpg_warmup_epochs" in out
+    assert "dcpi.models.ResNet18DepthNet" in out and "dcpi.models.RAFTFlowNet" in out
+    # the parser itself is unchanged: subclass mode still takes class_path / a class name
+    assert "--model CONFIG | CLASS_PATH_OR_NAME | .INIT_ARG_NAME VALUE" in out
