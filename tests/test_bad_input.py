@@ -27,12 +27,8 @@ from tests.test_data import DATE, FH, FOLDER, FOLDER_K, FW, VELO_POINTS, _textur
 
 
 @pytest.fixture(scope="module")
-def synthetic_root(tmp_path_factory):
-    from dcpi.data import synthetic
-
-    out = tmp_path_factory.mktemp("synthetic") / "set"
-    synthetic.generate(out, scenes=1, val_scenes=1, test_scenes=1, frames=5, height=32, width=96, progress=False)
-    return out
+def synthetic_root(tiny_synthetic):
+    return tiny_synthetic  # tests/conftest.py; the test that removes files works on a copy
 
 
 def _truncate(path, keep=0.6):

@@ -19,6 +19,8 @@ def _load(name):
 
 @pytest.fixture(scope="module")
 def tiny_set(tmp_path_factory):
+    # not the session's tiny set (tests/conftest.py): the diagnostic's thresholds below were
+    # measured on this one (6 frames at 64x192, its validation scene's motion)
     from dcpi.data import synthetic
 
     out = tmp_path_factory.mktemp("bench") / "set"

@@ -27,6 +27,7 @@ from dcpi.data import (
 )
 from dcpi.data.transforms import apply_jitter, resize_flow, sample_jitter
 from dcpi.geometry import flip_intrinsics, rigid_flow, scale_intrinsics
+from tests.conftest import TINY_SYNTHETIC
 
 SPLITS = Path(__file__).resolve().parents[2] / "shared/data/splits"
 TRAIN_KEYS = {"frames", "frames_aug", "frame_ids", "K", "K_scales", "flipped", "index"}
@@ -177,13 +178,13 @@ def kitti_root(tmp_path_factory):
     return make_kitti(tmp_path_factory.mktemp("kitti"))
 
 
-@pytest.fixture(scope="module")
-def synthetic_root(tmp_path_factory):
-    from dcpi.data import synthetic
+#: the stored resolution of the session's tiny synthetic set (tests/conftest.py)
+SH, SW = TINY_SYNTHETIC["height"], TINY_SYNTHETIC["width"]
 
-    out = tmp_path_factory.mktemp("synthetic") / "set"
-    synthetic.generate(out, scenes=1, val_scenes=1, test_scenes=1, frames=4, height=32, width=96, progress=False)
-    return out
+
+@pytest.fixture(scope="module")
+def synthetic_root(tiny_synthetic):
+    return tiny_synthetic  # tests/conftest.py; read only here
 
 
 # ---------------------------------------------------------------------------------------------
@@ -491,14 +492,14 @@ def test_folder_test_gt_formats(tmp_path, fmt):
 def test_folder_gt_extras_flip_consistently(synthetic_root):
     """Flipping keeps GT flow = rigid flow(GT depth, K, GT pose) on static pixels."""
     for flip in (0.0, 1.0):
-        ds = FolderDataset(str(synthetic_root), "train", 32, 96, load_gt_extras=True, flip_p=flip, jitter_p=0.0)
+        ds = FolderDataset(str(synthetic_root), "train", SH, SW, load_gt_extras=True, flip_p=flip, jitter_p=0.0)
         s = ds[0]
         assert {"depth_gt", "flow_gt", "pose_gt", "dynamic_mask"} <= set(s) and bool(s["flipped"]) == bool(flip)
         fr, valid = rigid_flow(s["depth_gt"][None], s["K"][None], s["pose_gt"][None])
         ok = valid[0, 0] & ~s["dynamic_mask"][0]
         err = (fr[0] - s["flow_gt"]).norm(dim=0)[ok]
         assert ok.float().mean() > 0.5 and err.median() < 0.01 and err.max() < 0.51, (flip, err.median(), err.max())
-    plain = FolderDataset(str(synthetic_root), "train", 32, 96, load_gt_extras=True, augment=False)[0]
+    plain = FolderDataset(str(synthetic_root), "train", SH, SW, load_gt_extras=True, augment=False)[0]
     torch.testing.assert_close(s["flow_gt"][0], -plain["flow_gt"][0].flip(-1))
     assert torch.equal(s["depth_gt"], plain["depth_gt"].flip(-1))
 
@@ -751,13 +752,13 @@ def test_synthetic_datamodule_batches(synthetic_root, tmp_path, caplog):
     dm.setup("fit")
     dm.setup("test")
     b = next(iter(dm.train_dataloader()))
-    _check_train_batch(b, 2, 3, 32, 96)
-    assert b["depth_gt"].shape == (2, 1, 32, 96) and b["flow_gt"].shape == (2, 2, 32, 96) and b["pose_gt"].shape == (2, 4, 4)
+    _check_train_batch(b, 2, 3, SH, SW)
+    assert b["depth_gt"].shape == (2, 1, SH, SW) and b["flow_gt"].shape == (2, 2, SH, SW) and b["pose_gt"].shape == (2, 4, 4)
     assert b["dynamic_mask"].dtype == torch.bool
-    _check_train_batch(next(iter(dm.val_dataloader())), 2, 3, 32, 96)
+    _check_train_batch(next(iter(dm.val_dataloader())), 2, 3, SH, SW)
     t = next(iter(dm.test_dataloader()))
-    _check_test_batch(t, 32, 96, (32, 96))
-    assert t["eval_mask"].dtype == torch.bool and t["dynamic_mask"].shape == (1, 1, 32, 96)
+    _check_test_batch(t, SH, SW, (SH, SW))
+    assert t["eval_mask"].dtype == torch.bool and t["dynamic_mask"].shape == (1, 1, SH, SW)
     sky = cv2.imread(str(synthetic_root / "testing/sky/000000.png"), cv2.IMREAD_UNCHANGED) > 0
     assert torch.equal(t["eval_mask"][0, 0], torch.from_numpy(~sky))
     # prepare_data generates a missing set when asked to (here: a tiny one), and says so
@@ -810,6 +811,8 @@ def test_datamodule_signatures_are_lightningcli_readable():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def resumable_root(tmp_path_factory):
+    # not the session's tiny set (3 training snippets): the order tests need >= 8 training
+    # samples (2 scenes of 6 frames) for permutations that differ by seed and epoch
     from dcpi.data import synthetic
 
     out = tmp_path_factory.mktemp("resumable") / "set"

@@ -87,12 +87,8 @@ def test_check_data_kitti_velodyne_calibration_and_missing_val(tmp_path):
     assert {p.path for p in errors} == {str(velo), str(img)}, errors
 
 
-def test_check_data_on_a_clean_synthetic_set_and_a_mistyped_root(tmp_path):
-    from dcpi.data import synthetic
-
-    out = tmp_path / "set"
-    synthetic.generate(out, scenes=1, val_scenes=1, test_scenes=1, frames=4, height=16, width=48, progress=False)
-    dm = SyntheticDataModule(str(out), num_workers=0, test_batch_size=2)
+def test_check_data_on_a_clean_synthetic_set_and_a_mistyped_root(tiny_synthetic, tmp_path):
+    dm = SyntheticDataModule(str(tiny_synthetic), num_workers=0, test_batch_size=2)  # check_data only reads
     assert check_data(dm, num_workers=2) == []
     typo = SyntheticDataModule(str(tmp_path / "sett"), num_workers=0)
     [p] = check_data(typo)

@@ -54,11 +54,13 @@ def test_invalid_depth_is_an_error():
         PseudoDepthModel(shift=1.5)
 
 
-def test_written_pngs_load_through_the_folder_dataset(tmp_path):
-    from dcpi.data import SyntheticDataModule, synthetic
+def test_written_pngs_load_through_the_folder_dataset(tiny_synthetic, tmp_path):
+    import shutil
+
+    from dcpi.data import SyntheticDataModule
 
     root = tmp_path / "syn"
-    synthetic.generate(root, scenes=1, val_scenes=1, test_scenes=1, frames=5, height=32, width=96, progress=False)
+    shutil.copytree(tiny_synthetic, root)  # the session's set (5 frames a scene), copied: PNGs are written into it
     n = write_pseudo_depth(root, seed=3)
     assert n == 5 + 5  # the train and val scenes
     assert write_pseudo_depth(root, seed=3) == 0  # idempotent

@@ -107,6 +107,8 @@ if __name__ == "__main__":
 # ------------------------------------------------------------------------------------ helpers
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory):
+    # not the session's tiny set (tests/conftest.py, 5 frames a scene): 6 frames give the 4 + 4
+    # samples that 2 ranks split evenly (module docstring)
     from dcpi.data import synthetic
 
     out = tmp_path_factory.mktemp("syn") / "set"
@@ -308,15 +310,13 @@ def test_ddp_validation_metrics_equal_one_process(tiny_root, probe, tmp_path_fac
 
 
 @pytest.mark.slow
-def test_ddp_test_command_matches_one_process(probe, tmp_path):
+def test_ddp_test_command_matches_one_process(probe, tiny_synthetic, tmp_path):
     """``cli.py test`` on 2 processes equals 1 process, on a test set of 5 images (odd: the
     DistributedSampler pads it to 6 by repeating one). Also what ``fit`` with
     ``test_after_fit: true`` (configs/synthetic.yaml) runs at its end."""
-    from dcpi.data import synthetic
     from dcpi.models import ResNet18DepthNet
 
-    root = tmp_path / "set5"
-    synthetic.generate(root, scenes=1, val_scenes=1, test_scenes=1, frames=5, height=64, width=128, progress=False)
+    root = tiny_synthetic  # tests/conftest.py: a test scene of 5 frames; `test` only reads it
     # `test` scores a given network only (never an untrained one): the same random weights for both
     torch.manual_seed(0)
     weights = tmp_path / "depth_net.pt"

@@ -21,6 +21,8 @@ H, W, FRAMES, SEED = 48, 160, 8, 3
 SMALL = dict(scenes=1, val_scenes=1, test_scenes=1, frames=FRAMES, height=H, width=W, seed=SEED, progress=False)
 
 
+# not the session's tiny set (tests/conftest.py): the generator's own checks need png and jpg
+# twins, 8 frames, another seed and a non-default size
 @pytest.fixture(scope="module")
 def png_set(tmp_path_factory):
     return S.generate(tmp_path_factory.mktemp("syn_png"), ext="png", **SMALL)
