@@ -8,15 +8,17 @@ Per sample (``diagnostic_panels``):
 * ``disparity`` (of the DepthNet) and ``disparity_geo`` (of D^G, triangulated from the FlowNet's
   flow, eqs. 3-6) on **one** colour scale, so that where they disagree is visible;
 * ``error_photometric`` (eq. 2 between the target and the warped frame +1),
-  ``error_cgdc`` (eq. 7) and ``error_bsca`` (eq. 16), each on its own scale [0, 95th percentile],
-  black where the loss's mask excludes the pixel;
+  ``error_cgdc`` (eq. 7), ``error_dpc`` (eq. 15) and ``error_bsca`` (eq. 16), each on its own
+  scale [0, 95th percentile], black where the loss's mask excludes the pixel;
 * ``flow_optical`` (F^O) and ``flow_rigid`` (F^R) through ``torchvision.utils.flow_to_image``
   with one normalisation for both;
 * ``mask_<name>`` for every valid mask the objective returns (automask, triangulation, cgdc,
   dpc, bsca, normal).
 
-The CPG maps are computed with the CPG stream and DPC on, whatever the schedule says, so that the
-prior can be inspected during the warm-up too. One colour map serves the whole package:
+Nothing is recomputed here: every map is the one ``dcpi_objective`` computed its losses from
+(returned under :func:`dcpi.losses.objective.collect_maps`). The CPG maps are computed with the
+CPG stream and DPC on, whatever the schedule says, so that the prior can be inspected during the
+warm-up too. One colour map serves the whole package:
 :func:`dcpi.eval.report.colorize` (magma).
 
 :class:`Diagnostics` logs them to the Lightning logger: TensorBoard images (``diag/<i>/<panel>``),
@@ -34,8 +36,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dcpi import geometry as geo
 from dcpi.eval.report import colorize
+from dcpi.losses.objective import collect_maps
 
 __all__ = ["colorize", "colorize_rgb", "diagnostic_panels", "Diagnostics"]
 
@@ -70,39 +72,28 @@ def _error(err: Tensor, valid: Optional[Tensor]) -> np.ndarray:
 @torch.no_grad()
 def diagnostic_panels(model, batch: dict[str, Any]) -> list[dict[str, np.ndarray]]:
     """The panels (name -> RGB uint8 (H,W,3)) of every sample of ``batch`` (a training/validation
-    batch, docs/batch.md) under ``model`` (a :class:`dcpi.module.DCPIDepth`), in eval mode."""
-    from torchvision.utils import flow_to_image
+    batch, docs/batch.md) under ``model`` (a :class:`dcpi.module.DCPIDepth`), in eval mode.
 
-    from dcpi.losses.cpg import bsca_loss, cgdc_loss
-    from dcpi.losses.photometric import photometric_error
+    Every map is the objective's own (``dcpi_objective``'s maps, :func:`collect_maps`): the
+    warped frame, the rigid flow and the error maps are those the losses were computed from."""
+    from torchvision.utils import flow_to_image
 
     was_training = model.training
     model.eval()
     try:
-        out = model.compute_losses(batch, cpg_on=True, dpc_on=True)
-        cfg, ids = model.loss_cfg, model.frame_ids
-        frames, K = batch["frames"].float(), batch["K"].float()
-        ti = ids.index(0)
-        si = ids.index(1) if 1 in ids else next(i for i, f in enumerate(ids) if f != 0)
-        target, source = frames[:, ti], frames[:, si]
-        aug = batch["frames_aug"].float()
-        T = model.pose_net.pose(aug[:, ti], aug[:, si], ids[si]).float()
+        with collect_maps():
+            out = model.compute_losses(batch, cpg_on=True, dpc_on=True)
     finally:
         model.train(was_training)
+    ids = model.frame_ids
+    fid = 1 if 1 in ids else next(f for f in ids if f != 0)  # the source frame shown (the CPG pair's)
+    target = batch["frames"][:, ids.index(0)].float()
     maps, masks = out["maps"], out["masks"]
-    depth = maps["depth"].float()
-    rflow, rvalid = geo.rigid_flow(depth, K, T)
-    warped, _ = geo.warp(source, rflow)
-    photo = photometric_error(warped, target, cfg.ssim_alpha)
-    cgdc = bsca = None
-    if "depth_geo" in maps:
-        cgdc = cgdc_loss(maps["depth_geo"].float(), depth, masks["triangulation"], cfg.cgdc_outlier)
-    if "flow_opt" in maps:
-        fr = maps.get("flow_rigid", rflow).float()
-        bsca = bsca_loss(fr, maps["flow_opt"].float(), rvalid, cfg.bsca_outlier)
+    depth, warped = maps["depth"].float(), maps["pcg_warped"][fid]
+    flow_rigid = maps.get("flow_rigid", maps["pcg_flow_rigid"][fid])  # BSCA's F^R; the PCG's when BSCA is off
     disp = 1.0 / depth.clamp_min(1e-6)
     panels = []
-    for b in range(frames.shape[0]):
+    for b in range(target.shape[0]):
         d = _np(disp[b, 0])
         lo, hi = float(d.min()), float(np.percentile(d, 95))
         hi = hi if hi > lo else lo + 1e-6
@@ -111,14 +102,12 @@ def diagnostic_panels(model, batch: dict[str, Any]) -> list[dict[str, np.ndarray
         if "depth_geo" in maps:
             tri = _np(masks["triangulation"][b, 0]) > 0.5
             p["disparity_geo"] = colorize_rgb(1.0 / np.maximum(_np(maps["depth_geo"][b, 0]), 1e-6), tri, lo, hi)
-        p["error_photometric"] = _error(photo[b], None)
-        if cgdc is not None:
-            p["error_cgdc"] = _error(cgdc.error[b], cgdc.mask[b])
-        if bsca is not None:
-            p["error_bsca"] = _error(bsca.error[b], bsca.mask[b])
+        p["error_photometric"] = _error(maps["pcg_error"][fid][b], None)
+        for name in ("cgdc", "dpc", "bsca"):
+            if f"error_{name}" in maps:
+                p[f"error_{name}"] = _error(maps[f"error_{name}"][b], masks[name][b])
         if "flow_opt" in maps:
-            fr = maps.get("flow_rigid", rflow)[b].float()
-            imgs = flow_to_image(torch.stack([maps["flow_opt"][b].float(), fr]).cpu())  # one normalisation
+            imgs = flow_to_image(torch.stack([maps["flow_opt"][b], flow_rigid[b]]).float().cpu())  # one normalisation
             p["flow_optical"], p["flow_rigid"] = (i.permute(1, 2, 0).numpy() for i in imgs)
         for name, m in masks.items():
             p[f"mask_{name}"] = _mask(m[b])

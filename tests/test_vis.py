@@ -96,3 +96,63 @@ def test_fast_dev_run_writes_no_images(dm, tmp_path):
     L.Trainer(accelerator="cpu", fast_dev_run=1, default_root_dir=str(tmp_path), enable_progress_bar=False,
               enable_model_summary=False).fit(model, dm)
     assert not list(tmp_path.rglob("*.png"))
+
+
+def test_panels_use_the_objectives_maps_which_match_a_recomputation(dm):
+    """The diagnostics draw the objective's own maps (nothing recomputed in dcpi.vis); those maps
+    equal an independent recomputation from the objective's depth, D^G and flow (1e-6), and
+    asking for them changes no loss value (bit for bit)."""
+    from dcpi import geometry as geo
+    from dcpi.losses.cpg import bsca_loss, cgdc_loss
+    from dcpi.losses.objective import collect_maps
+    from dcpi.losses.photometric import photometric_error
+
+    batch = torch.utils.data.default_collate([dm.val_set[0], dm.val_set[1]])
+    model = _model().eval()
+    with torch.no_grad():
+        plain = model.compute_losses(batch, cpg_on=True, dpc_on=True)
+        with collect_maps():
+            out = model.compute_losses(batch, cpg_on=True, dpc_on=True)
+        ids, cfg = model.frame_ids, model.loss_cfg
+        aug = batch["frames_aug"]
+        T = model.pose_net.pose(aug[:, ids.index(0)], aug[:, ids.index(1)], 1)
+    assert "pcg_warped" not in plain["maps"] and "error_cgdc" not in plain["maps"]  # off by default
+    assert torch.equal(out["loss"], plain["loss"])
+    for k in plain["terms"]:
+        assert torch.equal(out["terms"][k], plain["terms"][k]), k
+    for k in plain["masks"]:
+        assert torch.equal(out["masks"][k], plain["masks"][k]), k
+    maps, masks = out["maps"], out["masks"]
+    target, source, K = batch["frames"][:, ids.index(0)], batch["frames"][:, ids.index(1)], batch["K"]
+    depth = maps["depth"]
+    rflow, rvalid = geo.rigid_flow(depth, K, T)
+    warped, _ = geo.warp(source, rflow)
+    close = dict(atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(maps["pcg_flow_rigid"][1], rflow, **close)
+    torch.testing.assert_close(maps["pcg_warped"][1], warped, **close)
+    torch.testing.assert_close(maps["pcg_error"][1], photometric_error(warped, target, cfg.ssim_alpha), **close)
+    c = cgdc_loss(maps["depth_geo"], depth, masks["triangulation"], cfg.cgdc_outlier)
+    torch.testing.assert_close(maps["error_cgdc"], c.error, **close)
+    assert torch.equal(masks["cgdc"], c.mask)
+    bs = bsca_loss(maps["flow_rigid"], maps["flow_opt"], rvalid, cfg.bsca_outlier)
+    torch.testing.assert_close(maps["flow_rigid"], rflow, **close)
+    torch.testing.assert_close(maps["error_bsca"], bs.error, **close)
+    assert maps["error_dpc"].shape == depth.shape
+    # the panels are drawn from exactly these maps: a changed map changes its panel
+    import dcpi.vis as vis
+
+    seen = {}
+    real = model.compute_losses
+
+    def spy(*a, **kw):
+        r = real(*a, **kw)
+        r["maps"]["pcg_error"][1] = r["maps"]["pcg_error"][1] * 0 + torch.linspace(0, 1, depth.shape[-1])
+        seen["out"] = r
+        return r
+
+    model.compute_losses = spy
+    panels = vis.diagnostic_panels(model, batch)
+    assert "out" in seen
+    ramp = panels[0]["error_photometric"]
+    assert (ramp[:, 0] != ramp[:, -1]).any() and (ramp[0] == ramp[-1]).all()  # the ramp, not the real error
+    assert "error_dpc" in panels[0]

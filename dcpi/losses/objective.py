@@ -21,6 +21,8 @@ records paper vs release vs ours for each.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -162,6 +164,21 @@ def _zero(ref: Tensor) -> Tensor:
     return ref.new_zeros(())
 
 
+_RETURN_MAPS = contextvars.ContextVar("dcpi_objective_return_maps", default=False)
+
+
+@contextlib.contextmanager
+def collect_maps(on: bool = True):
+    """Inside ``with collect_maps():`` :func:`dcpi_objective` returns its per-pixel maps (as with
+    ``return_maps=True``), also when it is called through ``DCPIDepth.compute_losses``: what the
+    diagnostics (:mod:`dcpi.vis`) draw is what the losses saw, with nothing recomputed."""
+    token = _RETURN_MAPS.set(bool(on))
+    try:
+        yield
+    finally:
+        _RETURN_MAPS.reset(token)
+
+
 def dcpi_objective(
     frames: Tensor,
     frame_ids: list[int],
@@ -173,6 +190,7 @@ def dcpi_objective(
     cpg_on: bool = True,
     dpc_on: bool = True,
     pseudo_depth: Tensor | None = None,
+    return_maps: bool | None = None,
 ) -> dict[str, object]:
     """Compute every loss term.
 
@@ -185,27 +203,37 @@ def dcpi_objective(
         flow: F^O_{t->t+1} (B,2,H,W) from the FlowNet (needed when a CPG loss is active).
         cpg_on / dpc_on: the schedule (``cpg_schedule``); a loss is active only if its switch
             in ``cfg`` and the schedule both allow it.
+        return_maps: also return the per-pixel maps of the losses (below); ``None``: as the
+            enclosing :func:`collect_maps` context says (off outside one). The loss values are
+            the same either way (the maps are references to what was computed, detached).
 
     Returns a dict with ``loss`` (total), ``terms`` {name: scalar}, ``masks`` {name: bool map},
-    ``fractions`` {name: valid fraction} and ``maps`` (depth, depth_geo, flow_rigid, ...) for
-    logging.
+    ``fractions`` {name: valid fraction} and ``maps`` (depth, depth_geo, flow_rigid, flow_opt)
+    for logging. With ``return_maps`` ``maps`` also holds, at scale 0 and per source frame id,
+    ``pcg_warped`` {fid: (B,3,H,W)} (the source warped into the target view),
+    ``pcg_flow_rigid`` {fid: (B,2,H,W)} and ``pcg_error`` {fid: (B,1,H,W)} (eq. 2's error,
+    before the out-of-bounds masking), and the per-pixel relative errors ``error_cgdc``,
+    ``error_dpc``, ``error_bsca`` (B,1,H,W) of the active CPG losses (their masks are in
+    ``masks``).
     """
+    if return_maps is None:
+        return_maps = _RETURN_MAPS.get()
     # Every loss runs in float32 even under autocast (the networks' outputs may be fp16/bf16).
     with torch.autocast(frames.device.type, enabled=False):
         return _dcpi_objective_f32(
             frames.float(), frame_ids, {s: d.float() for s, d in disps.items()},
             {k: T.float() for k, T in poses.items()}, K.float(), cfg,
             flow=None if flow is None else flow.float(), cpg_on=cpg_on, dpc_on=dpc_on,
-            pseudo_depth=None if pseudo_depth is None else pseudo_depth.float())
+            pseudo_depth=None if pseudo_depth is None else pseudo_depth.float(), return_maps=return_maps)
 
 
 def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_on=True, dpc_on=True,
-                        pseudo_depth=None):
+                        pseudo_depth=None, return_maps=False):
     H, W = frames.shape[-2:]
     target = frames[:, frame_ids.index(0)]
     sources = {fid: frames[:, i] for i, fid in enumerate(frame_ids) if fid != 0}
     rays = geo.pixel_rays(K, H, W)  # K^{-1} p~, shared by every back-projection of this step
-    terms, masks, maps = _pcg_terms(target, sources, disps, poses, K, cfg, rays)
+    terms, masks, maps = _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps)
     depth0 = maps["depth"]
 
     use_c = cfg.cgdc and cpg_on
@@ -217,7 +245,7 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
             raise ValueError("the CPG stream needs frame id +1 in frame_ids (pair t, t+1)")
         if flow is None:
             raise ValueError("the CPG stream needs the FlowNet's flow F^O_{t->t+1}")
-        _cpg_terms(depth0, poses[1], flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps)
+        _cpg_terms(depth0, poses[1], flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps, return_maps)
 
     terms["normal"] = _zero(target)
     if cfg.normal_weight > 0 and pseudo_depth is not None:
@@ -235,10 +263,11 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
     }
 
 
-def _pcg_terms(target, sources, disps, poses, K, cfg, rays):
+def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
     """PCG stream, eq. (2) + smoothness: every scale's disparity upsampled to full resolution,
     min-reprojection over the source frames with auto-masking. Returns (terms, masks, maps)
-    with ``photometric``, ``smoothness``, the scale-0 ``automask`` and ``depth`` (scale 0).
+    with ``photometric``, ``smoothness``, the scale-0 ``automask`` and ``depth`` (scale 0), and
+    with ``return_maps`` the scale-0 ``pcg_warped``, ``pcg_flow_rigid``, ``pcg_error``.
 
     Shared across scales and sources (same values, less work): the target's SSIM statistics,
     the identity errors' minimum (auto-mask) and the back-projection rays."""
@@ -250,6 +279,9 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays):
     photo = _zero(target)
     smooth = _zero(target)
     masks: dict[str, Tensor] = {}
+    maps: dict[str, object] = {}
+    if return_maps:
+        maps.update(pcg_warped={}, pcg_flow_rigid={}, pcg_error={})
     depth0 = None
     for s in sorted(disps):
         disp = disps[s]
@@ -264,6 +296,9 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays):
             rflow, rvalid = geo.rigid_flow(depth, K, poses[fid], rays=rays)
             warped, inb = geo.warp(src, rflow)
             err = photometric_error(warped, target, cfg.ssim_alpha, stats)
+            if return_maps and s == 0:
+                maps["pcg_warped"][fid], maps["pcg_flow_rigid"][fid] = warped.detach(), rflow.detach()
+                maps["pcg_error"][fid] = err.detach()
             if cfg.mask_out_of_bounds:
                 # out-of-view pixels cannot win the minimum
                 err = torch.where(inb & rvalid, err, torch.full_like(err, 1e3))
@@ -279,12 +314,13 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays):
         img_s = target if full else F.interpolate(target, disp.shape[-2:], mode="area")
         smooth = smooth + cfg.smoothness_weight / (2**s) * edge_aware_smoothness(disp, img_s)
     n = len(disps)
-    return {"photometric": photo / n, "smoothness": smooth / n}, masks, {"depth": depth0}
+    return {"photometric": photo / n, "smoothness": smooth / n}, masks, {"depth": depth0, **maps}
 
 
-def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps):
+def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps, return_maps=False):
     """CPG stream + BSCA on the pair (t, t+1): CGDC (eq. 7), DPC (eq. 15), BSCA (eq. 16), each
-    with the gradient routing of ``cfg``. Fills ``terms``, ``masks`` and ``maps`` in place."""
+    with the gradient routing of ``cfg``. Fills ``terms``, ``masks`` and ``maps`` in place (with
+    ``return_maps`` also each active loss's ``error_<name>``)."""
     H, W = depth0.shape[-2:]
     if use_c:
         D = _route(depth0, "depth", cfg.cgdc_grad)
@@ -297,6 +333,8 @@ def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks,
         masks["triangulation"] = tri_valid
         masks["cgdc"] = r.mask
         maps["depth_geo"] = depth_geo.detach()
+        if return_maps:
+            maps["error_cgdc"] = r.error.detach()
     if use_d:
         D = _route(depth0, "depth", cfg.dpc_grad)
         Td = _route_pose(T, cfg.dpc_grad)
@@ -313,6 +351,8 @@ def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks,
         r = dpc_loss(c_f, c_d, dvalid & rot_valid, cfg.dpc_outlier)
         terms["dpc"] = r.loss
         masks["dpc"] = r.mask
+        if return_maps:
+            maps["error_dpc"] = r.error.detach()
     if use_b:
         D = _route(depth0, "depth", cfg.bsca_grad)
         Tb = _route_pose(T, cfg.bsca_grad)
@@ -322,4 +362,6 @@ def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks,
         terms["bsca"] = r.loss
         masks["bsca"] = r.mask
         maps["flow_rigid"] = frig.detach()
+        if return_maps:
+            maps["error_bsca"] = r.error.detach()
     maps["flow_opt"] = flow.detach()
