@@ -58,3 +58,30 @@ def test_compiled_loss_kernel_equals_the_reference():
             assert not errs, "\n".join(errs)
     finally:
         compile_losses(False)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_hand_written_photometric_backward_equals_autograd_bit_for_bit(seed):
+    """The eager per-pair kernel (forward and hand-written backward) against autograd through
+    ``_ssim_l1``: the same bits, also where the prediction equals the target over a patch (SSIM
+    exactly 1, clamp at its bound: no gradient) and where it is constant."""
+    from dcpi.losses import photometric as ph
+
+    g = torch.Generator().manual_seed(seed)
+    y = torch.rand(2, 3, 20, 36, generator=g)
+    x0 = 0.7 * torch.rand(2, 3, 20, 36, generator=g) + 0.3 * y
+    x0[0, :, :5, :6] = y[0, :, :5, :6]
+    x0[1, :, 8:12, 10:20] = 0.5
+    st = ph.target_stats(y)
+    gout = torch.rand(2, 1, 20, 36, generator=g) * 1e-4
+    grads, outs = [], []
+    for fn in (ph._ssim_l1, ph._photometric_eager):
+        x = x0.clone().requires_grad_(True)
+        out = fn(x, *st, 0.85)
+        out.backward(gout)
+        outs.append(out.detach())
+        grads.append(x.grad)
+    assert torch.equal(outs[0], outs[1])
+    assert torch.equal(grads[0], grads[1])
+    with torch.no_grad():  # the forward-only path (identity errors)
+        assert torch.equal(ph._photometric_eager(x0, *st, 0.85), outs[0])

@@ -9,7 +9,9 @@ Speed (issue 17; the values are unchanged bit for bit, ``tests/test_loss_equalit
 them): the 3x3 mean is a nine-term sum of shifted slices (``box3``, ``avg_pool2d``'s own sum
 order, several times faster on the CPU), and the target's statistics (its padding, ``mu_y``,
 ``sigma_y``) do not depend on the prediction, so the objective computes them once per step
-(:func:`target_stats`) and reuses them for every source frame and scale.
+(:func:`target_stats`) and reuses them for every source frame and scale. The eager per-pair
+kernel (:class:`_PhotometricError`) has a hand-written backward that performs autograd's own
+floating-point operations in autograd's order, with fewer memory passes (same bits, tested).
 """
 from __future__ import annotations
 
@@ -25,30 +27,42 @@ C1 = 0.01**2
 C2 = 0.03**2
 
 
+def _sum9(src: Tensor, out: Tensor) -> Tensor:
+    """``out`` (..., H, W) = the nine shifted (H, W) windows of ``src`` (..., H+2, W+2) summed in
+    raster order, ``((s00 + s01) + s02) + s10 ...``: ``avg_pool2d``'s order (and, on a gradient
+    padded by 2, ``avg_pool2d_backward``'s), written into ``out`` without a first copy."""
+    H, W = out.shape[-2:]
+    torch.add(src[..., :H, :W], src[..., :H, 1:W + 1], out=out)
+    for i in range(3):
+        for j in range(3):
+            if 3 * i + j >= 2:
+                out.add_(src[..., i:i + H, j:j + W])
+    return out
+
+
 def box3(xp: Tensor) -> Tensor:
     """3x3 mean of a padded (..., H+2, W+2) tensor -> (..., H, W): ``avg_pool2d(xp, 3, 1)``,
     bit for bit (the same nine-term sum in the same order, then / 9) and several times faster
     on the CPU, where ``avg_pool2d`` with few channels is slow."""
-    H, W = xp.shape[-2] - 2, xp.shape[-1] - 2
-    out = xp[..., :H, :W].clone()
-    for i in range(3):
-        for j in range(3):
-            if i or j:
-                out.add_(xp[..., i:i + H, j:j + W])
-    return out.div_(9.0)
+    return _sum9(xp, xp.new_empty((*xp.shape[:-2], xp.shape[-2] - 2, xp.shape[-1] - 2))).div_(9.0)
 
 
 def _box3_adjoint(g: Tensor) -> Tensor:
     """Adjoint of :func:`box3`, (..., H, W) -> (..., H+2, W+2): ``avg_pool2d_backward``'s sum
     (each input pixel gathers ``g / 9`` of its nine outputs in raster order)."""
-    gp = F.pad(g / 9.0, (2, 2, 2, 2))
-    H, W = gp.shape[-2] - 2, gp.shape[-1] - 2
-    out = gp[..., :H, :W].clone()  # = 0 + first term
-    for i in range(3):
-        for j in range(3):
-            if i or j:
-                out.add_(gp[..., i:i + H, j:j + W])
-    return out
+    return _sum9(_pad2_div9(g), g.new_empty((*g.shape[:-2], g.shape[-2] + 2, g.shape[-1] + 2)))
+
+
+def _pad2_div9(g: Tensor, div: float = 9.0) -> Tensor:
+    """``F.pad(g / div, (2, 2, 2, 2))`` with the quotient written into the zero frame directly."""
+    H, W = g.shape[-2:]
+    gp = g.new_empty((*g.shape[:-2], H + 4, W + 4))
+    gp[..., :2, :].zero_()
+    gp[..., H + 2:, :].zero_()
+    gp[..., 2:H + 2, :2].zero_()
+    gp[..., 2:H + 2, W + 2:].zero_()
+    torch.div(g, div, out=gp[..., 2:H + 2, 2:W + 2])
+    return gp
 
 
 class _Box3(torch.autograd.Function):
@@ -96,6 +110,118 @@ def _ssim_l1(x: Tensor, y: Tensor, yp: Tensor, mu: Tensor, mu2: Tensor, sigma: T
     l1 = (x - y).abs().mean(1, keepdim=True)
     ssim = _ssim(x, TargetStats(y, yp, mu, mu2, sigma))
     return alpha * ssim.mean(1, keepdim=True) + (1 - alpha) * l1
+
+
+def _clamp_grad_is_inclusive() -> bool:
+    """Whether this torch's ``clamp`` backward passes the gradient at ``min`` and ``max`` themselves
+    (older releases) or not (torch 2.14: ``(x > min) & (x < max)``); the hand-written backward
+    below must make the same choice to stay equal to autograd's."""
+    x = torch.tensor([0.0, 1.0], requires_grad=True)
+    torch.clamp(x, 0, 1).sum().backward()
+    return bool(x.grad.all())
+
+
+_CLAMP_INCLUSIVE = _clamp_grad_is_inclusive()
+
+
+def _photometric_forward(x: Tensor, y: Tensor, yp: Tensor, mu_y: Tensor, mu2: Tensor, sigma_y: Tensor,
+                         alpha: float, keep: bool):
+    """:func:`_ssim_l1`'s forward, value for value (same operations, same order, so the same
+    bits), with fewer memory passes: ``mu_x ** 2`` once, ``2 mu_x mu_y`` from ``mu_x mu_y``
+    (doubling is exact), in-place updates, no pad/clone copies in the 3x3 sums. Returns the
+    (B,1,H,W) error and, with ``keep``, what :class:`_PhotometricError`'s backward needs."""
+    t1 = x - y
+    l1 = t1.abs().mean(1, keepdim=True)
+    xp = _pad(x)
+    mu_x = box3(xp)
+    buf = xp * xp
+    sigma_x = box3(buf)
+    torch.mul(xp, yp, out=buf)
+    sigma_xy = box3(buf)
+    del buf
+    p = mu_x * mu_x  # mu_x ** 2 (pow 2 is x * x, bit for bit)
+    sigma_x.sub_(p)
+    p2 = mu_x * mu_y
+    sigma_xy.sub_(p2)
+    A = p2.mul_(2).add_(C1)  # (2 mu_x) mu_y == 2 (mu_x mu_y): scaling by 2 is exact
+    Bn = sigma_xy.mul_(2).add_(C2)
+    n = A * Bn
+    Cd = p.add_(mu2).add_(C1)
+    Dd = sigma_x.add_(sigma_y).add_(C2)
+    d = Cd * Dd
+    qq = n.div_(d)
+    s0 = torch.rsub(qq, 1).div_(2)
+    mask = None
+    if keep:  # where clamp's backward passes the gradient
+        mask = ((s0 >= 0).logical_and_(s0 <= 1) if _CLAMP_INCLUSIVE else (s0 > 0).logical_and_(s0 < 1))
+    out = s0.clamp_(0, 1).mean(1, keepdim=True).mul_(alpha).add_(l1.mul_(1 - alpha))
+    return out, ((t1, xp, mu_x, A, Bn, Cd, Dd, d, qq, mask) if keep else None)
+
+
+class _PhotometricError(torch.autograd.Function):
+    """Eq. (2) of a prediction against a target given by its :class:`TargetStats`, with a
+    hand-written backward.
+
+    Hand-written because autograd's backward of :func:`_ssim_l1` makes some eighty memory passes
+    (expanded channel means, the clamp's three-op mask, ``n / d`` recomputed, ``2 mu_x`` built
+    twice by ``pow``'s backward, padded copies in every 3x3 adjoint); this one computes the same
+    floating-point operations on every element, in autograd's order (including the order in which
+    the four uses of ``mu_x`` and of the padded input add up), so the gradient is the same bit for
+    bit (``tests/test_loss_equality.py``; ``tests/test_speed_opts.py`` compares it with autograd),
+    with fewer passes: the scalar chain on the (B,1,H,W) gradient before it is broadcast, the
+    clamp's mask saved by the forward, ``n / d`` reused, negations folded into subtractions,
+    ``2 x`` scalings moved where they are exact."""
+
+    @staticmethod
+    def forward(ctx, x, y, yp, mu_y, mu2, sigma_y, alpha):
+        out, saved = _photometric_forward(x, y, yp, mu_y, mu2, sigma_y, alpha, keep=True)
+        ctx.save_for_backward(yp, mu_y, *saved)
+        ctx.alpha = alpha
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        yp, mu_y, t1, xp, mu_x, A, Bn, Cd, Dd, d, qq, mask = ctx.saved_tensors
+        alpha = ctx.alpha
+        # out = alpha mean_c(clamp(s0)) + (1 - alpha) mean_c(|t1|), s0 = (1 - n/d) / 2:
+        # autograd's g * alpha, expand / 3, where(mask), / 2, negation, in that order, on (B,1,H,W)
+        g_r = torch.where(mask, (g * alpha).div_(3).div_(2), 0.0)  # = -dL/d(n/d)
+        u = g_r / d  # = -dL/dn  (autograd: (-g_r) / d)
+        g_d = torch.div(qq, d).mul_(g_r)  # dL/dd = -(-g_r) ((n/d)/d)
+        a = u * A  # = -dL/dBn
+        b = u.mul_(Bn)  # = -dL/dA
+        g_Cd = g_d * Dd
+        g_Dd = g_d.mul_(Cd)  # = dL/dsigma_x = dL/d(box3(xp xp))
+        m2 = mu_x * 2  # pow's backward: g * (2 mu_x)
+        two_mu_y = mu_y * 2
+        # dL/dmu_x: the contributions of 2 mu_x mu_y (q1), mu_x ** 2 in d (p3), mu_x mu_y in
+        # sigma_xy (p2) and mu_x ** 2 in sigma_x (p1), summed in autograd's order ((q1 + p3) + p2) + p1
+        g_mu = g_Cd.mul_(m2)
+        tmp = b.mul_(two_mu_y)
+        g_mu.sub_(tmp)
+        torch.mul(a, two_mu_y, out=tmp)
+        g_mu.add_(tmp)
+        torch.mul(g_Dd, m2, out=tmp)
+        g_mu.sub_(tmp)
+        del tmp, m2, two_mu_y
+        G0 = _box3_adjoint(g_mu)
+        G1 = _box3_adjoint(g_Dd)
+        G2 = _sum9(_pad2_div9(a, -4.5), xp.new_empty(xp.shape))  # adjoint of dL/dbxy = -2a: -2a / 9 == a / -4.5
+        # dL/dxp: ((xp yp's + xp xp's first) + xp xp's second) + mu_x's, autograd's order
+        gxp = G2.mul_(yp)
+        tmp = G1.mul_(xp)
+        gxp.add_(tmp).add_(tmp).add_(G0)
+        gx = torch.ops.aten.reflection_pad2d_backward(gxp, t1, [1, 1, 1, 1])
+        gx.add_((g * (1 - alpha)).div_(3).mul(t1.sgn()))
+        return gx, None, None, None, None, None, None
+
+
+def _photometric_eager(x: Tensor, y: Tensor, yp: Tensor, mu: Tensor, mu2: Tensor, sigma: Tensor, alpha: float) -> Tensor:
+    """:func:`_ssim_l1` without autograd's graph: the hand-written Function when ``x`` needs a
+    gradient, the lean forward otherwise (the identity errors of the auto-mask)."""
+    if x.requires_grad and torch.is_grad_enabled():
+        return _PhotometricError.apply(x, y, yp, mu, mu2, sigma, alpha)
+    return _photometric_forward(x, y, yp, mu, mu2, sigma, alpha, keep=False)[0]
 
 
 #: ``_ssim_l1`` compiled by ``set_compiled`` (None: eager)
@@ -149,7 +275,7 @@ def photometric_error(pred: Tensor, target: Tensor, alpha: float = 0.85,
         l1 = (pred - target).abs().mean(1, keepdim=True)
         return alpha * ssim_dissimilarity(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
     st = target_stats(target) if stats is None else stats
-    return (_COMPILED or _ssim_l1)(pred, *st, alpha)
+    return (_COMPILED or _photometric_eager)(pred, *st, alpha)
 
 
 def min_reprojection_loss(
