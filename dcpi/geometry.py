@@ -197,12 +197,50 @@ def project(points: Tensor, K: Tensor, min_depth: float = 1e-3) -> tuple[Tensor,
     result and its gradient stay finite (their value is meaningless and masked).
     """
     points, K = _f32(points), _f32(K)
+    if K.requires_grad and torch.is_grad_enabled():
+        return _project_ops(points, K, min_depth)[:2]
+    if points.requires_grad and torch.is_grad_enabled():
+        return _Project.apply(points, K, min_depth)
+    with torch.no_grad():
+        return _project_ops(points, K, min_depth)[:2]
+
+
+def _project_ops(points: Tensor, K: Tensor, min_depth: float) -> tuple[Tensor, Tensor, Tensor]:
     B, _, H, W = points.shape
     x = (K @ points.reshape(B, 3, -1)).reshape(B, 3, H, W)
     z = x[:, 2:3]
     valid = z > min_depth
-    z_safe = torch.where(valid, z, torch.full_like(z, min_depth))
-    return x[:, :2] / z_safe, valid
+    z_safe = torch.where(valid, z, min_depth)
+    return x[:, :2] / z_safe, valid, z_safe
+
+
+class _Project(torch.autograd.Function):
+    """:func:`project` for points that need a gradient and a constant ``K``, with a hand-written
+    backward.
+
+    Hand-written because autograd's backward of the slices ``x[:, :2]`` and ``x[:, 2:3]`` builds
+    two zero-filled (B,3,H,W) tensors and adds them, and the division's backward recomputes
+    ``x01 / z`` and negates a full tensor; this one computes the same floating-point operations
+    per element (``g / z``; ``-g ((x01 / z) / z)`` summed over the two channels, the negation moved
+    after the sum, where it is exact; ``where(valid, ., 0)``; ``K^T`` times it by the same ``bmm``
+    call as autograd's), so the gradient is the same bit for bit (``tests/test_loss_equality.py``)."""
+
+    @staticmethod
+    def forward(ctx, points, K, min_depth):
+        pix, valid, z_safe = _project_ops(points, K, min_depth)
+        ctx.mark_non_differentiable(valid)
+        ctx.save_for_backward(K, pix, z_safe, valid)
+        return pix, valid
+
+    @staticmethod
+    def backward(ctx, g, _g_valid):
+        K, pix, z_safe, valid = ctx.saved_tensors
+        B, _, H, W = pix.shape
+        gx = pix.new_empty((B, 3, H, W))
+        torch.div(g, z_safe, out=gx[:, :2])
+        q = torch.div(pix, z_safe).mul_(g).sum(1, keepdim=True)  # = -(dL/dz_safe)
+        torch.where(valid, q.neg_(), q.new_zeros(()), out=gx[:, 2:3])
+        return K.transpose(1, 2).bmm(gx.reshape(B, 3, -1)).reshape(B, 3, H, W), None, None
 
 
 @_no_autocast
@@ -261,6 +299,60 @@ def derotate_flow(flow: Tensor, K: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
     return x[:, :2] / z_safe - pix, valid
 
 
+def _clamp_grad_is_inclusive() -> bool:
+    """Whether this torch's ``clamp`` backward passes the gradient at the bounds themselves (older
+    releases) or not (torch 2.14: ``(x > min) & (x < max)``); the hand-written backwards
+    (:class:`_SampleGrid`, the photometric kernel's) follow it to stay equal to autograd's."""
+    x = torch.tensor([0.0, 1.0], requires_grad=True)
+    torch.clamp(x, 0, 1).sum().backward()
+    return bool(x.grad.all())
+
+
+CLAMP_GRAD_INCLUSIVE = _clamp_grad_is_inclusive()
+
+
+def _sample_grid(p: Tensor, keep: bool = False) -> tuple[Tensor, Tensor | None]:
+    """``grid_sample``'s grid (B,H,W,2) for pixel positions ``p`` (B,2,H,W):
+    ``nan_to_num(stack([clamp(2 u / (W-1) - 1, -2, 2), (same for v)], -1), nan=-2)``, the same
+    operations written into the grid in place (no stack copy). With ``keep`` also the mask where
+    the clamp's backward passes the gradient."""
+    B, _, H, W = p.shape
+    grid = p.new_empty((B, H, W, 2))
+    for c, n in ((0, W), (1, H)):
+        g = grid[..., c]
+        torch.mul(p[:, c], 2.0, out=g)
+        g.div_(max(n - 1, 1)).sub_(1.0)
+    mask = None
+    if keep:
+        mask = (grid >= -2.0).logical_and_(grid <= 2.0) if CLAMP_GRAD_INCLUSIVE else (grid > -2.0).logical_and_(grid < 2.0)
+    return grid.clamp_(-2.0, 2.0).nan_to_num_(nan=-2.0), mask
+
+
+class _SampleGrid(torch.autograd.Function):
+    """:func:`_sample_grid` with a hand-written backward.
+
+    Hand-written because autograd's backward of ``stack`` + ``nan_to_num`` + two ``select`` calls
+    builds zero-filled tensors, an ``isfinite`` mask and their sum; per element the gradient is
+    ``where(mask, g, 0) / (n - 1) * 2`` (``nan_to_num``'s ``g * isfinite`` is ``g`` itself wherever
+    the clamp's mask passes it), the same operations in the same order, so the same bits."""
+
+    @staticmethod
+    def forward(ctx, p):
+        grid, mask = _sample_grid(p, keep=True)
+        ctx.save_for_backward(mask)
+        return grid
+
+    @staticmethod
+    def backward(ctx, g):
+        (mask,) = ctx.saved_tensors
+        gm = torch.where(mask, g, 0.0)
+        B, H, W, _ = gm.shape
+        gp = gm.new_empty((B, 2, H, W))
+        for c, n in ((0, W), (1, H)):
+            torch.div(gm[..., c], max(n - 1, 1), out=gp[:, c]).mul_(2.0)
+        return gp
+
+
 @_no_autocast
 def warp(image: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     """Sample ``image`` (B,C,H,W) at ``p + flow(p)``: returns (warped, in_bounds (B,1,H,W)).
@@ -277,10 +369,10 @@ def warp(image: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     u, v = p[:, 0], p[:, 1]
     # Keep the sampling coordinates finite and bounded for grid_sample; out-of-range pixels are
     # flagged by in_bounds anyway.
-    un = (2.0 * u / max(W - 1, 1) - 1.0).clamp(-2.0, 2.0)
-    vn = (2.0 * v / max(H - 1, 1) - 1.0).clamp(-2.0, 2.0)
-    grid = torch.stack([un, vn], -1)
-    grid = torch.nan_to_num(grid, nan=-2.0)
+    if p.requires_grad and torch.is_grad_enabled():
+        grid = _SampleGrid.apply(p)
+    else:
+        grid = _sample_grid(p)[0]
     out = F.grid_sample(_f32(image), grid, mode="bilinear", padding_mode="border", align_corners=True)
     inb = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
     return out, inb.unsqueeze(1)

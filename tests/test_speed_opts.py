@@ -85,3 +85,57 @@ def test_hand_written_photometric_backward_equals_autograd_bit_for_bit(seed):
     assert torch.equal(grads[0], grads[1])
     with torch.no_grad():  # the forward-only path (identity errors)
         assert torch.equal(ph._photometric_eager(x0, *st, 0.85), outs[0])
+
+
+def _warp_grid_reference(p):
+    """geometry.warp's grid as it was written before the hand-written backward (autograd)."""
+    H, W = p.shape[-2:]
+    un = (2.0 * p[:, 0] / max(W - 1, 1) - 1.0).clamp(-2.0, 2.0)
+    vn = (2.0 * p[:, 1] / max(H - 1, 1) - 1.0).clamp(-2.0, 2.0)
+    return torch.nan_to_num(torch.stack([un, vn], -1), nan=-2.0)
+
+
+def _project_reference(points, K, min_depth=1e-3):
+    B, _, H, W = points.shape
+    x = (K @ points.reshape(B, 3, -1)).reshape(B, 3, H, W)
+    z = x[:, 2:3]
+    valid = z > min_depth
+    z_safe = torch.where(valid, z, torch.full_like(z, min_depth))
+    return x[:, :2] / z_safe, valid
+
+
+def test_hand_written_geometry_backwards_equal_autograd_bit_for_bit():
+    """geometry's sampling grid and projection (hand-written backwards) against the autograd
+    formulation, including NaN, infinite, out-of-range and exactly-on-the-clamp positions and
+    points behind the camera."""
+    from dcpi import geometry as geo
+
+    g = torch.Generator().manual_seed(3)
+    H, W = 12, 21
+    p0 = torch.rand(2, 2, H, W, generator=g) * torch.tensor([W * 1.6, H * 1.6]).reshape(1, 2, 1, 1) - 4
+    p0[0, 0, 0, :4] = torch.tensor([float("nan"), float("inf"), -float("inf"), 1e30])
+    p0[1, 0, 3, 3] = 1.5 * (W - 1)  # 2 u / (W-1) - 1 == 2: exactly on the clamp's bound
+    p0[1, 1, 4, 4] = -0.5 * (H - 1)  # exactly -2
+    gg = torch.rand(2, H, W, 2, generator=g)
+    res = []
+    for fn in (_warp_grid_reference, geo._SampleGrid.apply):
+        p = p0.clone().requires_grad_(True)
+        out = fn(p)
+        out.backward(gg)
+        res.append((out.detach(), p.grad))
+    assert torch.equal(res[0][0], res[1][0]) and torch.equal(res[0][1], res[1][1])
+    assert torch.equal(geo._sample_grid(p0)[0], res[0][0])
+
+    pts0 = torch.randn(2, 3, H, W, generator=g)
+    pts0[:, 2] += 1.0  # most in front of the camera, some behind or at z = 0
+    pts0[0, 2, 0, 0] = 0.0
+    K = torch.tensor([[20.0, 0, 10.2], [0, 18.0, 6.1], [0, 0, 1]]).expand(2, 3, 3).clone()
+    gp = torch.randn(2, 2, H, W, generator=g)
+    res = []
+    for fn in (_project_reference, geo.project):
+        pts = pts0.clone().requires_grad_(True)
+        pix, valid = fn(pts, K)
+        pix.backward(gp)
+        res.append((pix.detach(), valid, pts.grad))
+    for a, b in zip(*res):
+        assert torch.equal(a, b)

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from dcpi.geometry import CLAMP_GRAD_INCLUSIVE
 from dcpi.losses.common import masked_mean
 
 C1 = 0.01**2
@@ -112,18 +113,6 @@ def _ssim_l1(x: Tensor, y: Tensor, yp: Tensor, mu: Tensor, mu2: Tensor, sigma: T
     return alpha * ssim.mean(1, keepdim=True) + (1 - alpha) * l1
 
 
-def _clamp_grad_is_inclusive() -> bool:
-    """Whether this torch's ``clamp`` backward passes the gradient at ``min`` and ``max`` themselves
-    (older releases) or not (torch 2.14: ``(x > min) & (x < max)``); the hand-written backward
-    below must make the same choice to stay equal to autograd's."""
-    x = torch.tensor([0.0, 1.0], requires_grad=True)
-    torch.clamp(x, 0, 1).sum().backward()
-    return bool(x.grad.all())
-
-
-_CLAMP_INCLUSIVE = _clamp_grad_is_inclusive()
-
-
 def _photometric_forward(x: Tensor, y: Tensor, yp: Tensor, mu_y: Tensor, mu2: Tensor, sigma_y: Tensor,
                          alpha: float, keep: bool):
     """:func:`_ssim_l1`'s forward, value for value (same operations, same order, so the same
@@ -153,7 +142,7 @@ def _photometric_forward(x: Tensor, y: Tensor, yp: Tensor, mu_y: Tensor, mu2: Te
     s0 = torch.rsub(qq, 1).div_(2)
     mask = None
     if keep:  # where clamp's backward passes the gradient
-        mask = ((s0 >= 0).logical_and_(s0 <= 1) if _CLAMP_INCLUSIVE else (s0 > 0).logical_and_(s0 < 1))
+        mask = ((s0 >= 0).logical_and_(s0 <= 1) if CLAMP_GRAD_INCLUSIVE else (s0 > 0).logical_and_(s0 < 1))
     out = s0.clamp_(0, 1).mean(1, keepdim=True).mul_(alpha).add_(l1.mul_(1 - alpha))
     return out, ((t1, xp, mu_x, A, Bn, Cd, Dd, d, qq, mask) if keep else None)
 
