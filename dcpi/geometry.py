@@ -314,18 +314,18 @@ CLAMP_GRAD_INCLUSIVE = _clamp_grad_is_inclusive()
 def _sample_grid(p: Tensor, keep: bool = False) -> tuple[Tensor, Tensor | None]:
     """``grid_sample``'s grid (B,H,W,2) for pixel positions ``p`` (B,2,H,W):
     ``nan_to_num(stack([clamp(2 u / (W-1) - 1, -2, 2), (same for v)], -1), nan=-2)``, the same
-    operations written into the grid in place (no stack copy). With ``keep`` also the mask where
-    the clamp's backward passes the gradient."""
+    operations on a (B,2,H,W) tensor, in place, returned as its (B,H,W,2) permuted view (no stack
+    copy; ``grid_sample`` reads any strides and gives the same bits). With ``keep`` also the
+    (B,2,H,W) mask where the clamp's backward passes the gradient."""
     B, _, H, W = p.shape
-    grid = p.new_empty((B, H, W, 2))
-    for c, n in ((0, W), (1, H)):
-        g = grid[..., c]
-        torch.mul(p[:, c], 2.0, out=g)
-        g.div_(max(n - 1, 1)).sub_(1.0)
+    q = torch.mul(p, 2.0)
+    q[:, 0].div_(max(W - 1, 1))
+    q[:, 1].div_(max(H - 1, 1))
+    q.sub_(1.0)
     mask = None
     if keep:
-        mask = (grid >= -2.0).logical_and_(grid <= 2.0) if CLAMP_GRAD_INCLUSIVE else (grid > -2.0).logical_and_(grid < 2.0)
-    return grid.clamp_(-2.0, 2.0).nan_to_num_(nan=-2.0), mask
+        mask = (q >= -2.0).logical_and_(q <= 2.0) if CLAMP_GRAD_INCLUSIVE else (q > -2.0).logical_and_(q < 2.0)
+    return q.clamp_(-2.0, 2.0).nan_to_num_(nan=-2.0).permute(0, 2, 3, 1), mask
 
 
 class _SampleGrid(torch.autograd.Function):
@@ -345,11 +345,10 @@ class _SampleGrid(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         (mask,) = ctx.saved_tensors
-        gm = torch.where(mask, g, 0.0)
-        B, H, W, _ = gm.shape
-        gp = gm.new_empty((B, 2, H, W))
-        for c, n in ((0, W), (1, H)):
-            torch.div(gm[..., c], max(n - 1, 1), out=gp[:, c]).mul_(2.0)
+        gp = torch.where(mask, g.permute(0, 3, 1, 2), 0.0)
+        H, W = gp.shape[-2:]
+        gp[:, 0].div_(max(W - 1, 1)).mul_(2.0)
+        gp[:, 1].div_(max(H - 1, 1)).mul_(2.0)
         return gp
 
 

@@ -9,7 +9,7 @@ def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
     """Mean of ``x`` over pixels where ``mask`` is True; exactly 0 (with a zero, finite
     gradient) when no pixel is valid. ``mask`` broadcasts against ``x``."""
     mask = mask.expand_as(x)
-    x = torch.where(mask, x, torch.zeros_like(x))
+    x = torch.where(mask, x, 0.0)  # a scalar, not a zero-filled tensor: the same values
     return x.sum() / mask.sum().clamp_min(1).to(x.dtype)
 
 

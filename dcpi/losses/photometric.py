@@ -193,15 +193,18 @@ class _PhotometricError(torch.autograd.Function):
         torch.mul(g_Dd, m2, out=tmp)
         g_mu.sub_(tmp)
         del tmp, m2, two_mu_y
-        G0 = _box3_adjoint(g_mu)
-        G1 = _box3_adjoint(g_Dd)
-        G2 = _sum9(_pad2_div9(a, -4.5), xp.new_empty(xp.shape))  # adjoint of dL/dbxy = -2a: -2a / 9 == a / -4.5
+        # the three 3x3 adjoints share one zero-framed buffer (the interior is rewritten each time)
+        gp = _pad2_div9(a, -4.5)  # dL/dbxy = -2a: -2a / 9 == a / -4.5
+        gxp = _sum9(gp, xp.new_empty(xp.shape)).mul_(yp)
+        torch.div(g_Dd, 9.0, out=gp[..., 2:-2, 2:-2])
+        tmp = _sum9(gp, xp.new_empty(xp.shape)).mul_(xp)
         # dL/dxp: ((xp yp's + xp xp's first) + xp xp's second) + mu_x's, autograd's order
-        gxp = G2.mul_(yp)
-        tmp = G1.mul_(xp)
-        gxp.add_(tmp).add_(tmp).add_(G0)
+        gxp.add_(tmp).add_(tmp)
+        torch.div(g_mu, 9.0, out=gp[..., 2:-2, 2:-2])
+        gxp.add_(_sum9(gp, tmp))
+        del gp, tmp
         gx = torch.ops.aten.reflection_pad2d_backward(gxp, t1, [1, 1, 1, 1])
-        gx.add_((g * (1 - alpha)).div_(3).mul(t1.sgn()))
+        gx.add_(t1.sgn().mul_((g * (1 - alpha)).div_(3)))
         return gx, None, None, None, None, None, None
 
 
