@@ -10,14 +10,18 @@ so that a drift of the machine's speed affects all alike and the ratios compare 
   and the same AdamW step;
 * ``full``: a full DCPI step (PCG + CGDC + DPC + BSCA, FlowNet = OpenCV DIS + refiner);
 * ``noflow``: the same full step with the FlowNet's output precomputed (the flow net left out);
-* ``nets_flow``: the networks-only step with the FlowNet (its refiner) in it too.
+* ``nets_flow``: the networks-only step with the FlowNet (its refiner) in it too;
+* ``pcg_compiled`` (``--compiled``): the PCG step with the opt-in compiled loss kernel
+  (``dcpi.models.compile.compile_losses``: the per-pair SSIM + L1 through ``torch.compile``), the
+  networks eager as in every other column, so ``PCG (compiled loss) / networks-only`` compares
+  like with like. Printed in a table of its own; the first (warm-up) rounds compile.
 
 It prints ``PCG / networks-only`` (issue 17's goal: <= 1.10 for ResNet18 at B=2, 96x320 and
 192x640) and ``full / (networks + flow)``, then the inference ms/frame of each backbone, eager
 (``torch.inference_mode``) and ONNX Runtime.
 
     python benchmarks/speed.py --backbones resnet18 --sizes 96x320 192x640 [--batch 2 --iters 15
-                               --no-inference --out benchmarks/results/speed_run.md]
+                               --compiled --no-inference --out benchmarks/results/speed_run.md]
 
 Times are medians over ``--iters`` rounds after 2 warm-up rounds.
 """
@@ -33,6 +37,7 @@ import torch
 from torch import nn
 
 from dcpi.models import PoseNet, create_depth_net, create_flow_net, list_depth_nets
+from dcpi.models.compile import compile_losses
 from dcpi.module import DCPIDepth
 
 
@@ -85,16 +90,27 @@ def build_model(backbone: str, seed: int = 0) -> DCPIDepth:
     return model.train()
 
 
-def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module):
-    """A training step as Lightning runs it: compute_losses, backward, AdamW."""
+def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module, compiled_losses: bool | None = None):
+    """A training step as Lightning runs it: compute_losses, backward, AdamW. ``compiled_losses``
+    True / False: this step runs with / without the compiled loss kernel, whatever the other steps
+    of the round use (None: as set globally)."""
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
 
     def run():
         model.flow_net = flow_net
-        out = model.compute_losses(batch, cpg_on=cpg, dpc_on=cpg)
-        opt.zero_grad(set_to_none=True)
-        out["loss"].backward()
-        opt.step()
+        if compiled_losses is not None:
+            from dcpi.losses import photometric
+
+            before = photometric._COMPILED
+            compile_losses(compiled_losses)
+        try:
+            out = model.compute_losses(batch, cpg_on=cpg, dpc_on=cpg)
+            opt.zero_grad(set_to_none=True)
+            out["loss"].backward()
+            opt.step()
+        finally:
+            if compiled_losses is not None:
+                photometric._COMPILED = before
 
     return run
 
@@ -121,7 +137,7 @@ def networks_only_fn(model: DCPIDepth, batch: dict, with_flow: bool = False):
     return run
 
 
-def time_training(backbone: str, B: int, H: int, W: int, iters: int) -> dict:
+def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: bool = False) -> dict:
     batch = make_batch(B, H, W)
     model = build_model(backbone)
     flow_net = model.flow_net
@@ -130,6 +146,8 @@ def time_training(backbone: str, B: int, H: int, W: int, iters: int) -> dict:
     fns = {"pcg": step_fn(model, batch, False, flow_net), "nets": networks_only_fn(model, batch),
            "full": step_fn(model, batch, True, flow_net), "noflow": step_fn(model, batch, True, cached),
            "nets_flow": networks_only_fn(model, batch, with_flow=True)}
+    if compiled:
+        fns["pcg_compiled"] = step_fn(model, batch, False, flow_net, compiled_losses=True)
     t = _interleaved(fns, iters)
     model.flow_net = flow_net
     return t
@@ -221,14 +239,16 @@ def main(argv=None) -> int:
                     help="cpu: process CPU time, steadier than wall time on a busy machine; only with --threads 1 "
                          "(with more threads it counts their spinning)")
     ap.add_argument("--compile-losses", action="store_true",
-                    help="compile the photometric kernel (dcpi.models.compile.compile_losses; warm-up compiles)")
+                    help="compile the photometric kernel (dcpi.models.compile.compile_losses; warm-up compiles) "
+                         "for every step of the run")
+    ap.add_argument("--compiled", action="store_true",
+                    help="also time the PCG step with the compiled loss kernel (networks eager), interleaved with "
+                         "the others, in a table of its own")
     ap.add_argument("--predict", type=Path, default=None, metavar="DIR",
                     help="also time predict on this folder of images (frames/s, eager and ONNX Runtime)")
     ap.add_argument("--predict-batch", type=int, default=8)
     args = ap.parse_args(argv)
     if args.compile_losses:
-        from dcpi.models.compile import compile_losses
-
         compile_losses()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -244,12 +264,20 @@ def main(argv=None) -> int:
     rows, inf_rows = [], []
     for name in args.backbones:
         for H, W in sizes:
-            t = time_training(name, B, H, W, args.iters)
+            try:
+                t = time_training(name, B, H, W, args.iters, compiled=args.compiled)
+            except Exception as e:  # no C++ compiler for inductor, say: report, time the rest
+                if not args.compiled:
+                    raise
+                print(f"[{name} {H}x{W}] compiled loss kernel: {type(e).__name__}: {e}", flush=True)
+                t = time_training(name, B, H, W, args.iters)
             rows.append((name, f"{H}x{W}", t))
             print(f"[{name} {H}x{W}] pcg {t['pcg']*1e3:.0f} ms, networks-only {t['nets']*1e3:.0f} ms "
                   f"(PCG / networks {t['pcg']/t['nets']:.3f}); full {t['full']*1e3:.0f} ms, full w/o flow net "
                   f"{t['noflow']*1e3:.0f} ms, networks+flow {t['nets_flow']*1e3:.0f} ms "
-                  f"(full / (networks+flow) {t['full']/t['nets_flow']:.3f})", flush=True)
+                  f"(full / (networks+flow) {t['full']/t['nets_flow']:.3f})"
+                  + (f"; PCG with the compiled loss kernel {t['pcg_compiled']*1e3:.0f} ms (/ networks "
+                     f"{t['pcg_compiled']/t['nets']:.3f})" if "pcg_compiled" in t else ""), flush=True)
             if not args.no_inference:
                 inf_rows.append((name, f"{H}x{W}", *time_inference(name, H, W, args.iters * 2)))
     lines = ["", "| backbone | size | PCG step ms | networks-only ms | PCG / networks-only | full step ms | "
@@ -259,6 +287,16 @@ def main(argv=None) -> int:
         lines.append(f"| {name} | {size} | {t['pcg']*1e3:.0f} | {t['nets']*1e3:.0f} | {t['pcg']/t['nets']:.3f} | "
                      f"{t['full']*1e3:.0f} | {t['noflow']*1e3:.0f} | {t['nets_flow']*1e3:.0f} | "
                      f"{t['full']/t['nets_flow']:.3f} |")
+    if args.compiled:
+        lines += ["", "PCG step with the opt-in compiled loss kernel (`compile_losses`; the networks eager in both "
+                  "PCG columns and in the floor), same interleaved rounds:", "",
+                  "| backbone | size | PCG step ms (eager loss) | PCG step ms (compiled loss kernel) | networks-only ms | "
+                  "PCG / networks-only | PCG (compiled loss) / networks-only |", "|---|---|---|---|---|---|---|"]
+        nan = float("nan")
+        for name, size, t in rows:
+            tc = t.get("pcg_compiled", nan)
+            lines.append(f"| {name} | {size} | {t['pcg']*1e3:.0f} | {tc*1e3:.0f} | {t['nets']*1e3:.0f} | "
+                         f"{t['pcg']/t['nets']:.3f} | {tc/t['nets']:.3f} |")
     if inf_rows:
         lines += ["", "| inference (batch 1) | backbone | eager ms/frame | ONNX Runtime ms/frame | ORT / eager |",
                   "|---|---|---|---|---|"]

@@ -218,6 +218,9 @@ def _photometric_eager(x: Tensor, y: Tensor, yp: Tensor, mu: Tensor, mu2: Tensor
 
 #: ``_ssim_l1`` compiled by ``set_compiled`` (None: eager)
 _COMPILED = None
+#: the compiled kernel of the last ``set_compiled(True, **kwargs)``, kept so that switching back
+#: and forth (``benchmarks/speed.py`` interleaves eager and compiled steps) does not recompile
+_COMPILED_CACHE: dict = {}
 
 
 def set_compiled(enabled: bool = True, **compile_kwargs) -> None:
@@ -226,7 +229,14 @@ def set_compiled(enabled: bool = True, **compile_kwargs) -> None:
     CPU). Its forward values are the eager ones bit for bit (the same operations in the same
     order; ``tests/test_speed_opts.py``); gradients agree to float32 rounding."""
     global _COMPILED
-    _COMPILED = torch.compile(_ssim_l1, **{"dynamic": False, **compile_kwargs}) if enabled else None
+    if not enabled:
+        _COMPILED = None
+        return
+    kwargs = {"dynamic": False, **compile_kwargs}
+    key = repr(sorted(kwargs.items()))
+    if key not in _COMPILED_CACHE:
+        _COMPILED_CACHE[key] = torch.compile(_ssim_l1, **kwargs)
+    _COMPILED = _COMPILED_CACHE[key]
 
 
 def _ssim(x: Tensor, st: TargetStats) -> Tensor:
