@@ -18,7 +18,7 @@ from torch import Tensor, nn
 #: optional packages: import name -> (pip requirement, what needs it)
 OPTIONAL = {
     "onnx": ("onnx>=1.15", "ONNX export (cli.py export --format onnx)"),
-    "onnxruntime": ("onnxruntime>=1.17", "running ONNX models (benchmarks/speed.py, the ONNX parity test)"),
+    "onnxruntime": ("onnxruntime>=1.17", "running ONNX models (predict --backend onnx, benchmarks/speed.py)"),
 }
 
 

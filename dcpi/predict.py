@@ -4,12 +4,18 @@
 (antialiased) and batches them; ``DepthWriter`` resizes each predicted depth back to the frame's
 own size and writes ``<name>.npy`` (float32 depth) and ``<name>.png`` (magma-colourised inverse
 depth), plus an mp4 of the colourised depth for a video input.
+
+``predict_onnx`` runs the same reader and writer with the DepthNet exported to ONNX and run by
+ONNX Runtime instead of Lightning's eager predict loop (``predict --backend onnx``; the optional
+``onnx`` and ``onnxruntime`` packages, ``pip install -e ".[export]"``).
 """
 from __future__ import annotations
 
 import logging
+import tempfile
 from pathlib import Path
-from typing import Any, Iterator, Optional
+from types import SimpleNamespace
+from typing import Any, Iterator, Optional, Sequence
 
 import cv2
 import lightning as L
@@ -272,3 +278,41 @@ class StackWriter(BasePredictionWriter):
         self.path.parent.mkdir(parents=True, exist_ok=True)
         np.save(self.path, arr)
         print(f"wrote {self.path}: depth (N,H,W) = {tuple(arr.shape)} float32, in test-set order")
+
+
+def require_onnx_backend() -> None:
+    """Raise :class:`dcpi.export.MissingDependency` (one line, the pip command) unless both
+    ``onnx`` (the export) and ``onnxruntime`` (the run) are installed: ``predict --backend onnx``
+    calls it before anything is built."""
+    from dcpi.export import require
+
+    require("onnxruntime")
+    require("onnx")
+
+
+def predict_onnx(model, datamodule: MediaDataModule, writer: DepthWriter, onnx_path: str | Path | None = None,
+                 providers: Sequence[str] = ("CPUExecutionProvider",)) -> int:
+    """``predict --backend onnx``: export ``model.depth_net`` (a :class:`dcpi.module.DCPIDepth`'s,
+    weights already loaded) to ONNX at the DataModule's input size with a dynamic batch, run it
+    with ONNX Runtime on every batch of ``datamodule`` and hand the depth
+    (``disp_to_depth(disparity, model.min_depth, model.max_depth)``, as ``DCPIDepth.forward``) to
+    ``writer`` exactly as Lightning's predict loop would. ``onnx_path``: keep the exported model
+    there (default: a temporary file). Returns the number of frames written."""
+    require_onnx_backend()
+    import onnxruntime as ort
+
+    from dcpi.export import export_onnx
+    from dcpi.geometry import disp_to_depth
+
+    datamodule.setup("predict")
+    ctx = SimpleNamespace(datamodule=datamodule, fast_dev_run=False)  # what the writer reads of a Trainer
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export_onnx(model.depth_net, onnx_path or Path(tmp) / "depth.onnx", datamodule.height,
+                           datamodule.width, dynamic_batch=True)
+        sess = ort.InferenceSession(str(path), providers=list(providers))
+        for i, batch in enumerate(datamodule.predict_dataloader()):
+            disp = torch.from_numpy(sess.run(None, {"image": batch["image"].numpy()})[0])
+            depth = disp_to_depth(disp, model.min_depth, model.max_depth)[1]
+            writer.write_on_batch_end(ctx, model, depth, None, batch, i)
+        writer.on_predict_end(ctx, model)
+    return writer.count
