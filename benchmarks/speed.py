@@ -14,14 +14,17 @@ so that a drift of the machine's speed affects all alike and the ratios compare 
 * ``pcg_compiled`` (``--compiled``): the PCG step with the opt-in compiled loss kernel
   (``dcpi.models.compile.compile_losses``: the per-pair SSIM + L1 through ``torch.compile``), the
   networks eager as in every other column, so ``PCG (compiled loss) / networks-only`` compares
-  like with like. Printed in a table of its own; the first (warm-up) rounds compile.
+  like with like. Printed in a table of its own; the first (warm-up) rounds compile;
+* ``pcg_ref`` (``--ref COMMIT``): the PCG step with the loss code of an earlier commit
+  (``dcpi/geometry.py``, ``dcpi/losses/photometric.py`` and ``common.py`` read with ``git show``,
+  the objective of this tree), for before/after ratios measured interleaved in one run.
 
 It prints ``PCG / networks-only`` (issue 17's goal: <= 1.10 for ResNet18 at B=2, 96x320 and
 192x640) and ``full / (networks + flow)``, then the inference ms/frame of each backbone, eager
 (``torch.inference_mode``) and ONNX Runtime.
 
     python benchmarks/speed.py --backbones resnet18 --sizes 96x320 192x640 [--batch 2 --iters 15
-                               --compiled --no-inference --out benchmarks/results/speed_run.md]
+                               --compiled --ref e85ce1e --no-inference --out benchmarks/results/speed_run.md]
 
 Times are medians over ``--iters`` rounds after 2 warm-up rounds.
 """
@@ -137,7 +140,52 @@ def networks_only_fn(model: DCPIDepth, batch: dict, with_flow: bool = False):
     return run
 
 
-def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: bool = False) -> dict:
+def reference_loss_code(commit: str):
+    """A context-manager factory that runs ``dcpi_objective`` with the loss code of ``commit``:
+    the PCG functions the objective calls (photometric, min-reprojection, smoothness, masked mean,
+    the geometry it uses) taken from that commit's ``dcpi/geometry.py`` and
+    ``dcpi/losses/{photometric,common}.py`` (``git show``), swapped in for the call only."""
+    import contextlib
+    import subprocess
+    import sys
+    import types
+
+    from dcpi import geometry
+    from dcpi.losses import objective
+
+    root = Path(__file__).resolve().parent.parent
+    mods = {}
+    for name, rel in (("common", "dcpi/losses/common.py"), ("geometry", "dcpi/geometry.py"),
+                      ("photometric", "dcpi/losses/photometric.py")):
+        src = subprocess.run(["git", "-C", str(root), "show", f"{commit}:{rel}"], capture_output=True, text=True,
+                             check=True).stdout
+        mod = types.ModuleType(f"_speed_ref_{name}")
+        sys.modules[mod.__name__] = mod
+        exec(compile(src, f"{commit}:{rel}", "exec"), mod.__dict__)
+        mods[name] = mod
+    swaps = [(objective, n, getattr(mods["photometric"], n)) for n in
+             ("edge_aware_smoothness", "min_identity_error", "min_reprojection_loss", "photometric_error", "target_stats")]
+    swaps += [(objective, "masked_mean", mods["common"].masked_mean)]
+    swaps += [(geometry, n, getattr(mods["geometry"], n)) for n in
+              ("rigid_flow", "warp", "pixel_rays", "disp_to_depth", "project", "backproject", "transform_points")
+              if hasattr(mods["geometry"], n)]
+
+    @contextlib.contextmanager
+    def active():
+        saved = [(m, n, getattr(m, n)) for m, n, _ in swaps]
+        for m, n, f in swaps:
+            setattr(m, n, f)
+        try:
+            yield
+        finally:
+            for m, n, f in saved:
+                setattr(m, n, f)
+
+    return active
+
+
+def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: bool = False,
+                  ref: str | None = None) -> dict:
     batch = make_batch(B, H, W)
     model = build_model(backbone)
     flow_net = model.flow_net
@@ -148,6 +196,14 @@ def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: b
            "nets_flow": networks_only_fn(model, batch, with_flow=True)}
     if compiled:
         fns["pcg_compiled"] = step_fn(model, batch, False, flow_net, compiled_losses=True)
+    if ref:
+        active, pcg_ref = reference_loss_code(ref), step_fn(model, batch, False, flow_net)
+
+        def run_ref():
+            with active():
+                pcg_ref()
+
+        fns["pcg_ref"] = run_ref
     t = _interleaved(fns, iters)
     model.flow_net = flow_net
     return t
@@ -241,6 +297,8 @@ def main(argv=None) -> int:
     ap.add_argument("--compile-losses", action="store_true",
                     help="compile the photometric kernel (dcpi.models.compile.compile_losses; warm-up compiles) "
                          "for every step of the run")
+    ap.add_argument("--ref", default=None, metavar="COMMIT",
+                    help="also time the PCG step with the loss code of COMMIT (before/after, interleaved)")
     ap.add_argument("--compiled", action="store_true",
                     help="also time the PCG step with the compiled loss kernel (networks eager), interleaved with "
                          "the others, in a table of its own")
@@ -265,19 +323,21 @@ def main(argv=None) -> int:
     for name in args.backbones:
         for H, W in sizes:
             try:
-                t = time_training(name, B, H, W, args.iters, compiled=args.compiled)
+                t = time_training(name, B, H, W, args.iters, compiled=args.compiled, ref=args.ref)
             except Exception as e:  # no C++ compiler for inductor, say: report, time the rest
                 if not args.compiled:
                     raise
                 print(f"[{name} {H}x{W}] compiled loss kernel: {type(e).__name__}: {e}", flush=True)
-                t = time_training(name, B, H, W, args.iters)
+                t = time_training(name, B, H, W, args.iters, ref=args.ref)
             rows.append((name, f"{H}x{W}", t))
             print(f"[{name} {H}x{W}] pcg {t['pcg']*1e3:.0f} ms, networks-only {t['nets']*1e3:.0f} ms "
                   f"(PCG / networks {t['pcg']/t['nets']:.3f}); full {t['full']*1e3:.0f} ms, full w/o flow net "
                   f"{t['noflow']*1e3:.0f} ms, networks+flow {t['nets_flow']*1e3:.0f} ms "
                   f"(full / (networks+flow) {t['full']/t['nets_flow']:.3f})"
                   + (f"; PCG with the compiled loss kernel {t['pcg_compiled']*1e3:.0f} ms (/ networks "
-                     f"{t['pcg_compiled']/t['nets']:.3f})" if "pcg_compiled" in t else ""), flush=True)
+                     f"{t['pcg_compiled']/t['nets']:.3f})" if "pcg_compiled" in t else "")
+                  + (f"; PCG with the loss code of {args.ref} {t['pcg_ref']*1e3:.0f} ms (/ networks "
+                     f"{t['pcg_ref']/t['nets']:.3f})" if "pcg_ref" in t else ""), flush=True)
             if not args.no_inference:
                 inf_rows.append((name, f"{H}x{W}", *time_inference(name, H, W, args.iters * 2)))
     lines = ["", "| backbone | size | PCG step ms | networks-only ms | PCG / networks-only | full step ms | "
@@ -297,6 +357,14 @@ def main(argv=None) -> int:
             tc = t.get("pcg_compiled", nan)
             lines.append(f"| {name} | {size} | {t['pcg']*1e3:.0f} | {tc*1e3:.0f} | {t['nets']*1e3:.0f} | "
                          f"{t['pcg']/t['nets']:.3f} | {tc/t['nets']:.3f} |")
+    if args.ref:
+        lines += ["", f"PCG step with the loss code of {args.ref} (before) and of this tree (after), same interleaved "
+                  "rounds:", "", f"| backbone | size | PCG step ms ({args.ref}) | PCG step ms (this tree) | "
+                  f"networks-only ms | PCG / networks-only ({args.ref}) | PCG / networks-only (this tree) |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, size, t in rows:
+            lines.append(f"| {name} | {size} | {t['pcg_ref']*1e3:.0f} | {t['pcg']*1e3:.0f} | {t['nets']*1e3:.0f} | "
+                         f"{t['pcg_ref']/t['nets']:.3f} | {t['pcg']/t['nets']:.3f} |")
     if inf_rows:
         lines += ["", "| inference (batch 1) | backbone | eager ms/frame | ONNX Runtime ms/frame | ORT / eager |",
                   "|---|---|---|---|---|"]
