@@ -28,6 +28,7 @@ import kornia.geometry.conversions as KC
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 __all__ = [
     "pixel_grid",
@@ -233,6 +234,7 @@ class _Project(torch.autograd.Function):
         return pix, valid
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g, _g_valid):
         K, pix, z_safe, valid = ctx.saved_tensors
         B, _, H, W = pix.shape
@@ -343,6 +345,7 @@ class _SampleGrid(torch.autograd.Function):
         return grid
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g):
         (mask,) = ctx.saved_tensors
         gp = torch.where(mask, g.permute(0, 3, 1, 2), 0.0)

@@ -20,6 +20,7 @@ from typing import NamedTuple, Optional
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from dcpi.geometry import CLAMP_GRAD_INCLUSIVE
 from dcpi.losses.common import masked_mean
@@ -54,6 +55,31 @@ def _box3_adjoint(g: Tensor) -> Tensor:
     return _sum9(_pad2_div9(g), g.new_empty((*g.shape[:-2], g.shape[-2] + 2, g.shape[-1] + 2)))
 
 
+def _box3_traced(xp: Tensor) -> Tensor:
+    """:func:`box3` as plain slices and adds, the form ``torch.compile`` traces (the compiled
+    kernel of ``set_compiled``; its gradients were checked in this form, ``out=`` writes into
+    slices are lowered differently by inductor)."""
+    H, W = xp.shape[-2] - 2, xp.shape[-1] - 2
+    out = xp[..., :H, :W].clone()
+    for i in range(3):
+        for j in range(3):
+            if i or j:
+                out.add_(xp[..., i:i + H, j:j + W])
+    return out.div_(9.0)
+
+
+def _box3_adjoint_traced(g: Tensor) -> Tensor:
+    """:func:`_box3_adjoint` in the traced form (see :func:`_box3_traced`)."""
+    gp = F.pad(g / 9.0, (2, 2, 2, 2))
+    H, W = gp.shape[-2] - 2, gp.shape[-1] - 2
+    out = gp[..., :H, :W].clone()  # = 0 + first term
+    for i in range(3):
+        for j in range(3):
+            if i or j:
+                out.add_(gp[..., i:i + H, j:j + W])
+    return out
+
+
 def _pad2_div9(g: Tensor, div: float = 9.0) -> Tensor:
     """``F.pad(g / div, (2, 2, 2, 2))`` with the quotient written into the zero frame directly."""
     H, W = g.shape[-2:]
@@ -69,16 +95,17 @@ def _pad2_div9(g: Tensor, div: float = 9.0) -> Tensor:
 class _Box3(torch.autograd.Function):
     @staticmethod
     def forward(ctx, xp):
-        return box3(xp)
+        return _box3_traced(xp)
 
     @staticmethod
     def backward(ctx, g):
-        return _box3_adjoint(g)
+        return _box3_adjoint_traced(g)
 
 
 def mean3(xp: Tensor) -> Tensor:
-    """Differentiable :func:`box3` (its backward is :func:`_box3_adjoint`)."""
-    return _Box3.apply(xp) if (xp.requires_grad and torch.is_grad_enabled()) else box3(xp)
+    """Differentiable :func:`box3` (its backward is :func:`_box3_adjoint`), in the form that
+    ``torch.compile`` traces (used by :func:`_ssim_l1` and :func:`ssim_dissimilarity`)."""
+    return _Box3.apply(xp) if (xp.requires_grad and torch.is_grad_enabled()) else _box3_traced(xp)
 
 
 def _pad(x: Tensor) -> Tensor:
@@ -169,6 +196,7 @@ class _PhotometricError(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g):
         yp, mu_y, t1, xp, mu_x, A, Bn, Cd, Dd, d, qq, mask = ctx.saved_tensors
         alpha = ctx.alpha
