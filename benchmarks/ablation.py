@@ -28,6 +28,20 @@ prior by the synthetic set's GT flow (an oracle FlowNet, which BSCA cannot train
 what the CPG losses can do from what a given prior lets them do.
 
     python benchmarks/ablation.py --steps 400 --diagnose --out benchmarks/results/ablation.md
+
+``--protocol staged`` (issue #14) first trains the PCG-only baseline until it has learned
+(Stage A: ``benchmarks/baseline.py``'s resumable run, with its levers -- resolution, batch, lr,
+gradient clipping, pose prior, texture contrast -- as flags; cached under
+``--cache-dir/stageA-<key>`` with ``key`` a hash of its whole configuration and of the data's
+``meta.json``), then runs every row from Stage A's weights for ``--b-steps`` with its own
+switches (the baseline row continues PCG-only), per family (``pcg``; ``pcg+normal``, the
+SC-DepthV3-style baseline with the normal loss on the synthetic pseudo depth) and seed (all of
+``--seeds`` for ``--seeded-rows``; by default every seed starts from the one Stage A of
+``--stage-a-seed``, ``--stage-a-per-seed`` trains one per seed). Each finished row is written to
+``--results-dir`` at once and skipped by a rerun; ``--budget-minutes`` stops between rows, or at
+Stage A's next curve point, from where a rerun resumes. The report (``--out``) holds every row,
+Stage A's learning curve, the paired-bootstrap 95% intervals of each row against the baseline
+and the paper's three claims judged by them.
 """
 from __future__ import annotations
 
@@ -206,7 +220,9 @@ FAMILIES = {
     "pcg": {},  # Monodepth2-style PCG stream only
     "pcg+normal": {"normal_weight": 0.01},  # SC-DepthV3-style: + normal loss on pseudo depth (the paper's Table V)
 }
-STAGE_A_VERSION = 1  # bump when Stage A's training code changes meaning (invalidates the cache)
+STAGE_A_VERSION = 2  # bump when Stage A's training code changes meaning (invalidates the cache)
+# v2: Stage A is benchmarks/baseline.py's resumable run (step budget, curve every a_every steps,
+# resolution, gradient clipping, pose initialisation, texture contrast in the key)
 
 
 def _data_fingerprint(root: str | Path) -> str:
@@ -221,15 +237,26 @@ def config_key(cfg: dict) -> str:
     return hashlib.sha1(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def _a_every(args) -> int:
+    every = getattr(args, "a_every", None)
+    return int(every) if every else max(1, args.a_steps // args.a_epochs)
+
+
 def stage_a_config(args, family: str, seed: int, data_fp: str) -> dict:
+    """Everything Stage A's weights depend on (its cache key is a hash of this)."""
     return {"version": STAGE_A_VERSION, "family": family, "family_args": FAMILIES[family], "seed": seed,
-            "steps": args.a_steps, "epochs": args.a_epochs, "batch_size": args.batch_size, "lr": args.lr,
+            "steps": args.a_steps, "every": _a_every(args), "batch_size": args.batch_size, "lr": args.lr,
+            "height": getattr(args, "height", None), "width": getattr(args, "width", None),
+            "clip": getattr(args, "clip", None), "pose_init_tz": getattr(args, "pose_init_tz", None),
+            "texture_contrast": getattr(args, "texture_contrast", 1.0),
             "overrides": _parse_set(args.set), "data": data_fp}
 
 
 def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
     return {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "epochs": args.b_epochs,
-            "batch_size": args.batch_size, "lr": args.lr, "seed": seed, "overrides": _parse_set(args.set)}
+            "batch_size": args.batch_size, "lr": args.lr, "seed": seed, "overrides": _parse_set(args.set),
+            "height": getattr(args, "height", None), "width": getattr(args, "width", None),
+            "clip": getattr(args, "clip", None), "prior": getattr(args, "prior", "dis")}
 
 
 class Budget:
@@ -240,6 +267,10 @@ class Budget:
 
     def exhausted(self) -> bool:
         return self.minutes is not None and (time.perf_counter() - self.t0) / 60.0 >= self.minutes
+
+    def remaining(self) -> float | None:
+        """Minutes left (``None``: no budget)."""
+        return None if self.minutes is None else max(0.0, self.minutes - (time.perf_counter() - self.t0) / 60.0)
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -258,44 +289,49 @@ def _load_done(path: Path, key: str) -> dict | None:
     return rec if rec.get("key") == key else None
 
 
-class Curve(L.Callback):
-    """Stage A's learning curve: test-scene static/full Abs Rel after every epoch."""
-
-    def __init__(self, dm: SyntheticDataModule) -> None:
-        self.dm, self.rows = dm, []
-
-    def on_train_epoch_end(self, trainer, pl_module) -> None:
-        r = evaluate(pl_module, self.dm)["regions"]
-        self.rows.append({"step": int(trainer.global_step), "abs_rel_all": r["all"]["abs_rel"],
-                          "abs_rel_static": r["static"]["abs_rel"], "a1_static": r["static"]["a1"]})
-        print(f"  stage A step {trainer.global_step}: static Abs Rel {r['static']['abs_rel']:.4f}", flush=True)
-
-
-def _trainer(epochs: int, steps: int, callbacks: list) -> L.Trainer:
+def _trainer(epochs: int, steps: int, callbacks: list, clip: float | None = None) -> L.Trainer:
     return L.Trainer(accelerator="cpu", devices=1, max_epochs=epochs, limit_train_batches=max(1, steps // epochs),
                      limit_val_batches=0, logger=False, enable_checkpointing=False, callbacks=callbacks,
-                     enable_progress_bar=False, enable_model_summary=False, deterministic=False)
+                     enable_progress_bar=False, enable_model_summary=False, deterministic=False,
+                     gradient_clip_val=clip)
 
 
-def run_stage_a(args, dm, family: str, seed: int, cfg: dict, key: str, cache_dir: Path) -> dict:
-    """Train (or load from the cache) the PCG-only weights that every row of (family, seed) starts from."""
+def run_stage_a(args, family: str, seed: int, cfg: dict, key: str, cache_dir: Path, budget: Budget) -> dict | None:
+    """Train (or load from the cache) the PCG-only weights that every row of (family, seed) starts
+    from. Stage A is :func:`baseline.train_curve`'s run in ``cache_dir/stageA-<key>/``: a curve
+    point and a resumable checkpoint every ``every`` steps, so an interrupted Stage A continues
+    where it stopped. Returns ``None`` when the budget stopped it before ``a_steps``."""
     ckpt, rec_path = cache_dir / f"stageA-{key}.pt", cache_dir / f"stageA-{key}.json"
     rec = _load_done(rec_path, key)
     if rec is not None and ckpt.exists():
         print(f"[stage A {family} seed {seed}] cached ({ckpt})", flush=True)
         return rec
-    t0 = time.perf_counter()
-    model = build(dict(cgdc=False, dpc=False, bsca=False), seed, {**FAMILIES[family], **cfg["overrides"], "lr": args.lr},
-                  prior="none")
-    curve = Curve(dm)
-    _trainer(args.a_epochs, args.a_steps, [curve]).fit(model, datamodule=dm)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    torch.save({"depth_net": model.depth_net.state_dict(), "pose_net": model.pose_net.state_dict(), "config": cfg},
-               ckpt.with_suffix(".tmp"))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import baseline  # benchmarks/baseline.py (imports this module: imported here, not at the top)
+
+    a = argparse.Namespace(
+        data_root=str(args.data_root), texture_contrast=cfg["texture_contrast"], family=family, height=cfg["height"],
+        width=cfg["width"], batch_size=cfg["batch_size"], lr=cfg["lr"], clip=cfg["clip"],
+        pose_init_tz=cfg["pose_init_tz"], steps=cfg["steps"], every=cfg["every"], seed=seed, threads=None,
+        set=list(args.set), budget_minutes=budget.remaining(), out=str(cache_dir / f"stageA-{key}"))
+    res = baseline.train_curve(a)
+    if res["stopped"]:
+        return None
+    state = torch.load(Path(a.out) / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
+    nets = {n: {k.removeprefix(n + "."): v for k, v in state.items() if k.startswith(n + ".")}
+            for n in ("depth_net", "pose_net")}
+    torch.save({**nets, "config": cfg}, ckpt.with_suffix(".tmp"))
     os.replace(ckpt.with_suffix(".tmp"), ckpt)
-    rec = {"key": key, "config": cfg, "curve": curve.rows, "wall_s": time.perf_counter() - t0}
+    rec = {"key": key, "config": cfg, "curve": res["rows"], "wall_s": res["rows"][-1]["wall_s"] if res["rows"] else 0.0}
     _write_json(rec_path, rec)
     return rec
+
+
+def load_stage_a(model: DCPIDepth, path: Path) -> None:
+    """Stage A's DepthNet and PoseNet weights into ``model`` (strict: every tensor must match)."""
+    state = torch.load(path, weights_only=True)
+    model.depth_net.load_state_dict(state["depth_net"])
+    model.pose_net.load_state_dict(state["pose_net"])
 
 
 def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: Path) -> dict:
@@ -307,12 +343,10 @@ def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: P
     # Stage A was the warm-up: the CPG stream (and DPC) are on from Stage B's first step
     model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], "lr": args.lr, "cpg_warmup_epochs": 0,
                              "dpc_start_epoch": 0}, prior=prior)
-    state = torch.load(cache_dir / f"stageA-{a_key}.pt", weights_only=True)
-    model.depth_net.load_state_dict(state["depth_net"])
-    model.pose_net.load_state_dict(state["pose_net"])
+    load_stage_a(model, cache_dir / f"stageA-{a_key}.pt")
     log = ScheduleLog()
     callbacks = [log, OracleFeed()] if prior == "gt" else [log]
-    _trainer(args.b_epochs, args.b_steps, callbacks).fit(model, datamodule=dm)
+    _trainer(args.b_epochs, args.b_steps, callbacks, getattr(args, "clip", None)).fit(model, datamodule=dm)
     res = evaluate(model, dm, per_image=True)
     grid = None
     if args.grids:
@@ -444,23 +478,40 @@ def staged_table(family: str, rows: dict, seeds: list[int]) -> str:
 def main_staged(argv) -> int:
     ap = argparse.ArgumentParser(description="Staged Table V ablation (see the module docstring)")
     ap.add_argument("--protocol", choices=["staged"], default="staged")
-    ap.add_argument("--data-root", default="data_cache/synthetic")
+    ap.add_argument("--data-root", default=None,
+                    help="default: data_cache/synthetic, or data_cache/synthetic-tc<c> (generated if missing)")
+    ap.add_argument("--texture-contrast", type=float, default=1.0, help="the synthetic set's texture contrast")
     ap.add_argument("--families", nargs="+", choices=list(FAMILIES), default=["pcg"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--seeded-rows", nargs="*", default=["baseline", "full"],
                     help="rows run with every seed; the other rows use the first seed only")
     ap.add_argument("--rows", nargs="*", default=list(ROWS))
     ap.add_argument("--a-steps", type=int, default=800)
-    ap.add_argument("--a-epochs", type=int, default=8, help="Stage A's steps in this many epochs (one curve point each)")
+    ap.add_argument("--a-epochs", type=int, default=8,
+                    help="without --a-every: a Stage A curve point (and checkpoint) every a_steps / a_epochs steps")
+    ap.add_argument("--a-every", type=int, default=None, help="a Stage A curve point every this many steps")
+    ap.add_argument("--stage-a-seed", type=int, default=0,
+                    help="the seed of the one Stage A that every seed's rows start from (the seeds then differ in "
+                         "Stage B only)")
+    ap.add_argument("--stage-a-per-seed", action="store_true",
+                    help="one Stage A per seed instead (the spread then covers Stage A too; 3x Stage A's time)")
     ap.add_argument("--b-steps", type=int, default=200)
     ap.add_argument("--b-epochs", type=int, default=2)
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--height", type=int, default=None, help="training/test resolution (default: stored)")
+    ap.add_argument("--width", type=int, default=None)
+    ap.add_argument("--clip", type=float, default=None, help="gradient-norm clipping in both stages")
+    ap.add_argument("--pose-init-tz", type=float, default=None, help="Stage A's PoseNet(init_translation=[0, 0, tz])")
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--budget-minutes", type=float, default=None,
-                    help="stop cleanly before the next unit (Stage A or a row) once this much time has passed")
+                    help="stop cleanly before the next row, or at Stage A's next curve point, once this much time "
+                         "has passed")
     ap.add_argument("--grids", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--workers", type=int, default=0,
+                    help="data-loading worker processes (0: in the main process; each new loader starts its "
+                         "workers afresh, which costs seconds per row and per evaluation on a small set)")
     ap.add_argument("--cache-dir", default="data_cache/ablation", help="Stage A weights (large; not committed)")
     ap.add_argument("--results-dir", default="benchmarks/results/ablation_staged", help="one JSON per finished row")
     ap.add_argument("--out", default="benchmarks/results/ablation_staged.json")
@@ -472,12 +523,18 @@ def main_staged(argv) -> int:
         raise SystemExit("--rows must include baseline (every interval is against it)")
     _parse_set(args.set)
     budget, t0 = Budget(args.budget_minutes), time.perf_counter()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import baseline
+
+    args.data_root = str(baseline.ensure_data(argparse.Namespace(data_root=args.data_root, family="pcg",
+                                                                  texture_contrast=args.texture_contrast)))
     data_fp = _data_fingerprint(args.data_root)
     cache_dir, results_dir = Path(args.cache_dir), Path(args.results_dir)
     report: dict = {"args": vars(args), "families": {}, "complete": True}
     stopped = None
     for family in args.families:
-        dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=1,
+        dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=args.workers, height=args.height,
+                                 width=args.width,
                                  pseudo_depth="leres_depth" if FAMILIES[family].get("normal_weight") else None)
         if FAMILIES[family].get("normal_weight"):
             from dcpi.data.pseudo_depth import write_pseudo_depth
@@ -489,7 +546,8 @@ def main_staged(argv) -> int:
         fam: dict = {"stage_a": {}, "rows": {}}
         report["families"][family] = fam
         for seed in args.seeds:
-            a_cfg = stage_a_config(args, family, seed, data_fp)
+            a_seed = seed if args.stage_a_per_seed else args.stage_a_seed
+            a_cfg = stage_a_config(args, family, a_seed, data_fp)
             a_key = config_key(a_cfg)
             for row in args.rows:
                 if seed != args.seeds[0] and row not in args.seeded_rows:
@@ -500,8 +558,12 @@ def main_staged(argv) -> int:
                     if budget.exhausted():
                         stopped = f"{family} / {row} / seed {seed}"
                         break
-                    if seed not in fam["stage_a"]:
-                        fam["stage_a"][seed] = run_stage_a(args, dm, family, seed, a_cfg, a_key, cache_dir)
+                    if a_seed not in fam["stage_a"]:
+                        rec = run_stage_a(args, family, a_seed, a_cfg, a_key, cache_dir, budget)
+                        if rec is None:  # the budget stopped Stage A at a curve point: a rerun resumes it
+                            stopped = f"{family} / stage A / seed {a_seed}"
+                            break
+                        fam["stage_a"][a_seed] = rec
                         if budget.exhausted():
                             stopped = f"{family} / {row} / seed {seed}"
                             break
@@ -514,10 +576,10 @@ def main_staged(argv) -> int:
                 fam["rows"].setdefault(row, {})[seed] = done
             if stopped:
                 break
-            if seed not in fam["stage_a"]:
+            if a_seed not in fam["stage_a"]:
                 rec = _load_done(cache_dir / f"stageA-{a_key}.json", a_key)
                 if rec is not None:
-                    fam["stage_a"][seed] = rec
+                    fam["stage_a"][a_seed] = rec
         for seed, rec in fam["stage_a"].items():
             write_curve(rec["curve"], results_dir / family / f"stageA-curve-seed{seed}")
         fam["claims"] = claims(fam["rows"], args.seeds)
@@ -557,6 +619,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rows", nargs="*", default=list(ROWS))
     ap.add_argument("--diagnose", action="store_true")
+    ap.add_argument("--workers", type=int, default=0,
+                    help="data-loading worker processes (0: in the main process; each new loader starts its "
+                         "workers afresh, which costs seconds per row and per evaluation on a small set)")
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis",
                     help="the CPG prior: the DIS flow with its refiner, or the GT flow (oracle)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
@@ -565,7 +630,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     overrides = _parse_set(args.set)
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=1)
+    dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=args.workers)
     dm.prepare_data()
     dm.setup("fit")
     dm.setup("test")

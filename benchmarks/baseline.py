@@ -147,7 +147,10 @@ def main(argv=None) -> int:
         torch.set_num_threads(threads)  # callable from Python: leave the process as it was
 
 
-def run(a: argparse.Namespace) -> int:
+def train_curve(a: argparse.Namespace) -> dict:
+    """Train (or resume) the run of ``a`` up to ``a.steps`` and return ``{"rows": curve points,
+    "stopped": whether the budget stopped it, "out": the folder}``. ``a`` holds :func:`parse`'s
+    fields; the ablation's Stage A calls this with its own configuration."""
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps")}
@@ -170,6 +173,7 @@ def run(a: argparse.Namespace) -> int:
     done_step = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True)["global_step"] if resume else 0
     rows = read_curve(out, upto=done_step)
     (out / "curve.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))  # drop points past the ckpt
+    stopped = False
     if done_step >= a.steps:
         print(f"{out}: already at step {done_step} >= --steps {a.steps}", flush=True)
     else:
@@ -181,10 +185,16 @@ def run(a: argparse.Namespace) -> int:
                             limit_val_batches=0, logger=False, enable_checkpointing=False, callbacks=[points],
                             enable_progress_bar=False, enable_model_summary=False, gradient_clip_val=a.clip)
         trainer.fit(model, datamodule=dm, ckpt_path=resume)
-        if points.stopped:
+        stopped = points.stopped
+        if stopped:
             print(f"budget of {a.budget_minutes} min reached at step {trainer.global_step}; rerun to continue", flush=True)
         rows = read_curve(out)
     ab.write_curve(rows, out / "curve")
+    return {"rows": rows, "stopped": stopped, "out": out}
+
+
+def run(a: argparse.Namespace) -> int:
+    rows = train_curve(a)["rows"]
     best = min(rows, key=lambda r: r["abs_rel_static"]) if rows else None
     if best:
         print(f"best static Abs Rel {best['abs_rel_static']:.4f} (delta1 {best['a1_static']:.3f}) at step {best['step']}; "

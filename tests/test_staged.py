@@ -1,0 +1,188 @@
+"""The staged Table V protocol of benchmarks/ablation.py (issue #14): Stage A is the resumable
+PCG-only run of benchmarks/baseline.py, cached under a key of its whole configuration; Stage B
+runs every row from its weights; finished rows are skipped on a rerun and a budget stops cleanly
+between units (or at Stage A's next curve point, from where a rerun resumes)."""
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture
+def abl(monkeypatch):
+    """benchmarks/ablation.py as the module ``ablation`` (the name benchmarks/baseline.py imports,
+    so both see one module)."""
+    monkeypatch.syspath_prepend(str(BENCH))
+    for name in ("ablation", "baseline"):
+        sys.modules.pop(name, None)
+    mod = importlib.import_module("ablation")
+    yield mod
+    for name in ("ablation", "baseline"):
+        sys.modules.pop(name, None)
+
+
+@pytest.fixture
+def counted(abl, monkeypatch):
+    """Counts the Stage A trainings (baseline.train_curve calls) and the Stage B row trainings."""
+    import baseline
+
+    calls = {"a": 0, "row": 0}
+    train_curve, make_trainer = baseline.train_curve, abl._trainer
+
+    def counting_curve(a):
+        calls["a"] += 1
+        return train_curve(a)
+
+    def counting_trainer(*args, **kwargs):
+        calls["row"] += 1
+        return make_trainer(*args, **kwargs)
+
+    monkeypatch.setattr(baseline, "train_curve", counting_curve)
+    monkeypatch.setattr(abl, "_trainer", counting_trainer)
+    return calls
+
+
+def _args(root, tmp_path, *extra):
+    return ["--protocol", "staged", "--data-root", str(root), "--a-steps", "2", "--a-every", "1",
+            "--b-steps", "1", "--b-epochs", "1", "--batch-size", "2", "--clip", "1.0", "--pose-init-tz", "-0.05",
+            "--cache-dir", str(tmp_path / "cache"), "--results-dir", str(tmp_path / "rows"),
+            "--out", str(tmp_path / "staged.json"), *extra]
+
+
+def test_stage_a_key_covers_every_lever(abl):
+    args = type("A", (), dict(a_steps=800, a_epochs=8, a_every=None, batch_size=4, lr=1e-4, set=[], height=None,
+                              width=None, clip=None, pose_init_tz=None, texture_contrast=1.0))()
+    base = abl.stage_a_config(args, "pcg", 0, "fp0")
+    assert abl.config_key(base) == abl.config_key(dict(reversed(list(base.items()))))  # order-free
+    assert base["every"] == 100  # a_steps / a_epochs without --a-every
+    keys = {abl.config_key(base)}
+    for variant in (abl.stage_a_config(args, "pcg+normal", 0, "fp0"), abl.stage_a_config(args, "pcg", 1, "fp0"),
+                    abl.stage_a_config(args, "pcg", 0, "fp1")):
+        keys.add(abl.config_key(variant))
+    for field, value in (("a_steps", 801), ("lr", 2e-4), ("batch_size", 8), ("set", ["derotation=subtract"]),
+                         ("a_every", 50), ("height", 64), ("width", 224), ("clip", 1.0), ("pose_init_tz", -0.05),
+                         ("texture_contrast", 3.0)):
+        other = type("A", (), {**vars(args.__class__), field: value})()
+        keys.add(abl.config_key(abl.stage_a_config(other, "pcg", 0, "fp0")))
+    assert len(keys) == 14  # every variant has its own key
+
+
+def test_staged_stage_a_resumes_after_a_budget_stop(abl, counted, tiny_synthetic, tmp_path, monkeypatch, capsys):
+    # a budget that is spent once Stage A has started: it stops at Stage A's first curve point
+    remaining = abl.Budget.remaining
+    monkeypatch.setattr(abl.Budget, "remaining", lambda self: 0.0)
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "full", "--seeds", "0",
+                          "--budget-minutes", "60")) == 0
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["complete"] is False and rep["stopped_before"] == "pcg / stage A / seed 0"
+    assert counted == {"a": 1, "row": 0} and not list((tmp_path / "rows").glob("pcg/*.json"))
+    (folder,) = (tmp_path / "cache").glob("stageA-*/")
+    assert [json.loads(x)["step"] for x in (folder / "curve.jsonl").read_text().splitlines()] == [1]
+    # no budget: the rerun resumes Stage A from its checkpoint and runs the rows
+    monkeypatch.setattr(abl.Budget, "remaining", remaining)
+    loaded, load_stage_a = [], abl.load_stage_a
+
+    def spy_load(model, path):  # each row's networks right after loading Stage A
+        load_stage_a(model, path)
+        loaded.append({f"{n}.{k}": v.clone() for n in ("depth_net", "pose_net")
+                       for k, v in getattr(model, n).state_dict().items()})
+
+    monkeypatch.setattr(abl, "load_stage_a", spy_load)
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "full", "--seeds", "0")) == 0
+    assert "resuming from" in capsys.readouterr().out and counted == {"a": 2, "row": 2}
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["complete"] is True
+    fam = rep["families"]["pcg"]
+    assert [p["step"] for p in fam["stage_a"]["0"]["curve"]] == [1, 2]
+    assert sorted(fam["rows"]) == ["baseline", "full"]
+    # a third run trains nothing
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "full", "--seeds", "0")) == 0
+    assert "done earlier" in capsys.readouterr().out and counted == {"a": 2, "row": 2}
+    # Stage B started from exactly the weights of Stage A's last checkpoint
+    state = torch.load(folder / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
+    assert len(loaded) == 2  # the two rows of the second run
+    for got in loaded:
+        assert got.keys() == state.keys() and all(torch.equal(got[k], state[k]) for k in state)
+
+
+def test_staged_shared_stage_a_seed(abl, counted, tiny_synthetic, tmp_path):
+    """By default one Stage A (--stage-a-seed) serves every seed; the seeds differ in Stage B only."""
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "--seeds", "0", "1",
+                          "--stage-a-seed", "0", "--no-grids")) == 0
+    assert counted == {"a": 1, "row": 2}
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    fam = rep["families"]["pcg"]
+    assert sorted(fam["stage_a"]) == ["0"] and sorted(fam["rows"]["baseline"]) == ["0", "1"]
+    keys = {fam["rows"]["baseline"][s]["config"]["stage_a"] for s in ("0", "1")}
+    assert len(keys) == 1
+    seeds = {fam["rows"]["baseline"][s]["config"]["seed"] for s in ("0", "1")}
+    assert seeds == {0, 1}
+
+
+def _table_args(root, tmp_path, *extra):
+    return _args(root, tmp_path, "--rows", "baseline", "full", "+CGDC", "--seeds", "0", "1", "--stage-a-per-seed",
+                 *extra)
+
+
+def test_staged_budget_stops_cleanly_between_units(abl, tiny_synthetic, tmp_path, capsys):
+    assert abl.main(_table_args(tiny_synthetic, tmp_path, "--budget-minutes", "0")) == 0
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["complete"] is False and rep["stopped_before"] == "pcg / baseline / seed 0"
+    assert not (tmp_path / "rows").exists() and not (tmp_path / "cache").exists()
+    assert "rerun the same command to continue" in capsys.readouterr().out
+    (tmp_path / "staged.json").unlink()  # the equals form dispatches to the staged protocol too
+    assert abl.main(["--protocol=staged", "--data-root", str(tiny_synthetic), "--budget-minutes", "0",
+                     "--cache-dir", str(tmp_path / "cache"), "--results-dir", str(tmp_path / "rows"),
+                     "--out", str(tmp_path / "staged.json")]) == 0
+    assert json.loads((tmp_path / "staged.json").read_text())["complete"] is False
+
+
+@pytest.mark.slow
+def test_staged_ablation_end_to_end_resumes_and_caches(abl, counted, tiny_synthetic, tmp_path, monkeypatch):
+    import shutil
+
+    tiny_synthetic = Path(shutil.copytree(tiny_synthetic, tmp_path / "set"))  # pcg+normal writes into its set
+    # a budget that runs out after the first row: the run stops cleanly before the next unit.
+    # The checks, in order: before Stage A, at Stage A's two curve points, after Stage A, before row 2
+    ticks = iter([False, False, False, False, True])
+    monkeypatch.setattr(abl.Budget, "exhausted", lambda self: next(ticks, True))
+    assert abl.main(_table_args(tiny_synthetic, tmp_path, "--budget-minutes", "60")) == 0
+    assert counted == {"a": 1, "row": 1}
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["complete"] is False and rep["stopped_before"] == "pcg / full / seed 0"
+    assert (tmp_path / "rows" / "pcg" / "baseline-seed0.json").exists()
+    # the rerun skips the finished row and the cached Stage A, and finishes the table:
+    # baseline and full with both seeds, +CGDC with the first seed only
+    monkeypatch.setattr(abl.Budget, "exhausted", lambda self: False)
+    assert abl.main(_table_args(tiny_synthetic, tmp_path)) == 0
+    assert counted == {"a": 1 + 1, "row": 1 + 4}  # Stage A of seed 1; full and +CGDC of seed 0, two rows of seed 1
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["complete"] is True
+    n_test = len(json.loads((tiny_synthetic / "meta.json").read_text())["test_frames"])
+    fam = rep["families"]["pcg"]
+    assert sorted(fam["rows"]) == ["+CGDC", "baseline", "full"]
+    assert sorted(fam["rows"]["full"]) == ["0", "1"] and sorted(fam["rows"]["+CGDC"]) == ["0"]
+    assert sorted(fam["stage_a"]) == ["0", "1"] and [p["step"] for p in fam["stage_a"]["0"]["curve"]] == [1, 2]
+    c = fam["claims"]["full_beats_baseline_on_every_metric"]["intervals"]["abs_rel"]
+    assert c["lo"] <= c["mean"] <= c["hi"] and c["n"] == n_test
+    assert "| full | 0,1 | static |" in fam["table"]
+    rows = tmp_path / "rows" / "pcg"
+    assert (rows / "stageA-curve-seed0.csv").read_text().startswith("step,abs_rel_all")
+    assert (rows / "stageA-curve-seed1.png").exists()
+    assert (rows / "full-seed1.png").exists()  # image | depth | D^G | error
+    row = json.loads((rows / "full-seed0.json").read_text())
+    assert len(row["per_image"]["static"]["abs_rel"]) == n_test  # every test image, in order
+    assert row["schedule"][0]["cpg_on"] and row["schedule"][0]["dpc_on"]  # Stage A was the warm-up
+    assert row["config"]["clip"] == 1.0 and rep["args"]["pose_init_tz"] == -0.05
+    # the SC-DepthV3-style family trains with the pseudo depth written into the set
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--families", "pcg+normal", "--rows", "baseline",
+                          "--seeds", "0")) == 0
+    assert counted == {"a": 3, "row": 6}
+    assert any((tiny_synthetic / "training").glob("*/leres_depth/*.png"))
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["families"]["pcg+normal"]["rows"]["baseline"]["0"]["schedule"][0]["normal"] > 0
