@@ -42,9 +42,15 @@ def cmd_predict_media(argv: list[str]) -> int:
                      help="output folder (default: the checkpoint's run folder, predict/<input name>)")
     own.add_argument("--batch_size", type=int, default=8)
     own.add_argument("--no_video", action="store_true", help="do not write an mp4 for a video input")
+    own.add_argument("--backend", choices=("eager", "onnx"), default="eager",
+                     help="eager: Lightning's predict loop; onnx: the DepthNet exported to ONNX, run by ONNX Runtime "
+                          "(optional packages onnx, onnxruntime)")
     ns, rest = own.parse_known_args(argv)
     _positive(ns.batch_size, "--batch_size")
-    from dcpi.predict import DepthWriter, MediaDataModule, plan_outputs, resolve_input
+    from dcpi.predict import DepthWriter, MediaDataModule, plan_outputs, predict_onnx, require_onnx_backend, resolve_input
+
+    if ns.backend == "onnx":
+        require_onnx_backend()  # a missing package is named before anything is built
 
     output = ns.output
     if output is None:
@@ -62,8 +68,11 @@ def cmd_predict_media(argv: list[str]) -> int:
     dm = MediaDataModule(ns.input, height=height, width=width, batch_size=ns.batch_size)
     load_weights(cli.model, cli.config.get("ckpt_path"))
     writer = DepthWriter(output, video=not ns.no_video)
-    cli.trainer.callbacks.append(writer)
-    cli.trainer.predict(cli.model, datamodule=dm, return_predictions=False)
+    if ns.backend == "onnx":
+        predict_onnx(cli.model, dm, writer)
+    else:
+        cli.trainer.callbacks.append(writer)
+        cli.trainer.predict(cli.model, datamodule=dm, return_predictions=False)
     print(f"wrote {writer.count} depth maps to {output}")
     return 0
 

@@ -105,6 +105,13 @@ def test_predict_on_folder_and_video(trained, tmp_path):
         d = np.load(out / f"f{i}.npy")
         assert d.shape == (70, 150) and d.dtype == np.float32 and np.isfinite(d).all() and (d > 0).all()
         assert cv2.imread(str(out / f"f{i}.png")).shape == (70, 150, 3)
+    # the same checkpoint through ONNX Runtime: the same depth maps (float32 export tolerance)
+    pytest.importorskip("onnxruntime")
+    oout = tmp_path / "out_onnx"
+    assert cli.main(["predict", "--config", str(cfg), "--ckpt_path", str(ckpt), "--input", str(folder),
+                     "--output", str(oout), "--backend", "onnx"]) == 0
+    for i in range(3):
+        np.testing.assert_allclose(np.load(oout / f"f{i}.npy"), np.load(out / f"f{i}.npy"), rtol=1e-3, atol=1e-4)
     video = tmp_path / "clip.mp4"
     _make_video(video, frames)
     vout = tmp_path / "vout"
