@@ -480,16 +480,17 @@ def main_staged(argv) -> int:
     ap.add_argument("--protocol", choices=["staged"], default="staged")
     ap.add_argument("--data-root", default=None,
                     help="default: data_cache/synthetic, or data_cache/synthetic-tc<c> (generated if missing)")
-    ap.add_argument("--texture-contrast", type=float, default=1.0, help="the synthetic set's texture contrast")
+    ap.add_argument("--texture-contrast", type=float, default=3.0,
+                    help="the synthetic set's texture contrast (3: the measured baseline, docs/results.md section 3)")
     ap.add_argument("--families", nargs="+", choices=list(FAMILIES), default=["pcg"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--seeded-rows", nargs="*", default=["baseline", "full"],
                     help="rows run with every seed; the other rows use the first seed only")
     ap.add_argument("--rows", nargs="*", default=list(ROWS))
-    ap.add_argument("--a-steps", type=int, default=800)
+    ap.add_argument("--a-steps", type=int, default=2000)
     ap.add_argument("--a-epochs", type=int, default=8,
-                    help="without --a-every: a Stage A curve point (and checkpoint) every a_steps / a_epochs steps")
-    ap.add_argument("--a-every", type=int, default=None, help="a Stage A curve point every this many steps")
+                    help="with --a-every 0: a Stage A curve point (and checkpoint) every a_steps / a_epochs steps")
+    ap.add_argument("--a-every", type=int, default=100, help="a Stage A curve point every this many steps")
     ap.add_argument("--stage-a-seed", type=int, default=0,
                     help="the seed of the one Stage A that every seed's rows start from (the seeds then differ in "
                          "Stage B only)")
@@ -497,12 +498,14 @@ def main_staged(argv) -> int:
                     help="one Stage A per seed instead (the spread then covers Stage A too; 3x Stage A's time)")
     ap.add_argument("--b-steps", type=int, default=200)
     ap.add_argument("--b-epochs", type=int, default=2)
-    ap.add_argument("--batch-size", type=int, default=4)
-    ap.add_argument("--lr", type=float, default=1e-4)
-    ap.add_argument("--height", type=int, default=None, help="training/test resolution (default: stored)")
-    ap.add_argument("--width", type=int, default=None)
-    ap.add_argument("--clip", type=float, default=None, help="gradient-norm clipping in both stages")
-    ap.add_argument("--pose-init-tz", type=float, default=None, help="Stage A's PoseNet(init_translation=[0, 0, tz])")
+    # defaults: the baseline that learned (docs/results.md section 3)
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--height", type=int, default=64, help="training/test resolution (0: the set's stored size)")
+    ap.add_argument("--width", type=int, default=224)
+    ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clipping in both stages")
+    ap.add_argument("--pose-init-tz", type=float, default=-0.05,
+                    help="Stage A's PoseNet(init_translation=[0, 0, tz])")
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--budget-minutes", type=float, default=None,
@@ -516,6 +519,7 @@ def main_staged(argv) -> int:
     ap.add_argument("--results-dir", default="benchmarks/results/ablation_staged", help="one JSON per finished row")
     ap.add_argument("--out", default="benchmarks/results/ablation_staged.json")
     args = ap.parse_args(argv)
+    args.height, args.width = args.height or None, args.width or None
     for r in args.rows:
         if r not in ROWS:
             raise SystemExit(f"--rows: unknown row {r!r}; choose from {list(ROWS)}")

@@ -48,7 +48,8 @@ def counted(abl, monkeypatch):
 
 
 def _args(root, tmp_path, *extra):
-    return ["--protocol", "staged", "--data-root", str(root), "--a-steps", "2", "--a-every", "1",
+    return ["--protocol", "staged", "--data-root", str(root), "--texture-contrast", "1", "--height", "0",
+            "--width", "0", "--a-steps", "2", "--a-every", "1", "--lr", "1e-4",
             "--b-steps", "1", "--b-epochs", "1", "--batch-size", "2", "--clip", "1.0", "--pose-init-tz", "-0.05",
             "--cache-dir", str(tmp_path / "cache"), "--results-dir", str(tmp_path / "rows"),
             "--out", str(tmp_path / "staged.json"), *extra]
@@ -136,7 +137,8 @@ def test_staged_budget_stops_cleanly_between_units(abl, tiny_synthetic, tmp_path
     assert not (tmp_path / "rows").exists() and not (tmp_path / "cache").exists()
     assert "rerun the same command to continue" in capsys.readouterr().out
     (tmp_path / "staged.json").unlink()  # the equals form dispatches to the staged protocol too
-    assert abl.main(["--protocol=staged", "--data-root", str(tiny_synthetic), "--budget-minutes", "0",
+    assert abl.main(["--protocol=staged", "--data-root", str(tiny_synthetic), "--texture-contrast", "1",
+                     "--budget-minutes", "0",
                      "--cache-dir", str(tmp_path / "cache"), "--results-dir", str(tmp_path / "rows"),
                      "--out", str(tmp_path / "staged.json")]) == 0
     assert json.loads((tmp_path / "staged.json").read_text())["complete"] is False
