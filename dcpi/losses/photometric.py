@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from dcpi.geometry import CLAMP_GRAD_INCLUSIVE
+from dcpi._kernels import CLAMP_GRAD_INCLUSIVE
 from dcpi.losses.common import masked_mean
 
 C1 = 0.01**2
