@@ -238,25 +238,38 @@ def config_key(cfg: dict) -> str:
 
 
 def _a_every(args) -> int:
-    every = getattr(args, "a_every", None)
-    return int(every) if every else max(1, args.a_steps // args.a_epochs)
+    return int(args.a_every) if args.a_every else max(1, args.a_steps // args.a_epochs)
+
+
+def _baseline():
+    """benchmarks/baseline.py as a module (it imports this one, so it is imported on first use)."""
+    here = str(Path(__file__).resolve().parent)
+    if here not in sys.path:
+        sys.path.insert(0, here)
+    import baseline
+
+    return baseline
+
+
+def _add_workers_argument(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--workers", type=int, default=0,
+                    help="data-loading worker processes (0: in the main process; each new loader starts its "
+                         "workers afresh, which costs seconds per row and per evaluation on a small set)")
 
 
 def stage_a_config(args, family: str, seed: int, data_fp: str) -> dict:
     """Everything Stage A's weights depend on (its cache key is a hash of this)."""
     return {"version": STAGE_A_VERSION, "family": family, "family_args": FAMILIES[family], "seed": seed,
             "steps": args.a_steps, "every": _a_every(args), "batch_size": args.batch_size, "lr": args.lr,
-            "height": getattr(args, "height", None), "width": getattr(args, "width", None),
-            "clip": getattr(args, "clip", None), "pose_init_tz": getattr(args, "pose_init_tz", None),
-            "texture_contrast": getattr(args, "texture_contrast", 1.0),
+            "height": args.height, "width": args.width, "clip": args.clip, "pose_init_tz": args.pose_init_tz,
+            "texture_contrast": args.texture_contrast,
             "overrides": _parse_set(args.set), "data": data_fp}
 
 
 def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
     return {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "epochs": args.b_epochs,
             "batch_size": args.batch_size, "lr": args.lr, "seed": seed, "overrides": _parse_set(args.set),
-            "height": getattr(args, "height", None), "width": getattr(args, "width", None),
-            "clip": getattr(args, "clip", None), "prior": getattr(args, "prior", "dis")}
+            "height": args.height, "width": args.width, "clip": args.clip, "prior": args.prior}
 
 
 class Budget:
@@ -306,15 +319,12 @@ def run_stage_a(args, family: str, seed: int, cfg: dict, key: str, cache_dir: Pa
     if rec is not None and ckpt.exists():
         print(f"[stage A {family} seed {seed}] cached ({ckpt})", flush=True)
         return rec
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import baseline  # benchmarks/baseline.py (imports this module: imported here, not at the top)
-
     a = argparse.Namespace(
         data_root=str(args.data_root), texture_contrast=cfg["texture_contrast"], family=family, height=cfg["height"],
         width=cfg["width"], batch_size=cfg["batch_size"], lr=cfg["lr"], clip=cfg["clip"],
         pose_init_tz=cfg["pose_init_tz"], steps=cfg["steps"], every=cfg["every"], seed=seed, threads=None,
         set=list(args.set), budget_minutes=budget.remaining(), out=str(cache_dir / f"stageA-{key}"))
-    res = baseline.train_curve(a)
+    res = _baseline().train_curve(a)
     if res["stopped"]:
         return None
     state = torch.load(Path(a.out) / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
@@ -346,7 +356,7 @@ def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: P
     load_stage_a(model, cache_dir / f"stageA-{a_key}.pt")
     log = ScheduleLog()
     callbacks = [log, OracleFeed()] if prior == "gt" else [log]
-    _trainer(args.b_epochs, args.b_steps, callbacks, getattr(args, "clip", None)).fit(model, datamodule=dm)
+    _trainer(args.b_epochs, args.b_steps, callbacks, args.clip).fit(model, datamodule=dm)
     res = evaluate(model, dm, per_image=True)
     grid = None
     if args.grids:
@@ -512,9 +522,7 @@ def main_staged(argv) -> int:
                     help="stop cleanly before the next row, or at Stage A's next curve point, once this much time "
                          "has passed")
     ap.add_argument("--grids", action=argparse.BooleanOptionalAction, default=True)
-    ap.add_argument("--workers", type=int, default=0,
-                    help="data-loading worker processes (0: in the main process; each new loader starts its "
-                         "workers afresh, which costs seconds per row and per evaluation on a small set)")
+    _add_workers_argument(ap)
     ap.add_argument("--cache-dir", default="data_cache/ablation", help="Stage A weights (large; not committed)")
     ap.add_argument("--results-dir", default="benchmarks/results/ablation_staged", help="one JSON per finished row")
     ap.add_argument("--out", default="benchmarks/results/ablation_staged.json")
@@ -527,11 +535,8 @@ def main_staged(argv) -> int:
         raise SystemExit("--rows must include baseline (every interval is against it)")
     _parse_set(args.set)
     budget, t0 = Budget(args.budget_minutes), time.perf_counter()
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import baseline
-
-    args.data_root = str(baseline.ensure_data(argparse.Namespace(data_root=args.data_root, family="pcg",
-                                                                  texture_contrast=args.texture_contrast)))
+    args.data_root = str(_baseline().ensure_data(argparse.Namespace(data_root=args.data_root, family="pcg",
+                                                                     texture_contrast=args.texture_contrast)))
     data_fp = _data_fingerprint(args.data_root)
     cache_dir, results_dir = Path(args.cache_dir), Path(args.results_dir)
     report: dict = {"args": vars(args), "families": {}, "complete": True}
@@ -540,10 +545,9 @@ def main_staged(argv) -> int:
         dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=args.workers, height=args.height,
                                  width=args.width,
                                  pseudo_depth="leres_depth" if FAMILIES[family].get("normal_weight") else None)
-        if FAMILIES[family].get("normal_weight"):
-            from dcpi.data.pseudo_depth import write_pseudo_depth
-
-            write_pseudo_depth(args.data_root)
+        # the family's inputs (pcg+normal: the pseudo depth), as its Stage A prepares them
+        _baseline().ensure_data(argparse.Namespace(data_root=args.data_root, family=family,
+                                                   texture_contrast=args.texture_contrast))
         dm.prepare_data()
         dm.setup("fit")
         dm.setup("test")
@@ -623,9 +627,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rows", nargs="*", default=list(ROWS))
     ap.add_argument("--diagnose", action="store_true")
-    ap.add_argument("--workers", type=int, default=0,
-                    help="data-loading worker processes (0: in the main process; each new loader starts its "
-                         "workers afresh, which costs seconds per row and per evaluation on a small set)")
+    _add_workers_argument(ap)
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis",
                     help="the CPG prior: the DIS flow with its refiner, or the GT flow (oracle)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",

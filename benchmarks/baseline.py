@@ -149,8 +149,8 @@ def main(argv=None) -> int:
 
 def train_curve(a: argparse.Namespace) -> dict:
     """Train (or resume) the run of ``a`` up to ``a.steps`` and return ``{"rows": curve points,
-    "stopped": whether the budget stopped it, "out": the folder}``. ``a`` holds :func:`parse`'s
-    fields; the ablation's Stage A calls this with its own configuration."""
+    "stopped": whether the budget stopped it}`` (the checkpoint is ``a.out/last.ckpt``). ``a``
+    holds :func:`parse`'s fields; the ablation's Stage A calls this with its own configuration."""
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps")}
@@ -190,7 +190,7 @@ def train_curve(a: argparse.Namespace) -> dict:
             print(f"budget of {a.budget_minutes} min reached at step {trainer.global_step}; rerun to continue", flush=True)
         rows = read_curve(out)
     ab.write_curve(rows, out / "curve")
-    return {"rows": rows, "stopped": stopped, "out": out}
+    return {"rows": rows, "stopped": stopped}
 
 
 def run(a: argparse.Namespace) -> int:
