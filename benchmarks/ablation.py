@@ -267,9 +267,30 @@ def stage_a_config(args, family: str, seed: int, data_fp: str) -> dict:
 
 
 def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
-    return {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "epochs": args.b_epochs,
-            "batch_size": args.batch_size, "lr": args.lr, "seed": seed, "overrides": _parse_set(args.set),
-            "height": args.height, "width": args.width, "clip": args.clip, "prior": args.prior}
+    """Everything a Stage B row depends on (its record's key is a hash of this). ``b_lr`` and
+    ``b_anneal`` enter only when set, so rows recorded before those options existed keep their key."""
+    cfg = {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "epochs": args.b_epochs,
+           "batch_size": args.batch_size, "lr": _b_lr(args), "seed": seed, "overrides": _parse_set(args.set),
+           "height": args.height, "width": args.width, "clip": args.clip, "prior": args.prior}
+    if getattr(args, "b_anneal", False):
+        cfg["anneal"] = True
+    return cfg
+
+
+def _b_lr(args) -> float:
+    """Stage B's learning rate: ``--b-lr``, or Stage A's ``--lr`` when it is not given."""
+    b_lr = getattr(args, "b_lr", None)
+    return args.lr if b_lr is None else b_lr
+
+
+def _b_overrides(cfg: dict) -> dict:
+    """The ``DCPIDepth`` arguments that Stage B sets on top of the family's and ``--set``'s: its
+    lr, the CPG stream (and DPC) on from the first step (Stage A was the warm-up), and with
+    ``--b-anneal`` one cosine cycle over Stage B's epochs (from ``--b-lr`` to ``lr_min``)."""
+    out = {"lr": cfg["lr"], "cpg_warmup_epochs": 0, "dpc_start_epoch": 0}
+    if cfg.get("anneal"):
+        out["lr_cycle_epochs"] = cfg["epochs"]
+    return out
 
 
 class Budget:
@@ -350,9 +371,7 @@ def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: P
     t0 = time.perf_counter()
     sw = ROWS[row]
     prior = "none" if not any(sw.values()) else args.prior
-    # Stage A was the warm-up: the CPG stream (and DPC) are on from Stage B's first step
-    model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], "lr": args.lr, "cpg_warmup_epochs": 0,
-                             "dpc_start_epoch": 0}, prior=prior)
+    model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], **_b_overrides(cfg)}, prior=prior)
     load_stage_a(model, cache_dir / f"stageA-{a_key}.pt")
     log = ScheduleLog()
     callbacks = [log, OracleFeed()] if prior == "gt" else [log]
@@ -507,6 +526,12 @@ def main_staged(argv) -> int:
     ap.add_argument("--stage-a-per-seed", action="store_true",
                     help="one Stage A per seed instead (the spread then covers Stage A too; 3x Stage A's time)")
     ap.add_argument("--b-steps", type=int, default=200)
+    ap.add_argument("--b-lr", type=float, default=None,
+                    help="Stage B's learning rate (default: --lr); every row gets the same")
+    ap.add_argument("--b-anneal", action=argparse.BooleanOptionalAction, default=False,
+                    help="Stage B's lr falls along one cosine cycle over its --b-epochs (to lr_min), as Stage A's "
+                         "did when its --set lr_cycle_epochs spans the run; off: Stage B starts a cycle it does "
+                         "not finish")
     ap.add_argument("--b-epochs", type=int, default=2)
     # defaults: the baseline that learned (docs/results.md section 3)
     ap.add_argument("--batch-size", type=int, default=8)

@@ -73,6 +73,40 @@ def test_stage_a_key_covers_every_lever(abl):
     assert len(keys) == 14  # every variant has its own key
 
 
+def test_stage_b_lr_options_and_their_keys(abl):
+    """--b-lr / --b-anneal: unset, a row's configuration (and so its record's key) is the one it had
+    before the options existed; set, they change the key and what the row's model is built with."""
+    args = type("A", (), dict(b_steps=200, b_epochs=4, batch_size=8, lr=3e-4, set=["lr_cycle_epochs=53"],
+                              height=96, width=320, clip=1.0, prior="dis", b_lr=None, b_anneal=False))()
+    legacy = {"stage_a": "k", "row": "full", "switches": abl.ROWS["full"], "steps": 200, "epochs": 4, "batch_size": 8,
+              "lr": 3e-4, "seed": 0, "overrides": {"lr_cycle_epochs": 53}, "height": 96, "width": 320, "clip": 1.0,
+              "prior": "dis"}
+    cfg = abl.row_config(args, "pcg", "full", 0, "k")
+    assert abl.config_key(cfg) == abl.config_key(legacy)
+    assert abl._b_overrides(cfg) == {"lr": 3e-4, "cpg_warmup_epochs": 0, "dpc_start_epoch": 0}
+    args.b_lr = 1e-4
+    cfg_lr = abl.row_config(args, "pcg", "full", 0, "k")
+    assert cfg_lr["lr"] == 1e-4 and abl.config_key(cfg_lr) != abl.config_key(legacy)
+    args.b_anneal = True
+    cfg_an = abl.row_config(args, "pcg", "full", 0, "k")
+    assert abl.config_key(cfg_an) not in (abl.config_key(legacy), abl.config_key(cfg_lr))
+    ov = abl._b_overrides(cfg_an)
+    assert ov["lr"] == 1e-4 and ov["lr_cycle_epochs"] == 4  # one cycle over Stage B's epochs, over --set's 53
+    # the row's model: AdamW at --b-lr, annealed over Stage B's 4 epochs to lr_min
+    model = abl.build(abl.ROWS["baseline"], 0, {**cfg_an["overrides"], **ov}, prior="none")
+    opt = model.configure_optimizers()
+    sched = opt["lr_scheduler"]["scheduler"] if isinstance(opt, dict) else None
+    optimizer = opt["optimizer"] if isinstance(opt, dict) else opt[0][0]
+    assert [g["lr"] for g in optimizer.param_groups] == [1e-4, 1e-4]
+    lrs = []
+    for _ in range(4):
+        lrs.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        sched.step()
+    assert lrs[0] == pytest.approx(1e-4) and lrs[1] < lrs[0] and lrs[3] < 0.2 * lrs[0]
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(0.9e-4)  # epoch 4 would restart (peak x 0.9)
+
+
 def test_staged_stage_a_resumes_after_a_budget_stop(abl, counted, tiny_synthetic, tmp_path, monkeypatch, capsys):
     # a budget that is spent once Stage A has started: it stops at Stage A's first curve point
     remaining = abl.Budget.remaining
