@@ -595,6 +595,8 @@ def main_staged(argv) -> int:
                         rec = run_stage_a(args, family, a_seed, a_cfg, a_key, cache_dir, budget)
                         if rec is None:  # the budget stopped Stage A at a curve point: a rerun resumes it
                             stopped = f"{family} / stage A / seed {a_seed}"
+                            # its curve so far, in the report and beside the rows (the cache is not kept)
+                            fam["stage_a_partial"] = {a_seed: _baseline().read_curve(cache_dir / f"stageA-{a_key}")}
                             break
                         fam["stage_a"][a_seed] = rec
                         if budget.exhausted():
@@ -615,6 +617,9 @@ def main_staged(argv) -> int:
                     fam["stage_a"][a_seed] = rec
         for seed, rec in fam["stage_a"].items():
             write_curve(rec["curve"], results_dir / family / f"stageA-curve-seed{seed}")
+        for seed, curve in fam.get("stage_a_partial", {}).items():
+            if curve:
+                write_curve(curve, results_dir / family / f"stageA-curve-seed{seed}-partial")
         fam["claims"] = claims(fam["rows"], args.seeds)
         fam["table"] = staged_table(family, fam["rows"], args.seeds)
         print(fam["table"], flush=True)

@@ -118,6 +118,9 @@ def test_staged_stage_a_resumes_after_a_budget_stop(abl, counted, tiny_synthetic
     assert counted == {"a": 1, "row": 0} and not list((tmp_path / "rows").glob("pcg/*.json"))
     (folder,) = (tmp_path / "cache").glob("stageA-*/")
     assert [json.loads(x)["step"] for x in (folder / "curve.jsonl").read_text().splitlines()] == [1]
+    # the partial Stage A curve is reported and written beside the rows
+    assert [r["step"] for r in rep["families"]["pcg"]["stage_a_partial"]["0"]] == [1]
+    assert (tmp_path / "rows" / "pcg" / "stageA-curve-seed0-partial.csv").exists()
     # no budget: the rerun resumes Stage A from its checkpoint and runs the rows
     monkeypatch.setattr(abl.Budget, "remaining", remaining)
     loaded, load_stage_a = [], abl.load_stage_a
