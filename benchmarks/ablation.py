@@ -267,10 +267,10 @@ def stage_a_config(args, family: str, seed: int, data_fp: str) -> dict:
 
 
 def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
-    """Everything a Stage B row depends on (its record's key is a hash of this). ``b_lr`` and
-    ``b_anneal`` enter only when set, so rows recorded before those options existed keep their key."""
-    cfg = {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "epochs": args.b_epochs,
-           "batch_size": args.batch_size, "lr": _b_lr(args), "seed": seed, "overrides": _parse_set(args.set),
+    """Everything a Stage B row depends on (its record's key is a hash of this; ``b_anneal`` enters
+    only when set). Stage B runs exactly ``b_steps`` steps over the data's own epochs, so the epoch
+    count follows from the data and the batch, which Stage A's key covers."""
+    cfg = {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "batch_size": args.batch_size, "lr": _b_lr(args), "seed": seed, "overrides": _parse_set(args.set),
            "height": args.height, "width": args.width, "clip": args.clip, "prior": args.prior}
     if getattr(args, "b_anneal", False):
         cfg["anneal"] = True
@@ -283,13 +283,13 @@ def _b_lr(args) -> float:
     return args.lr if b_lr is None else b_lr
 
 
-def _b_overrides(cfg: dict) -> dict:
+def _b_overrides(cfg: dict, epochs: int) -> dict:
     """The ``DCPIDepth`` arguments that Stage B sets on top of the family's and ``--set``'s: its
     lr, the CPG stream (and DPC) on from the first step (Stage A was the warm-up), and with
-    ``--b-anneal`` one cosine cycle over Stage B's epochs (from ``--b-lr`` to ``lr_min``)."""
+    ``--b-anneal`` one cosine cycle over Stage B's ``epochs`` (from ``--b-lr`` towards ``lr_min``)."""
     out = {"lr": cfg["lr"], "cpg_warmup_epochs": 0, "dpc_start_epoch": 0}
     if cfg.get("anneal"):
-        out["lr_cycle_epochs"] = cfg["epochs"]
+        out["lr_cycle_epochs"] = epochs
     return out
 
 
@@ -323,8 +323,15 @@ def _load_done(path: Path, key: str) -> dict | None:
     return rec if rec.get("key") == key else None
 
 
-def _trainer(epochs: int, steps: int, callbacks: list, clip: float | None = None) -> L.Trainer:
-    return L.Trainer(accelerator="cpu", devices=1, max_epochs=epochs, limit_train_batches=max(1, steps // epochs),
+def _epochs_for(steps: int, per_epoch: int) -> int:
+    """The epochs that ``steps`` steps span when an epoch is ``per_epoch`` batches."""
+    return -(-steps // max(1, per_epoch))
+
+
+def _trainer(steps: int, per_epoch: int, callbacks: list, clip: float | None = None) -> L.Trainer:
+    """Stage B's trainer: exactly ``steps`` optimizer steps over whole epochs of ``per_epoch``
+    batches (the last one cut short)."""
+    return L.Trainer(accelerator="cpu", devices=1, max_steps=steps, max_epochs=_epochs_for(steps, per_epoch),
                      limit_val_batches=0, logger=False, enable_checkpointing=False, callbacks=callbacks,
                      enable_progress_bar=False, enable_model_summary=False, deterministic=False,
                      gradient_clip_val=clip)
@@ -371,11 +378,17 @@ def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: P
     t0 = time.perf_counter()
     sw = ROWS[row]
     prior = "none" if not any(sw.values()) else args.prior
-    model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], **_b_overrides(cfg)}, prior=prior)
+    per_epoch = len(dm.train_dataloader())
+    epochs = _epochs_for(args.b_steps, per_epoch)
+    model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], **_b_overrides(cfg, epochs)}, prior=prior)
     load_stage_a(model, cache_dir / f"stageA-{a_key}.pt")
     log = ScheduleLog()
     callbacks = [log, OracleFeed()] if prior == "gt" else [log]
-    _trainer(args.b_epochs, args.b_steps, callbacks, args.clip).fit(model, datamodule=dm)
+    trainer = _trainer(args.b_steps, per_epoch, callbacks, args.clip)
+    trainer.fit(model, datamodule=dm)
+    if trainer.global_step != args.b_steps:
+        raise RuntimeError(f"Stage B of {family} / {row} / seed {seed} ran {trainer.global_step} steps, "
+                           f"not --b-steps {args.b_steps}")
     res = evaluate(model, dm, per_image=True)
     grid = None
     if args.grids:
@@ -529,10 +542,9 @@ def main_staged(argv) -> int:
     ap.add_argument("--b-lr", type=float, default=None,
                     help="Stage B's learning rate (default: --lr); every row gets the same")
     ap.add_argument("--b-anneal", action=argparse.BooleanOptionalAction, default=False,
-                    help="Stage B's lr falls along one cosine cycle over its --b-epochs (to lr_min), as Stage A's "
-                         "did when its --set lr_cycle_epochs spans the run; off: Stage B starts a cycle it does "
-                         "not finish")
-    ap.add_argument("--b-epochs", type=int, default=2)
+                    help="Stage B's lr falls along one cosine cycle over its epochs (towards lr_min), as Stage "
+                         "A's does when its --set lr_cycle_epochs spans the run; off: Stage B starts a cycle it "
+                         "does not finish")
     # defaults: the baseline that learned (docs/results.md section 3)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-4)
@@ -671,6 +683,11 @@ def main(argv=None) -> int:
     dm.setup("fit")
     dm.setup("test")
     per_epoch = max(1, args.steps // args.epochs)
+    available = len(dm.train_dataloader())
+    if per_epoch > available:  # Lightning would cut each epoch at the data's end: fewer steps, silently
+        raise SystemExit(f"--steps {args.steps} / --epochs {args.epochs} = {per_epoch} batches per epoch, but the "
+                         f"training split of {args.data_root} has {available} batches of {args.batch_size}; "
+                         f"raise --epochs to at least {_epochs_for(args.steps, available)}")
     results, timings, schedules = {}, {}, {}
     for row in args.rows:
         t0 = time.perf_counter()

@@ -50,7 +50,7 @@ def counted(abl, monkeypatch):
 def _args(root, tmp_path, *extra):
     return ["--protocol", "staged", "--data-root", str(root), "--texture-contrast", "1", "--height", "0",
             "--width", "0", "--a-steps", "2", "--a-every", "1", "--lr", "1e-4",
-            "--b-steps", "1", "--b-epochs", "1", "--batch-size", "2", "--clip", "1.0", "--pose-init-tz", "-0.05",
+            "--b-steps", "1", "--batch-size", "2", "--clip", "1.0", "--pose-init-tz", "-0.05",
             "--cache-dir", str(tmp_path / "cache"), "--results-dir", str(tmp_path / "rows"),
             "--out", str(tmp_path / "staged.json"), *extra]
 
@@ -74,23 +74,23 @@ def test_stage_a_key_covers_every_lever(abl):
 
 
 def test_stage_b_lr_options_and_their_keys(abl):
-    """--b-lr / --b-anneal: unset, a row's configuration (and so its record's key) is the one it had
-    before the options existed; set, they change the key and what the row's model is built with."""
-    args = type("A", (), dict(b_steps=200, b_epochs=4, batch_size=8, lr=3e-4, set=["lr_cycle_epochs=53"],
+    """--b-lr / --b-anneal: unset, a row's configuration (and so its record's key) is the plain one;
+    set, they change the key and what the row's model is built with."""
+    args = type("A", (), dict(b_steps=200, batch_size=8, lr=3e-4, set=["lr_cycle_epochs=53"],
                               height=96, width=320, clip=1.0, prior="dis", b_lr=None, b_anneal=False))()
-    legacy = {"stage_a": "k", "row": "full", "switches": abl.ROWS["full"], "steps": 200, "epochs": 4, "batch_size": 8,
+    plain = {"stage_a": "k", "row": "full", "switches": abl.ROWS["full"], "steps": 200, "batch_size": 8,
               "lr": 3e-4, "seed": 0, "overrides": {"lr_cycle_epochs": 53}, "height": 96, "width": 320, "clip": 1.0,
               "prior": "dis"}
     cfg = abl.row_config(args, "pcg", "full", 0, "k")
-    assert abl.config_key(cfg) == abl.config_key(legacy)
-    assert abl._b_overrides(cfg) == {"lr": 3e-4, "cpg_warmup_epochs": 0, "dpc_start_epoch": 0}
+    assert abl.config_key(cfg) == abl.config_key(plain)
+    assert abl._b_overrides(cfg, 6) == {"lr": 3e-4, "cpg_warmup_epochs": 0, "dpc_start_epoch": 0}
     args.b_lr = 1e-4
     cfg_lr = abl.row_config(args, "pcg", "full", 0, "k")
-    assert cfg_lr["lr"] == 1e-4 and abl.config_key(cfg_lr) != abl.config_key(legacy)
+    assert cfg_lr["lr"] == 1e-4 and abl.config_key(cfg_lr) != abl.config_key(plain)
     args.b_anneal = True
     cfg_an = abl.row_config(args, "pcg", "full", 0, "k")
-    assert abl.config_key(cfg_an) not in (abl.config_key(legacy), abl.config_key(cfg_lr))
-    ov = abl._b_overrides(cfg_an)
+    assert abl.config_key(cfg_an) not in (abl.config_key(plain), abl.config_key(cfg_lr))
+    ov = abl._b_overrides(cfg_an, 4)
     assert ov["lr"] == 1e-4 and ov["lr_cycle_epochs"] == 4  # one cycle over Stage B's epochs, over --set's 53
     # the row's model: AdamW at --b-lr, annealed over Stage B's 4 epochs to lr_min
     model = abl.build(abl.ROWS["baseline"], 0, {**cfg_an["overrides"], **ov}, prior="none")
@@ -162,6 +162,31 @@ def test_staged_shared_stage_a_seed(abl, counted, tiny_synthetic, tmp_path):
     assert seeds == {0, 1}
 
 
+def test_stage_b_runs_exactly_b_steps_across_epochs(abl, tiny_synthetic, tmp_path, monkeypatch):
+    """Stage B runs --b-steps optimizer steps even when they span several epochs of the data (an
+    epoch-sliced budget would stop at each epoch's end and run fewer, silently)."""
+    trainers, make_trainer = [], abl._trainer
+
+    def keep(*args, **kwargs):
+        trainers.append(make_trainer(*args, **kwargs))
+        return trainers[-1]
+
+    monkeypatch.setattr(abl, "_trainer", keep)
+    argv = _args(tiny_synthetic, tmp_path, "--rows", "baseline", "--seeds", "0", "--no-grids")
+    argv[argv.index("--b-steps") + 1] = "5"
+    assert abl.main(argv) == 0
+    from dcpi.data import SyntheticDataModule
+
+    dm = SyntheticDataModule(str(tiny_synthetic), batch_size=2, num_workers=0)
+    dm.setup("fit")
+    per_epoch = len(dm.train_dataloader())
+    assert per_epoch < 5  # the 5 steps span several epochs
+    (trainer,) = trainers
+    assert trainer.global_step == 5 and trainer.max_epochs == -(-5 // per_epoch) >= 2
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["families"]["pcg"]["rows"]["baseline"]["0"]["config"]["steps"] == 5
+
+
 def _table_args(root, tmp_path, *extra):
     return _args(root, tmp_path, "--rows", "baseline", "full", "+CGDC", "--seeds", "0", "1", "--stage-a-per-seed",
                  *extra)
@@ -225,3 +250,12 @@ def test_staged_ablation_end_to_end_resumes_and_caches(abl, counted, tiny_synthe
     assert any((tiny_synthetic / "training").glob("*/leres_depth/*.png"))
     rep = json.loads((tmp_path / "staged.json").read_text())
     assert rep["families"]["pcg+normal"]["rows"]["baseline"]["0"]["schedule"][0]["normal"] > 0
+
+
+def test_scratch_protocol_refuses_an_epoch_longer_than_the_data(abl, tiny_synthetic, tmp_path):
+    """The from-scratch protocol slices --steps into --epochs: a slice longer than the training split
+    would end each epoch early and train fewer steps than asked, so it is an error naming the fix."""
+    with pytest.raises(SystemExit, match=r"--steps 100 / --epochs 1 = 100 batches per epoch.*raise --epochs"):
+        abl.main(["--data-root", str(tiny_synthetic), "--steps", "100", "--epochs", "1", "--batch-size", "2",
+                  "--out", str(tmp_path / "t.md")])
+    assert not (tmp_path / "t.md").exists()
