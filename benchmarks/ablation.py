@@ -257,13 +257,21 @@ def _add_workers_argument(ap: argparse.ArgumentParser) -> None:
                          "workers afresh, which costs seconds per row and per evaluation on a small set)")
 
 
-def stage_a_config(args, family: str, seed: int, data_fp: str) -> dict:
-    """Everything Stage A's weights depend on (its cache key is a hash of this)."""
+def stage_a_config(args, family: str, seed: int, data_fp: str, per_epoch: int | None = None) -> dict:
+    """Everything Stage A's weights depend on (its cache key is a hash of this). With ``--a-anneal``
+    (and no ``lr_cycle_epochs`` in ``--set``) the cosine cycle spans Stage A's epochs of ``per_epoch``
+    batches: ``lr_cycle_epochs`` goes into its overrides, so the key equals that of the same value
+    given by ``--set``."""
+    overrides = _parse_set(args.set)
+    if getattr(args, "a_anneal", False) and "lr_cycle_epochs" not in overrides:
+        if per_epoch is None:
+            raise ValueError("--a-anneal needs the batches per epoch")
+        overrides["lr_cycle_epochs"] = _epochs_for(args.a_steps, per_epoch)
     return {"version": STAGE_A_VERSION, "family": family, "family_args": FAMILIES[family], "seed": seed,
             "steps": args.a_steps, "every": _a_every(args), "batch_size": args.batch_size, "lr": args.lr,
             "height": args.height, "width": args.width, "clip": args.clip, "pose_init_tz": args.pose_init_tz,
             "texture_contrast": args.texture_contrast,
-            "overrides": _parse_set(args.set), "data": data_fp}
+            "overrides": overrides, "data": data_fp}
 
 
 def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
@@ -347,11 +355,13 @@ def run_stage_a(args, family: str, seed: int, cfg: dict, key: str, cache_dir: Pa
     if rec is not None and ckpt.exists():
         print(f"[stage A {family} seed {seed}] cached ({ckpt})", flush=True)
         return rec
+    given = _parse_set(args.set)  # --set as typed; what --a-anneal added goes after it
     a = argparse.Namespace(
         data_root=str(args.data_root), texture_contrast=cfg["texture_contrast"], family=family, height=cfg["height"],
         width=cfg["width"], batch_size=cfg["batch_size"], lr=cfg["lr"], clip=cfg["clip"],
         pose_init_tz=cfg["pose_init_tz"], steps=cfg["steps"], every=cfg["every"], seed=seed, threads=None,
-        set=list(args.set), budget_minutes=budget.remaining(), out=str(cache_dir / f"stageA-{key}"))
+        set=list(args.set) + [f"{k}={json.dumps(v)}" for k, v in cfg["overrides"].items() if k not in given],
+        budget_minutes=budget.remaining(), out=str(cache_dir / f"stageA-{key}"))
     res = _baseline().train_curve(a)
     if res["stopped"]:
         return None
@@ -533,6 +543,9 @@ def main_staged(argv) -> int:
     ap.add_argument("--a-epochs", type=int, default=8,
                     help="with --a-every 0: a Stage A curve point (and checkpoint) every a_steps / a_epochs steps")
     ap.add_argument("--a-every", type=int, default=100, help="a Stage A curve point every this many steps")
+    ap.add_argument("--a-anneal", action=argparse.BooleanOptionalAction, default=False,
+                    help="one cosine cycle of the lr over Stage A's whole run (lr_cycle_epochs = its epochs), so it "
+                         "ends annealed; off: the 31-epoch cycles with warm restarts of OptimConfig")
     ap.add_argument("--stage-a-seed", type=int, default=0,
                     help="the seed of the one Stage A that every seed's rows start from (the seeds then differ in "
                          "Stage B only)")
@@ -592,7 +605,7 @@ def main_staged(argv) -> int:
         report["families"][family] = fam
         for seed in args.seeds:
             a_seed = seed if args.stage_a_per_seed else args.stage_a_seed
-            a_cfg = stage_a_config(args, family, a_seed, data_fp)
+            a_cfg = stage_a_config(args, family, a_seed, data_fp, per_epoch=len(dm.train_dataloader()))
             a_key = config_key(a_cfg)
             for row in args.rows:
                 if seed != args.seeds[0] and row not in args.seeded_rows:

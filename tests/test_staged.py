@@ -67,10 +67,21 @@ def test_stage_a_key_covers_every_lever(abl):
         keys.add(abl.config_key(variant))
     for field, value in (("a_steps", 801), ("lr", 2e-4), ("batch_size", 8), ("set", ["derotation=subtract"]),
                          ("a_every", 50), ("height", 64), ("width", 224), ("clip", 1.0), ("pose_init_tz", -0.05),
-                         ("texture_contrast", 3.0)):
+                         ("texture_contrast", 3.0), ("a_anneal", True)):
         other = type("A", (), {**vars(args.__class__), field: value})()
-        keys.add(abl.config_key(abl.stage_a_config(other, "pcg", 0, "fp0")))
-    assert len(keys) == 14  # every variant has its own key
+        keys.add(abl.config_key(abl.stage_a_config(other, "pcg", 0, "fp0", per_epoch=38)))
+    assert len(keys) == 15  # every variant has its own key
+    # --a-anneal: one cycle over Stage A's epochs (800 steps of 38 batches: 22 epochs), the same key
+    # as that value given by --set; an explicit --set value wins
+    annealed = type("A", (), {**vars(args.__class__), "a_anneal": True})()
+    cfg = abl.stage_a_config(annealed, "pcg", 0, "fp0", per_epoch=38)
+    assert cfg["overrides"] == {"lr_cycle_epochs": 22}
+    explicit = type("A", (), {**vars(args.__class__), "set": ["lr_cycle_epochs=22"]})()
+    assert abl.config_key(cfg) == abl.config_key(abl.stage_a_config(explicit, "pcg", 0, "fp0"))
+    both = type("A", (), {**vars(args.__class__), "a_anneal": True, "set": ["lr_cycle_epochs=5"]})()
+    assert abl.stage_a_config(both, "pcg", 0, "fp0", per_epoch=38)["overrides"] == {"lr_cycle_epochs": 5}
+    with pytest.raises(ValueError, match="batches per epoch"):
+        abl.stage_a_config(annealed, "pcg", 0, "fp0")
 
 
 def test_stage_b_lr_options_and_their_keys(abl):
