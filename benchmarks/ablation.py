@@ -33,8 +33,10 @@ what the CPG losses can do from what a given prior lets them do.
 (Stage A: ``benchmarks/baseline.py``'s resumable run, with its levers -- resolution, batch, lr,
 gradient clipping, pose prior, texture contrast -- as flags; cached under
 ``--cache-dir/stageA-<key>`` with ``key`` a hash of its whole configuration and of the data's
-``meta.json``), then runs every row from Stage A's weights for ``--b-steps`` with its own
-switches (the baseline row continues PCG-only), per family (``pcg``; ``pcg+normal``, the
+``meta.json``; ``--a-anneal``: one cosine cycle of the lr over the whole run, so it ends
+annealed), then runs every row from Stage A's weights for exactly ``--b-steps`` with its own
+switches (the baseline row continues PCG-only; a fresh AdamW at ``--b-lr``, annealed over Stage B
+with ``--b-anneal``, the same for every row), per family (``pcg``; ``pcg+normal``, the
 SC-DepthV3-style baseline with the normal loss on the synthetic pseudo depth) and seed (all of
 ``--seeds`` for ``--seeded-rows``; by default every seed starts from the one Stage A of
 ``--stage-a-seed``, ``--stage-a-per-seed`` trains one per seed). Each finished row is written to
@@ -278,7 +280,8 @@ def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
     """Everything a Stage B row depends on (its record's key is a hash of this; ``b_anneal`` enters
     only when set). Stage B runs exactly ``b_steps`` steps over the data's own epochs, so the epoch
     count follows from the data and the batch, which Stage A's key covers."""
-    cfg = {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "batch_size": args.batch_size, "lr": _b_lr(args), "seed": seed, "overrides": _parse_set(args.set),
+    cfg = {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "batch_size": args.batch_size,
+           "lr": _b_lr(args), "seed": seed, "overrides": _parse_set(args.set),
            "height": args.height, "width": args.width, "clip": args.clip, "prior": args.prior}
     if getattr(args, "b_anneal", False):
         cfg["anneal"] = True
@@ -288,7 +291,7 @@ def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
 def _b_lr(args) -> float:
     """Stage B's learning rate: ``--b-lr``, or Stage A's ``--lr`` when it is not given."""
     b_lr = getattr(args, "b_lr", None)
-    return args.lr if b_lr is None else b_lr
+    return args.lr if not b_lr else b_lr
 
 
 def _b_overrides(cfg: dict, epochs: int) -> dict:
@@ -543,7 +546,7 @@ def main_staged(argv) -> int:
     ap.add_argument("--a-epochs", type=int, default=8,
                     help="with --a-every 0: a Stage A curve point (and checkpoint) every a_steps / a_epochs steps")
     ap.add_argument("--a-every", type=int, default=100, help="a Stage A curve point every this many steps")
-    ap.add_argument("--a-anneal", action=argparse.BooleanOptionalAction, default=False,
+    ap.add_argument("--a-anneal", action=argparse.BooleanOptionalAction, default=True,
                     help="one cosine cycle of the lr over Stage A's whole run (lr_cycle_epochs = its epochs), so it "
                          "ends annealed; off: the 31-epoch cycles with warm restarts of OptimConfig")
     ap.add_argument("--stage-a-seed", type=int, default=0,
@@ -552,17 +555,17 @@ def main_staged(argv) -> int:
     ap.add_argument("--stage-a-per-seed", action="store_true",
                     help="one Stage A per seed instead (the spread then covers Stage A too; 3x Stage A's time)")
     ap.add_argument("--b-steps", type=int, default=200)
-    ap.add_argument("--b-lr", type=float, default=None,
-                    help="Stage B's learning rate (default: --lr); every row gets the same")
-    ap.add_argument("--b-anneal", action=argparse.BooleanOptionalAction, default=False,
+    ap.add_argument("--b-lr", type=float, default=1e-4,
+                    help="Stage B's learning rate (the paper's 1e-4; every row gets the same; 0: --lr)")
+    ap.add_argument("--b-anneal", action=argparse.BooleanOptionalAction, default=True,
                     help="Stage B's lr falls along one cosine cycle over its epochs (towards lr_min), as Stage "
                          "A's does when its --set lr_cycle_epochs spans the run; off: Stage B starts a cycle it "
                          "does not finish")
     # defaults: the baseline that learned (docs/results.md section 3)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--height", type=int, default=64, help="training/test resolution (0: the set's stored size)")
-    ap.add_argument("--width", type=int, default=224)
+    ap.add_argument("--height", type=int, default=96, help="training/test resolution (0: the set's stored size)")
+    ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clipping in both stages")
     ap.add_argument("--pose-init-tz", type=float, default=-0.05,
                     help="Stage A's PoseNet(init_translation=[0, 0, tz])")
