@@ -334,7 +334,7 @@ RULES = [
     (r"cli\.py (predict|export) .*weights_path /path/to/release_folder",
      "elsewhere:tests/test_release_weights.py::test_cli_builds_predicts_and_exports_a_released_model_without_a_lightning_checkpoint"),
     (r"benchmarks/ablation\.py --protocol staged",
-     "elsewhere:tests/test_benchmarks.py::test_staged_ablation_end_to_end_resumes_and_caches"),
+     "elsewhere:tests/test_staged.py::test_staged_ablation_end_to_end_resumes_and_caches"),
     (r"benchmarks/ablation\.py", "elsewhere:tests/test_benchmarks.py::test_ablation_script_end_to_end"),
     (r"benchmarks/speed\.py", "elsewhere:tests/test_benchmarks.py::test_speed_script_end_to_end"),
     (r"benchmarks/baseline\.py", "elsewhere:tests/test_benchmarks.py::test_baseline_curve_script_resumes_and_stops_on_budget"),
