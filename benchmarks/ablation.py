@@ -559,8 +559,7 @@ def main_staged(argv) -> int:
                     help="Stage B's learning rate (the paper's 1e-4; every row gets the same; 0: --lr)")
     ap.add_argument("--b-anneal", action=argparse.BooleanOptionalAction, default=True,
                     help="Stage B's lr falls along one cosine cycle over its epochs (towards lr_min), as Stage "
-                         "A's does when its --set lr_cycle_epochs spans the run; off: Stage B starts a cycle it "
-                         "does not finish")
+                         "A's does with --a-anneal; off: Stage B starts a cycle it does not finish")
     # defaults: the baseline that learned (docs/results.md section 3)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-4)

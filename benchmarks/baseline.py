@@ -181,7 +181,7 @@ def train_curve(a: argparse.Namespace) -> dict:
             print(f"resuming from {ckpt} (step {done_step})", flush=True)
         per_epoch = len(dm.train_dataloader())
         points = CurvePoints(dm, a.every, out, ab.Budget(a.budget_minutes), rows[-1]["wall_s"] if rows else 0.0)
-        trainer = L.Trainer(accelerator="cpu", devices=1, max_steps=a.steps, max_epochs=-(-a.steps // per_epoch),
+        trainer = L.Trainer(accelerator="cpu", devices=1, max_steps=a.steps, max_epochs=ab._epochs_for(a.steps, per_epoch),
                             limit_val_batches=0, logger=False, enable_checkpointing=False, callbacks=[points],
                             enable_progress_bar=False, enable_model_summary=False, gradient_clip_val=a.clip)
         trainer.fit(model, datamodule=dm, ckpt_path=resume)

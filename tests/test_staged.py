@@ -106,8 +106,7 @@ def test_stage_b_lr_options_and_their_keys(abl):
     # the row's model: AdamW at --b-lr, annealed over Stage B's 4 epochs to lr_min
     model = abl.build(abl.ROWS["baseline"], 0, {**cfg_an["overrides"], **ov}, prior="none")
     opt = model.configure_optimizers()
-    sched = opt["lr_scheduler"]["scheduler"] if isinstance(opt, dict) else None
-    optimizer = opt["optimizer"] if isinstance(opt, dict) else opt[0][0]
+    optimizer, sched = opt["optimizer"], opt["lr_scheduler"]["scheduler"]
     assert [g["lr"] for g in optimizer.param_groups] == [1e-4, 1e-4]
     lrs = []
     for _ in range(4):
