@@ -546,7 +546,7 @@ def main_staged(argv) -> int:
     ap.add_argument("--a-epochs", type=int, default=8,
                     help="with --a-every 0: a Stage A curve point (and checkpoint) every a_steps / a_epochs steps")
     ap.add_argument("--a-every", type=int, default=100, help="a Stage A curve point every this many steps")
-    ap.add_argument("--a-anneal", action=argparse.BooleanOptionalAction, default=True,
+    ap.add_argument("--a-anneal", action=argparse.BooleanOptionalAction, default=False,
                     help="one cosine cycle of the lr over Stage A's whole run (lr_cycle_epochs = its epochs), so it "
                          "ends annealed; off: the 31-epoch cycles with warm restarts of OptimConfig")
     ap.add_argument("--stage-a-seed", type=int, default=0,
@@ -563,8 +563,8 @@ def main_staged(argv) -> int:
     # defaults: the baseline that learned (docs/results.md section 3)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--height", type=int, default=96, help="training/test resolution (0: the set's stored size)")
-    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=64, help="training/test resolution (0: the set's stored size)")
+    ap.add_argument("--width", type=int, default=224)
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clipping in both stages")
     ap.add_argument("--pose-init-tz", type=float, default=-0.05,
                     help="Stage A's PoseNet(init_translation=[0, 0, tz])")
