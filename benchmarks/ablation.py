@@ -273,7 +273,14 @@ def stage_a_config(args, family: str, seed: int, data_fp: str, per_epoch: int | 
             "steps": args.a_steps, "every": _a_every(args), "batch_size": args.batch_size, "lr": args.lr,
             "height": args.height, "width": args.width, "clip": args.clip, "pose_init_tz": args.pose_init_tz,
             "texture_contrast": args.texture_contrast,
-            "overrides": overrides, "data": data_fp}
+            "overrides": overrides, "data": data_fp, **_stride_entry(args)}
+
+
+def _stride_entry(args) -> dict:
+    """``{"stride": n}`` for a frame stride other than 1 (absent at 1, so that the keys of the
+    runs made before the option existed are unchanged)."""
+    stride = int(getattr(args, "stride", 1) or 1)
+    return {} if stride == 1 else {"stride": stride}
 
 
 def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
@@ -363,6 +370,7 @@ def run_stage_a(args, family: str, seed: int, cfg: dict, key: str, cache_dir: Pa
         data_root=str(args.data_root), texture_contrast=cfg["texture_contrast"], family=family, height=cfg["height"],
         width=cfg["width"], batch_size=cfg["batch_size"], lr=cfg["lr"], clip=cfg["clip"],
         pose_init_tz=cfg["pose_init_tz"], steps=cfg["steps"], every=cfg["every"], seed=seed, threads=None,
+        stride=cfg.get("stride", 1),
         set=list(args.set) + [f"{k}={json.dumps(v)}" for k, v in cfg["overrides"].items() if k not in given],
         budget_minutes=budget.remaining(), out=str(cache_dir / f"stageA-{key}"))
     res = _baseline().train_curve(a)
@@ -423,8 +431,8 @@ def save_row_grid(model: DCPIDepth, dm: SyntheticDataModule, path: Path, n: int 
     flow_net = model.flow_net if model.flow_net is not None else create_flow_net("opencv_dis", refine=False)
     batch = next(iter(dm.val_dataloader()))
     frames, K, gt = batch["frames"][:n], batch["K"][:n], batch["depth_gt"][:n]
-    ids = [int(i) for i in batch["frame_ids"][0].tolist()]
-    ti, si = ids.index(0), ids.index(1)
+    ids = [int(i) for i in batch["frame_ids"][0].tolist()]  # offsets: the model's ids times the stride
+    ti, si = ids.index(0), ids.index(min(i for i in ids if i > 0))
     depth = model(frames[:, ti])
     T = model.pose_net.pose(frames[:, ti], frames[:, si], 1)
     dg, dg_valid = geo.triangulate_depth(flow_net(frames[:, ti], frames[:, si]), K, T)
@@ -568,6 +576,8 @@ def main_staged(argv) -> int:
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clipping in both stages")
     ap.add_argument("--pose-init-tz", type=float, default=-0.05,
                     help="Stage A's PoseNet(init_translation=[0, 0, tz])")
+    ap.add_argument("--stride", type=int, default=1,
+                    help="frame stride of both stages: the sources are t-stride and t+stride (and the CPG pair t, t+stride)")
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--budget-minutes", type=float, default=None,
@@ -585,6 +595,11 @@ def main_staged(argv) -> int:
             raise SystemExit(f"--rows: unknown row {r!r}; choose from {list(ROWS)}")
     if "baseline" not in args.rows:
         raise SystemExit("--rows must include baseline (every interval is against it)")
+    if args.stride < 1:
+        raise SystemExit(f"--stride must be >= 1, got {args.stride}")
+    if args.stride != 1 and args.prior == "gt":  # the stored GT flow is of the pair (t, t+1) only
+        raise SystemExit(f"--prior gt needs --stride 1: the synthetic set stores the GT flow of (t, t+1), "
+                         f"not of (t, t+{args.stride})")
     _parse_set(args.set)
     budget, t0 = Budget(args.budget_minutes), time.perf_counter()
     args.data_root = str(_baseline().ensure_data(argparse.Namespace(data_root=args.data_root, family="pcg",
@@ -595,7 +610,7 @@ def main_staged(argv) -> int:
     stopped = None
     for family in args.families:
         dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=args.workers, height=args.height,
-                                 width=args.width,
+                                 width=args.width, stride=args.stride,
                                  pseudo_depth="leres_depth" if FAMILIES[family].get("normal_weight") else None)
         # the family's inputs (pcg+normal: the pseudo depth), as its Stage A prepares them
         _baseline().ensure_data(argparse.Namespace(data_root=args.data_root, family=family,

@@ -48,6 +48,8 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--clip", type=float, default=None, help="gradient-norm clipping (Lightning's gradient_clip_val)")
     ap.add_argument("--pose-init-tz", type=float, default=None, help="PoseNet(init_translation=[0, 0, tz])")
+    ap.add_argument("--stride", type=int, default=1,
+                    help="frame stride: the sources are t-stride and t+stride (the parallax of far points grows with it)")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--every", type=int, default=50, help="a curve point every this many steps")
     ap.add_argument("--seed", type=int, default=0)
@@ -95,8 +97,8 @@ class CurvePoints(L.Callback):
 
     @torch.no_grad()
     def probe(self, pm, batch) -> dict:
-        ids = [int(i) for i in batch["frame_ids"][0].tolist()]
-        ti, si = ids.index(0), ids.index(1)
+        ids = [int(i) for i in batch["frame_ids"][0].tolist()]  # offsets: the model's ids times the stride
+        ti, si = ids.index(0), ids.index(min(i for i in ids if i > 0))
         was = pm.training
         pm.eval()
         T = pm.pose_net.pose(batch["frames"][:, ti], batch["frames"][:, si], 1)
@@ -154,12 +156,15 @@ def train_curve(a: argparse.Namespace) -> dict:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps")}
+    if cfg.get("stride", 1) == 1:
+        cfg.pop("stride", None)  # the configurations recorded before --stride existed stay valid
     cfg_path = out / "config.json"
     if cfg_path.exists() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(cfg)):
         raise SystemExit(f"{cfg_path} records another configuration; use another --out (or remove the folder)")
     cfg_path.write_text(json.dumps(cfg, indent=1))
     root = ensure_data(a)
     dm = SyntheticDataModule(str(root), batch_size=a.batch_size, num_workers=0, height=a.height, width=a.width,
+                             stride=getattr(a, "stride", 1),
                              pseudo_depth="leres_depth" if ab.FAMILIES[a.family].get("normal_weight") else None)
     dm.prepare_data()
     dm.setup("fit")

@@ -67,10 +67,13 @@ def test_stage_a_key_covers_every_lever(abl):
         keys.add(abl.config_key(variant))
     for field, value in (("a_steps", 801), ("lr", 2e-4), ("batch_size", 8), ("set", ["derotation=subtract"]),
                          ("a_every", 50), ("height", 64), ("width", 224), ("clip", 1.0), ("pose_init_tz", -0.05),
-                         ("texture_contrast", 3.0), ("a_anneal", True)):
+                         ("texture_contrast", 3.0), ("a_anneal", True), ("stride", 2)):
         other = type("A", (), {**vars(args.__class__), field: value})()
         keys.add(abl.config_key(abl.stage_a_config(other, "pcg", 0, "fp0", per_epoch=38)))
-    assert len(keys) == 15  # every variant has its own key
+    assert len(keys) == 16  # every variant has its own key
+    # stride 1 is the configuration of the runs made before --stride existed: the same key
+    unit = type("A", (), {**vars(args.__class__), "stride": 1})()
+    assert "stride" not in base and abl.config_key(abl.stage_a_config(unit, "pcg", 0, "fp0")) == abl.config_key(base)
     # --a-anneal: one cycle over Stage A's epochs (800 steps of 38 batches: 22 epochs), the same key
     # as that value given by --set; an explicit --set value wins
     annealed = type("A", (), {**vars(args.__class__), "a_anneal": True})()
@@ -195,6 +198,32 @@ def test_stage_b_runs_exactly_b_steps_across_epochs(abl, tiny_synthetic, tmp_pat
     assert trainer.global_step == 5 and trainer.max_epochs == -(-5 // per_epoch) >= 2
     rep = json.loads((tmp_path / "staged.json").read_text())
     assert rep["families"]["pcg"]["rows"]["baseline"]["0"]["config"]["steps"] == 5
+
+
+def test_stride_reaches_both_stages(abl, tiny_synthetic, tmp_path, monkeypatch):
+    """--stride 2: Stage A (baseline.train_curve) and the Stage B row train on the sources t-2 and
+    t+2, and Stage A's key records it; the GT-flow prior, stored for (t, t+1) only, is refused."""
+    trainers, make_trainer = [], abl._trainer
+    import lightning as L
+
+    fits = []
+    real_fit = L.Trainer.fit
+
+    def recording_fit(self, model, *args, datamodule=None, **kwargs):
+        fits.append(datamodule.ds_kwargs["stride"])
+        return real_fit(self, model, *args, datamodule=datamodule, **kwargs)
+
+    monkeypatch.setattr(L.Trainer, "fit", recording_fit)
+    monkeypatch.setattr(abl, "_trainer", lambda *a, **k: trainers.append(make_trainer(*a, **k)) or trainers[-1])
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "--seeds", "0", "--no-grids",
+                          "--stride", "2")) == 0
+    assert fits == [2, 2]  # Stage A, then the baseline row
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert rep["families"]["pcg"]["stage_a"]["0"]["config"]["stride"] == 2
+    batch = next(iter(trainers[0].datamodule.train_dataloader()))
+    assert batch["frame_ids"][0].tolist() == [0, -2, 2]
+    with pytest.raises(SystemExit, match="--prior gt needs --stride 1"):
+        abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "--stride", "2", "--prior", "gt"))
 
 
 def _table_args(root, tmp_path, *extra):
