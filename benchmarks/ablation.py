@@ -143,7 +143,10 @@ def _parse_set(items: list[str]) -> dict:
         key, sep, val = item.partition("=")
         if not sep or key not in params:
             raise SystemExit(f"--set {item!r}: expected key=value with key a DCPIDepth argument")
-        out[key] = yaml.safe_load(val)
+        try:  # JSON first: PyYAML reads 1e-4 (no dot, YAML 1.1) as the string '1e-4'
+            out[key] = json.loads(val)
+        except json.JSONDecodeError:
+            out[key] = yaml.safe_load(val)
     return out
 
 

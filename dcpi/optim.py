@@ -18,6 +18,8 @@ from typing import Any, Optional, Sequence
 
 import torch
 
+from dcpi._checks import check_field_types
+
 
 def cosine_restarts_lr(epoch: int, lr_max: float, lr_min: float, cycle_epochs: int, cycle_decay: float) -> float:
     """The learning rate at a 0-based ``epoch``: in cycle ``i = epoch // cycle_epochs`` it falls
@@ -69,6 +71,9 @@ class OptimConfig:
     lr_cycle_epochs: int = 31
     lr_cycle_decay: float = 0.9
 
+    def __post_init__(self) -> None:
+        check_field_types(self)
+
     def configure(self, params: dict[str, list[torch.nn.Parameter]]) -> dict[str, Any]:
         """Lightning's ``configure_optimizers`` result for the parameter groups ``params``
         (``depth``, ``pose``, optionally ``flow``; empty groups other than depth/pose are dropped):
@@ -98,6 +103,9 @@ class CPGSchedule:
     cpg_warmup_epochs: int = 1
     dpc_start_fraction: float = 2.0 / 3.0
     dpc_start_epoch: Optional[int] = None
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
 
     def __call__(self, epoch: int, max_epochs: Optional[int]) -> tuple[bool, bool]:
         """(cpg_on, dpc_on) at a 0-based ``epoch`` of a run of ``max_epochs``."""

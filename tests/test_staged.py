@@ -87,6 +87,18 @@ def test_stage_a_key_covers_every_lever(abl):
         abl.stage_a_config(annealed, "pcg", 0, "fp0")
 
 
+def test_set_reads_numbers_as_numbers(abl):
+    """--set key=value: 1e-4 is a number (PyYAML alone reads it as a string), words stay strings,
+    lists and booleans parse; an unknown key is refused."""
+    got = abl._parse_set(["smoothness_weight=1e-4", "lr_cycle_epochs=53", "derotation=subtract", "automask=false",
+                          'cgdc_grad=["depth", "pose_tz"]', "bsca_outlier=null", "cgdc_grad=[depth]"])
+    assert got == {"smoothness_weight": 1e-4, "lr_cycle_epochs": 53, "derotation": "subtract", "automask": False,
+                   "cgdc_grad": ["depth"], "bsca_outlier": None}
+    assert isinstance(got["smoothness_weight"], float)
+    with pytest.raises(SystemExit, match="not_an_argument"):
+        abl._parse_set(["not_an_argument=1"])
+
+
 def test_stage_b_lr_options_and_their_keys(abl):
     """--b-lr / --b-anneal: unset, a row's configuration (and so its record's key) is the plain one;
     set, they change the key and what the row's model is built with."""

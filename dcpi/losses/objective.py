@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from dcpi import geometry as geo
+from dcpi._checks import check_field_types
 from dcpi.losses.common import masked_mean, valid_fraction
 from dcpi.losses.cpg import bsca_loss, cgdc_loss, dpc_loss
 from dcpi.losses.normal import normal_loss
@@ -107,6 +108,7 @@ class LossConfig:
     bsca_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose", "flow"])
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         for name in ("cgdc_grad", "dpc_grad", "bsca_grad"):
             targets = set(getattr(self, name))
             bad = targets - set(_GRAD_TARGETS)
