@@ -51,6 +51,7 @@ import argparse
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -376,6 +377,8 @@ def run_stage_a(args, family: str, seed: int, cfg: dict, key: str, cache_dir: Pa
         stride=cfg.get("stride", 1),
         set=list(args.set) + [f"{k}={json.dumps(v)}" for k, v in cfg["overrides"].items() if k not in given],
         budget_minutes=budget.remaining(), out=str(cache_dir / f"stageA-{key}"))
+    if getattr(args, "stage_a_from", None) and not (Path(a.out) / "last.ckpt").exists():
+        adopt_run(Path(args.stage_a_from), a)
     res = _baseline().train_curve(a)
     if res["stopped"]:
         return None
@@ -387,6 +390,31 @@ def run_stage_a(args, family: str, seed: int, cfg: dict, key: str, cache_dir: Pa
     rec = {"key": key, "config": cfg, "curve": res["rows"], "wall_s": res["rows"][-1]["wall_s"] if res["rows"] else 0.0}
     _write_json(rec_path, rec)
     return rec
+
+
+def adopt_run(src: Path, a: argparse.Namespace) -> None:
+    """Start Stage A ``a`` from a ``benchmarks/baseline.py`` run in ``src`` with the same
+    configuration (Stage A is that script's run): its checkpoint and curve are copied into Stage
+    A's folder, which then continues (or, at ``a.steps``, just finishes) as if it had made them.
+    A run of another configuration is refused, with the fields that differ."""
+    bl = _baseline()
+    cfg_path = src / "config.json"
+    if not cfg_path.is_file() or not (src / "last.ckpt").is_file():
+        raise SystemExit(f"--stage-a-from {src}: not a benchmarks/baseline.py run (no config.json and last.ckpt)")
+    recorded, want = json.loads(cfg_path.read_text()), bl.run_config(a)
+    if not bl.same_run(recorded, want):
+        if recorded.get("data_root") is None:
+            recorded["data_root"] = str(bl.data_root(argparse.Namespace(**recorded)))
+        diff = sorted(k for k in set(recorded) | set(want) if recorded.get(k) != want.get(k))
+        raise SystemExit(f"--stage-a-from {src}: its configuration differs from Stage A's in "
+                         + ", ".join(f"{k} ({recorded.get(k)!r} vs {want.get(k)!r})" for k in diff))
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src / "curve.jsonl", out / "curve.jsonl")
+    shutil.copyfile(src / "last.ckpt", out / "last.ckpt.tmp")
+    os.replace(out / "last.ckpt.tmp", out / "last.ckpt")
+    (out / "config.json").write_text(json.dumps(want, indent=1))
+    print(f"[stage A] adopted the run in {src} (same configuration) into {out}", flush=True)
 
 
 def load_stage_a(model: DCPIDepth, path: Path) -> None:
@@ -560,6 +588,9 @@ def main_staged(argv) -> int:
     ap.add_argument("--a-anneal", action=argparse.BooleanOptionalAction, default=False,
                     help="one cosine cycle of the lr over Stage A's whole run (lr_cycle_epochs = its epochs), so it "
                          "ends annealed; off: the 31-epoch cycles with warm restarts of OptimConfig")
+    ap.add_argument("--stage-a-from", default=None, metavar="DIR",
+                    help="a benchmarks/baseline.py run (its --out) of Stage A's exact configuration to start Stage A "
+                         "from instead of from scratch (refused, with the differing fields, if it is another one)")
     ap.add_argument("--stage-a-seed", type=int, default=0,
                     help="the seed of the one Stage A that every seed's rows start from (the seeds then differ in "
                          "Stage B only)")
@@ -579,6 +610,9 @@ def main_staged(argv) -> int:
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clipping in both stages")
     ap.add_argument("--pose-init-tz", type=float, default=-0.05,
                     help="Stage A's PoseNet(init_translation=[0, 0, tz])")
+    ap.add_argument("--smoothness-weight", type=float, default=None,
+                    help="the edge-aware smoothness weight of both stages (DCPIDepth's smoothness_weight; default: "
+                         "the model's 1e-3); the same as --set smoothness_weight=W, which wins when both are given")
     ap.add_argument("--stride", type=int, default=1,
                     help="frame stride of both stages: the sources are t-stride and t+stride (and the CPG pair t, t+stride)")
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis")
@@ -603,6 +637,9 @@ def main_staged(argv) -> int:
     if args.stride != 1 and args.prior == "gt":  # the stored GT flow is of the pair (t, t+1) only
         raise SystemExit(f"--prior gt needs --stride 1: the synthetic set stores the GT flow of (t, t+1), "
                          f"not of (t, t+{args.stride})")
+    if args.smoothness_weight is not None and "smoothness_weight" not in _parse_set(args.set):
+        # through --set, so that both stages' keys are those of the --set form
+        args.set = [*args.set, f"smoothness_weight={json.dumps(args.smoothness_weight)}"]
     _parse_set(args.set)
     budget, t0 = Budget(args.budget_minutes), time.perf_counter()
     args.data_root = str(_baseline().ensure_data(argparse.Namespace(data_root=args.data_root, family="pcg",

@@ -149,17 +149,34 @@ def main(argv=None) -> int:
         torch.set_num_threads(threads)  # callable from Python: leave the process as it was
 
 
+def run_config(a: argparse.Namespace) -> dict:
+    """What ``<out>/config.json`` records of the run ``a``: everything its weights depend on, with
+    the data root resolved (a rerun of the same command, or the same run started by the staged
+    ablation's Stage A, records the same)."""
+    cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps")}
+    if cfg.get("stride", 1) == 1:
+        cfg.pop("stride", None)  # the configurations recorded before --stride existed stay valid
+    cfg["data_root"] = str(data_root(a))
+    return json.loads(json.dumps(cfg))
+
+
+def same_run(recorded: dict, cfg: dict) -> bool:
+    """Whether a recorded ``config.json`` is that of ``cfg`` (records written before the data
+    root was resolved hold ``null`` for the default root)."""
+    if recorded.get("data_root") is None:
+        recorded = {**recorded, "data_root": str(data_root(argparse.Namespace(**{**recorded, "data_root": None})))}
+    return recorded == cfg
+
+
 def train_curve(a: argparse.Namespace) -> dict:
     """Train (or resume) the run of ``a`` up to ``a.steps`` and return ``{"rows": curve points,
     "stopped": whether the budget stopped it}`` (the checkpoint is ``a.out/last.ckpt``). ``a``
     holds :func:`parse`'s fields; the ablation's Stage A calls this with its own configuration."""
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps")}
-    if cfg.get("stride", 1) == 1:
-        cfg.pop("stride", None)  # the configurations recorded before --stride existed stay valid
+    cfg = run_config(a)
     cfg_path = out / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != json.loads(json.dumps(cfg)):
+    if cfg_path.exists() and not same_run(json.loads(cfg_path.read_text()), cfg):
         raise SystemExit(f"{cfg_path} records another configuration; use another --out (or remove the folder)")
     cfg_path.write_text(json.dumps(cfg, indent=1))
     root = ensure_data(a)

@@ -99,6 +99,48 @@ def test_set_reads_numbers_as_numbers(abl):
         abl._parse_set(["not_an_argument=1"])
 
 
+def test_smoothness_weight_option_is_the_set_form(abl, tiny_synthetic, tmp_path):
+    """--smoothness-weight W reaches both stages as --set smoothness_weight=W (so the keys are
+    those of the --set form); an explicit --set value wins."""
+    out = tmp_path / "staged.json"
+    for extra, want in ((["--smoothness-weight", "1e-4"], ["smoothness_weight=0.0001"]),
+                        (["--smoothness-weight", "1e-4", "--set", "smoothness_weight=0.01"], ["smoothness_weight=0.01"])):
+        argv = _args(tiny_synthetic, tmp_path, "--budget-minutes", "0", *extra)
+        assert abl.main(argv) == 0
+        assert json.loads(out.read_text())["args"]["set"] == want
+        out.unlink()
+
+
+def test_stage_a_adopts_a_baseline_run_of_its_configuration(abl, counted, tiny_synthetic, tmp_path, capsys):
+    """--stage-a-from: a benchmarks/baseline.py run of Stage A's exact configuration becomes Stage A
+    (copied, not retrained: the rows start from its weights); one of another configuration is
+    refused with the fields that differ."""
+    import baseline
+
+    def run(out, lr):
+        assert baseline.main(["--data-root", str(tiny_synthetic), "--batch-size", "2", "--lr", lr, "--clip", "1.0",
+                              "--pose-init-tz", "-0.05", "--steps", "2", "--every", "1", "--out", str(out)]) == 0
+
+    run(tmp_path / "run", "1e-4")
+    other = tmp_path / "other"
+    run(other, "2e-4")
+    with pytest.raises(SystemExit, match=r"differs from Stage A's in lr \(0\.0002 vs 0\.0001\)"):
+        abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "--seeds", "0", "--no-grids",
+                       "--stage-a-from", str(other)))
+    capsys.readouterr()
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "--seeds", "0", "--no-grids",
+                          "--stage-a-from", str(tmp_path / "run"))) == 0
+    printed = capsys.readouterr().out
+    assert "adopted the run" in printed and "already at step 2" in printed
+    cached = torch.load(next((tmp_path / "cache").glob("stageA-*.pt")), weights_only=True)
+    state = torch.load(tmp_path / "run" / "last.ckpt", weights_only=False)["state_dict"]
+    for net in ("depth_net", "pose_net"):  # Stage A's weights are the adopted run's
+        assert cached[net] and all(torch.equal(v, state[f"{net}.{k}"]) for k, v in cached[net].items())
+    rep = json.loads((tmp_path / "staged.json").read_text())
+    assert [p["step"] for p in rep["families"]["pcg"]["stage_a"]["0"]["curve"]] == [1, 2]
+    assert counted["row"] == 1
+
+
 def test_stage_b_lr_options_and_their_keys(abl):
     """--b-lr / --b-anneal: unset, a row's configuration (and so its record's key) is the plain one;
     set, they change the key and what the row's model is built with."""
