@@ -280,6 +280,13 @@ def stage_a_config(args, family: str, seed: int, data_fp: str, per_epoch: int | 
             "overrides": overrides, "data": data_fp, **_stride_entry(args)}
 
 
+def pair_indices(batch: dict) -> tuple[int, int]:
+    """The positions of the target and of the CPG pair's source (t + stride) in a batch's frames
+    (its ``frame_ids`` are the offsets: the model's ids times the stride)."""
+    ids = [int(i) for i in batch["frame_ids"][0].tolist()]
+    return ids.index(0), ids.index(min(i for i in ids if i > 0))
+
+
 def _stride_entry(args) -> dict:
     """``{"stride": n}`` for a frame stride other than 1 (absent at 1, so that the keys of the
     runs made before the option existed are unchanged)."""
@@ -401,10 +408,8 @@ def adopt_run(src: Path, a: argparse.Namespace) -> None:
     cfg_path = src / "config.json"
     if not cfg_path.is_file() or not (src / "last.ckpt").is_file():
         raise SystemExit(f"--stage-a-from {src}: not a benchmarks/baseline.py run (no config.json and last.ckpt)")
-    recorded, want = json.loads(cfg_path.read_text()), bl.run_config(a)
-    if not bl.same_run(recorded, want):
-        if recorded.get("data_root") is None:
-            recorded["data_root"] = str(bl.data_root(argparse.Namespace(**recorded)))
+    recorded, want = bl.normalised(json.loads(cfg_path.read_text())), bl.run_config(a)
+    if recorded != want:
         diff = sorted(k for k in set(recorded) | set(want) if recorded.get(k) != want.get(k))
         raise SystemExit(f"--stage-a-from {src}: its configuration differs from Stage A's in "
                          + ", ".join(f"{k} ({recorded.get(k)!r} vs {want.get(k)!r})" for k in diff))
@@ -462,8 +467,7 @@ def save_row_grid(model: DCPIDepth, dm: SyntheticDataModule, path: Path, n: int 
     flow_net = model.flow_net if model.flow_net is not None else create_flow_net("opencv_dis", refine=False)
     batch = next(iter(dm.val_dataloader()))
     frames, K, gt = batch["frames"][:n], batch["K"][:n], batch["depth_gt"][:n]
-    ids = [int(i) for i in batch["frame_ids"][0].tolist()]  # offsets: the model's ids times the stride
-    ti, si = ids.index(0), ids.index(min(i for i in ids if i > 0))
+    ti, si = pair_indices(batch)
     depth = model(frames[:, ti])
     T = model.pose_net.pose(frames[:, ti], frames[:, si], 1)
     dg, dg_valid = geo.triangulate_depth(flow_net(frames[:, ti], frames[:, si]), K, T)
@@ -637,10 +641,10 @@ def main_staged(argv) -> int:
     if args.stride != 1 and args.prior == "gt":  # the stored GT flow is of the pair (t, t+1) only
         raise SystemExit(f"--prior gt needs --stride 1: the synthetic set stores the GT flow of (t, t+1), "
                          f"not of (t, t+{args.stride})")
-    if args.smoothness_weight is not None and "smoothness_weight" not in _parse_set(args.set):
+    given = _parse_set(args.set)  # validates --set before anything runs
+    if args.smoothness_weight is not None and "smoothness_weight" not in given:
         # through --set, so that both stages' keys are those of the --set form
         args.set = [*args.set, f"smoothness_weight={json.dumps(args.smoothness_weight)}"]
-    _parse_set(args.set)
     budget, t0 = Budget(args.budget_minutes), time.perf_counter()
     args.data_root = str(_baseline().ensure_data(argparse.Namespace(data_root=args.data_root, family="pcg",
                                                                      texture_contrast=args.texture_contrast)))

@@ -97,8 +97,7 @@ class CurvePoints(L.Callback):
 
     @torch.no_grad()
     def probe(self, pm, batch) -> dict:
-        ids = [int(i) for i in batch["frame_ids"][0].tolist()]  # offsets: the model's ids times the stride
-        ti, si = ids.index(0), ids.index(min(i for i in ids if i > 0))
+        ti, si = ab.pair_indices(batch)
         was = pm.training
         pm.eval()
         T = pm.pose_net.pose(batch["frames"][:, ti], batch["frames"][:, si], 1)
@@ -153,19 +152,23 @@ def run_config(a: argparse.Namespace) -> dict:
     """What ``<out>/config.json`` records of the run ``a``: everything its weights depend on, with
     the data root resolved (a rerun of the same command, or the same run started by the staged
     ablation's Stage A, records the same)."""
-    cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps")}
-    if cfg.get("stride", 1) == 1:
-        cfg.pop("stride", None)  # the configurations recorded before --stride existed stay valid
+    cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps", "stride")}
+    cfg.update(ab._stride_entry(a))  # absent at 1: the configurations recorded before --stride stay valid
     cfg["data_root"] = str(data_root(a))
     return json.loads(json.dumps(cfg))
 
 
+def normalised(recorded: dict) -> dict:
+    """A recorded ``config.json`` with its data root resolved (records written before it was
+    resolved hold ``null`` for the default root)."""
+    if recorded.get("data_root") is not None:
+        return recorded
+    return {**recorded, "data_root": str(data_root(argparse.Namespace(**recorded)))}
+
+
 def same_run(recorded: dict, cfg: dict) -> bool:
-    """Whether a recorded ``config.json`` is that of ``cfg`` (records written before the data
-    root was resolved hold ``null`` for the default root)."""
-    if recorded.get("data_root") is None:
-        recorded = {**recorded, "data_root": str(data_root(argparse.Namespace(**{**recorded, "data_root": None})))}
-    return recorded == cfg
+    """Whether a recorded ``config.json`` is that of ``cfg``."""
+    return normalised(recorded) == cfg
 
 
 def train_curve(a: argparse.Namespace) -> dict:
