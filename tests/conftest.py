@@ -53,3 +53,12 @@ def _two_torch_threads():
     torch.set_num_threads(2)
     yield
     torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="session")
+def loss_references(tmp_path_factory):
+    """The loss-equality references (computed live from commit c93a79c where git has it): see
+    ``tests/test_loss_equality.py``."""
+    from tests.test_loss_equality import load_references
+
+    return load_references(tmp_path_factory.mktemp("loss_reference"))

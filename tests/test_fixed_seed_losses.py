@@ -1,13 +1,16 @@
 """Behaviour is unchanged by refactoring (issue #16): a fixed-seed synthetic ``fast_dev_run``
 (2 training steps of batch 1 with CGDC, DPC and BSCA on, 2 validation and 2 test batches, on
-the session's tiny synthetic set of ``tests/conftest.py``) gives the losses,
-validation metrics and test metrics stored in ``tests/data/fixed_seed_losses.json``, within 1e-5
+the session's tiny synthetic set of ``tests/conftest.py``) gives the losses, validation metrics
+and test metrics of the code at commit c93a79c (before the #16 refactoring), within 1e-5
 relative.
 
-The stored values were written by the code at commit c93a79c (before the #16 refactoring):
-``PYTHONPATH=<worktree> python tests/test_fixed_seed_losses.py --write`` run in a worktree of that
-commit (``git worktree add /tmp/ref16 c93a79c``, with this file and ``tests/conftest.py`` copied in). If a change
-is *meant* to change the numbers, rewrite the file and say why in the commit message.
+The reference run is made live, on this CPU, by c93a79c's own ``dcpi`` (``tests/reference.py``:
+unpacked from git and run in a subprocess), since float32 rounding differs between CPUs by about
+this much. Without git history the stored values of ``tests/data/fixed_seed_losses.json`` are
+used, one set per CPU they were written on; the run must equal one of them. Add this CPU's with
+``git worktree add /tmp/ref16 c93a79c`` and
+``PYTHONPATH=/tmp/ref16:. python tests/test_fixed_seed_losses.py --write --store``. If a change
+is *meant* to change the numbers, add it to ``CHANGED`` and say why in the commit message.
 """
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ import sys
 from pathlib import Path
 
 from tests.conftest import TINY_SYNTHETIC, make_tiny_synthetic
+from tests.reference import cpu_fingerprint, dcpi_source, out_path, reference_tree, run_reference
 
 STORED = Path(__file__).resolve().parent / "data" / "fixed_seed_losses.json"
 REL = 1e-5
@@ -78,27 +82,56 @@ def run(root: str | Path) -> dict[str, float]:
     return dict(sorted(values.items()))
 
 
-def test_fixed_seed_fast_dev_run_gives_the_stored_losses(tiny_synthetic):
-    stored = json.loads(STORED.read_text())
-    assert stored["set"] == TINY_SYNTHETIC
+def references(tmp: Path) -> list[tuple[str, dict]]:
+    """``[(label, {"set", "values", ...})]``: the live run of c93a79c where git has it, else the stored ones."""
+    if reference_tree() is not None:
+        return [("c93a79c run live on this CPU", run_reference(Path(__file__), tmp / "fixed_seed.json"))]
+    return [(f"stored values written on {r['cpu']}", r) for r in json.loads(STORED.read_text())["references"]]
+
+
+def differences(got: dict[str, float], want: dict[str, float]) -> dict:
+    """Keys missing on either side, and values outside ``REL`` (``CHANGED``'s tolerance where given)."""
+    if sorted(got) != sorted(want):
+        return {"keys": sorted(set(got) ^ set(want))}
+    return {k: (got[k], w) for k, w in want.items() if not math.isclose(got[k], w, rel_tol=CHANGED.get(k, REL),
+                                                                          abs_tol=1e-12)}
+
+
+def test_fixed_seed_fast_dev_run_gives_the_reference_losses(tiny_synthetic, tmp_path):
+    refs = references(tmp_path)
     got = run(tiny_synthetic)
-    want = stored["values"]
-    assert sorted(got) == sorted(want), (sorted(set(got) ^ set(want)))
-    bad = {k: (got[k], w) for k, w in want.items()
-           if not math.isclose(got[k], w, rel_tol=CHANGED.get(k, REL), abs_tol=1e-12)}
-    assert not bad, f"losses changed (got, stored): {bad}"
-    # the run exercises every CPG term (a zero here would make the comparison vacuous)
-    for term in ("photometric", "cgdc", "dpc", "bsca"):
-        assert want[f"train/{term}@1"] > 0, term
+    report = {}
+    for label, ref in refs:
+        assert ref["set"] == TINY_SYNTHETIC, label
+        # the run exercises every CPG term (a zero here would make the comparison vacuous)
+        for term in ("photometric", "cgdc", "dpc", "bsca"):
+            assert ref["values"][f"train/{term}@1"] > 0, (label, term)
+        report[label] = differences(got, ref["values"])
+        if not report[label]:
+            return
+    raise AssertionError(f"losses changed (got, reference): {report}")
 
 
-if __name__ == "__main__":  # python tests/test_fixed_seed_losses.py --write
+def test_the_differences_are_caught():
+    stored = json.loads(STORED.read_text())["references"][0]["values"]
+    assert not differences(stored, stored)
+    moved = dict(stored, **{"train/cgdc@1": stored["train/cgdc@1"] * (1 + 2 * REL)})
+    assert list(differences(moved, stored)) == ["train/cgdc@1"]
+    assert differences({k: v for k, v in stored.items() if k != "test/all/abs_rel"}, stored) == {"keys": ["test/all/abs_rel"]}
+
+
+if __name__ == "__main__":  # python tests/test_fixed_seed_losses.py --write [--out PATH] [--store]
     import tempfile
 
     if "--write" not in sys.argv:
-        sys.exit("usage: python tests/test_fixed_seed_losses.py --write")
+        sys.exit("usage: python tests/test_fixed_seed_losses.py --write [--out PATH] [--store]")
     with tempfile.TemporaryDirectory() as tmp:
         values = run(make_tiny_synthetic(Path(tmp) / "set"))
-    STORED.parent.mkdir(parents=True, exist_ok=True)
-    STORED.write_text(json.dumps({"set": TINY_SYNTHETIC, "values": values}, indent=1) + "\n")
-    print(f"wrote {len(values)} values to {STORED}")
+    data = {"set": TINY_SYNTHETIC, "values": values, "source": dcpi_source(), "cpu": cpu_fingerprint()}
+    out = out_path(sys.argv, Path(tempfile.mkdtemp()) / "fixed_seed_losses.json")
+    out.write_text(json.dumps(data, indent=1) + "\n")
+    print(f"wrote {len(values)} values to {out}")
+    if "--store" in sys.argv:  # add to the stored values, replacing those of the same CPU
+        refs = [r for r in json.loads(STORED.read_text())["references"] if r["cpu"] != data["cpu"]]
+        STORED.write_text(json.dumps({"references": refs + [data]}, indent=1) + "\n")
+        print(f"stored in {STORED}: {len(refs) + 1} references")

@@ -3,29 +3,35 @@ work of issue 17): every loss value and the gradient with respect to each input 
 ``dcpi_objective`` (disparities at 4 scales, poses, flow) on fixed, seeded batches must stay
 equal within 1e-6 relative.
 
-Inputs are regenerated from a seed (``make_inputs``); ``tests/data/loss_reference.json`` stores
-only the outputs: each loss term, mask sizes, and per gradient its norm, sum, max |g| and 256
-entries at fixed random positions. A checksum of the inputs guards against a change of the
-generator itself. A last case runs the networks of the synthetic config (ResNet18, PoseNet, DIS
-+ refiner) and compares the gradient norm of every parameter tensor; it is skipped (not failed)
-when the networks' outputs themselves changed, since that is not the loss code's doing.
+Inputs are regenerated from a seed (``make_inputs``); a reference holds only the outputs: each
+loss term, mask sizes, and per gradient its norm, sum, max |g| and 256 entries at fixed random
+positions. A checksum of the inputs guards against a change of the generator itself. A last
+case runs the networks of the synthetic config (ResNet18, PoseNet, DIS + refiner) and compares
+the gradient norm of every parameter tensor; it is skipped (not failed) when the networks'
+outputs themselves changed, since that is not the loss code's doing.
 
-Regenerate the reference (only from the tree that defines the maths, e.g. a worktree of the
-reference commit)::
+The reference is computed live, on this CPU, by c93a79c's own ``dcpi`` (``tests/reference.py``:
+unpacked from git, run in a subprocess), because float32 rounding differs between CPUs by more
+than 1e-6. Without git history the test compares against ``tests/data/loss_reference.json``,
+which stores one reference per CPU it was written on; the code must equal one of them. Add this
+CPU's (from a tree that defines the maths, e.g. a worktree of the reference commit)::
 
     git worktree add /tmp/ref17 c93a79c
-    PYTHONPATH=/tmp/ref17 python tests/test_loss_equality.py --write
+    PYTHONPATH=/tmp/ref17:. python tests/test_loss_equality.py --write --store
 """
 from __future__ import annotations
 
 import json
 import math
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
+
+from tests.reference import cpu_fingerprint, dcpi_source, out_path, reference_tree, run_reference
 
 REF = Path(__file__).resolve().parent / "data" / "loss_reference.json"
 RTOL = 1e-6
@@ -121,7 +127,7 @@ def run_case(name: str) -> dict:
                          pseudo_depth=inp["pseudo_depth"] if case.get("pseudo_depth") else None, **case["kw"])
     out["loss"].backward()
     res = {"checksum": _checksum(inp), "loss": float(out["loss"].detach()),
-           "terms": {k: float(v) for k, v in out["terms"].items()},
+           "terms": {k: float(v.detach()) for k, v in out["terms"].items()},
            "masks": {k: int(v.sum()) for k, v in out["masks"].items()},
            "maps": {k: float(v.detach().double().abs().sum()) for k, v in out["maps"].items()},
            "grads": {}}
@@ -157,7 +163,7 @@ def run_networks() -> dict:
     grads = {f"{k}.{p}": float(t.grad.double().norm()) for k, n in nets.items()
              for p, t in n.named_parameters() if t.grad is not None}
     return {"checksum": _checksum(inp), "net_outputs": net_sum, "loss": float(out["loss"].detach()),
-            "terms": {k: float(v) for k, v in out["terms"].items()}, "param_grad_norms": grads}
+            "terms": {k: float(v.detach()) for k, v in out["terms"].items()}, "param_grad_norms": grads}
 
 
 # --------------------------------------------------------------------------- comparison
@@ -204,25 +210,41 @@ def compare_case(got: dict, ref: dict) -> list[str]:
     return errs
 
 
-@pytest.fixture(scope="module")
-def reference() -> dict:
-    return json.loads(REF.read_text())
+def load_references(tmp: Path) -> list[tuple[str, dict]]:
+    """``[(label, reference)]``: the live reference alone where git has the commit, else the
+    stored ones. (The session fixture ``loss_references`` of ``tests/conftest.py`` calls this once.)"""
+    if reference_tree() is not None:
+        label = f"c93a79c computed live on this CPU ({cpu_fingerprint()['cpu']})"
+        return [(label, run_reference(Path(__file__), tmp / "loss_reference.json"))]
+    return [(f"stored reference written on {r['cpu']}", r) for r in json.loads(REF.read_text())["references"]]
+
+
+def _equal_to_one(got: dict, references: list[tuple[str, dict]], key: str, compare) -> list[str]:
+    """No errors if ``got`` equals one reference; else the errors against each."""
+    report = []
+    for label, ref in references:
+        errs = compare(got, ref[key]) if key else compare(got, ref)
+        if not errs:
+            return []
+        report.append(f"against the {label}:")
+        report += ["  " + e for e in errs]
+    return report
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_losses_and_gradients_equal_reference(name, reference):
-    errs = compare_case(run_case(name), reference["cases"][name])
+def test_losses_and_gradients_equal_reference(name, loss_references):
+    errs = _equal_to_one(run_case(name), [(lbl, r["cases"]) for lbl, r in loss_references], name, compare_case)
     assert not errs, "\n".join(errs)
 
 
-def test_networks_gradients_equal_reference(reference):
-    ref = reference["networks"]
-    got = run_networks()
+def compare_networks(got: dict, ref: dict) -> list[str] | None:
+    """Errors of the networks case; None when the networks' outputs themselves differ."""
     if not all(_close(a, b) for a, b in zip(got["net_outputs"], ref["net_outputs"])):
-        pytest.skip("the networks' outputs changed (not the loss code): regenerate tests/data/loss_reference.json")
+        return None
     errs = _check_scalars({"loss": got["loss"]}, {"loss": ref["loss"]}, "")
     errs += _check_scalars(got["terms"], ref["terms"], "terms")
-    assert set(got["param_grad_norms"]) == set(ref["param_grad_norms"])
+    if set(got["param_grad_norms"]) != set(ref["param_grad_norms"]):
+        return errs + ["the networks' parameter names differ"]
     # a parameter's gradient is a long float32 sum through the networks' backward: compared at 1e-6 of the
     # largest gradient norm of its network
     for k, v in ref["param_grad_norms"].items():
@@ -230,34 +252,84 @@ def test_networks_gradients_equal_reference(reference):
         scale = max(x for kk, x in ref["param_grad_norms"].items() if kk.startswith(net + "."))
         if not (_close(got["param_grad_norms"][k], v) or _close(got["param_grad_norms"][k], v, scale=scale)):
             errs.append(f"grad norm {k}: {got['param_grad_norms'][k]!r} vs reference {v!r}")
+    return errs
+
+
+def test_networks_gradients_equal_reference(loss_references):
+    got = run_networks()
+    comparable = [(lbl, r) for lbl, r in loss_references if compare_networks(got, r["networks"]) is not None]
+    if not comparable:
+        pytest.skip("the networks' outputs differ from every reference's (not the loss code's doing)")
+    errs = _equal_to_one(got, comparable, "networks", compare_networks)
     assert not errs, "\n".join(errs)
 
 
-def test_the_comparison_can_fail(reference):
-    """A 2e-6 relative change of one loss term, or of one gradient entry, is caught."""
-    ref = reference["cases"]["full"]
+def test_the_comparison_can_fail():
+    """A 2e-6 relative change of one loss term, or of one gradient entry, is caught; so is a
+    change of the networks' loss."""
+    stored = json.loads(REF.read_text())["references"][0]
+    ref = stored["cases"]["full"]
     got = json.loads(json.dumps(ref))
     got["terms"]["dpc"] *= 1 + 2e-6
     assert any("terms.dpc" in e for e in compare_case(got, ref))
     got = json.loads(json.dumps(ref))
     got["grads"]["flow"]["samples"][3] += 2e-6 * ref["grads"]["flow"]["absmax"]
     assert any("grad flow" in e for e in compare_case(got, ref))
+    assert not compare_case(json.loads(json.dumps(ref)), ref)
+    net = json.loads(json.dumps(stored["networks"]))
+    net["loss"] *= 1 + 2e-6
+    assert compare_networks(net, stored["networks"])
+    assert not compare_networks(stored["networks"], stored["networks"])
+    # one of several references suffices, and a miss reports each
+    refs = [("a", {"x": ref}), ("b", {"x": got})]
+    assert not _equal_to_one(got, refs, "x", compare_case)
+    bad = json.loads(json.dumps(got))
+    bad["loss"] *= 1.1
+    report = _equal_to_one(bad, refs, "x", compare_case)
+    assert "against the a:" in report and "against the b:" in report
 
 
-def write_reference(path: Path = REF) -> None:
-    import dcpi
+def test_without_git_history_the_stored_references_are_used(monkeypatch, tmp_path):
+    import tests.reference as reference
 
-    data = {"source": "commit c93a79c (dcpi from " + Path(dcpi.__file__).parent.parent.name + ")", "torch": torch.__version__,
-            "cases": {name: run_case(name) for name in CASES}, "networks": run_networks()}
+    assert reference.reference_tree("0" * 40) is None  # a commit this checkout does not hold
+    monkeypatch.setattr(sys.modules[__name__], "reference_tree", lambda: None)
+    refs = load_references(tmp_path)
+    assert len(refs) == len(json.loads(REF.read_text())["references"]) >= 2
+    assert all(label.startswith("stored reference written on") for label, _ in refs)
+    assert not list(tmp_path.iterdir())  # nothing was run
+
+
+def test_stored_references_hold_for_the_cpu_they_were_written_on():
+    """The stored fallback is only as good as its match to a CPU: where this CPU has one, the
+    code equals it (the full cases)."""
+    here = cpu_fingerprint()
+    mine = [r for r in json.loads(REF.read_text())["references"] if r["cpu"] == here]
+    if not mine:
+        pytest.skip(f"no stored reference for this CPU {here}")
+    for name in CASES:
+        errs = compare_case(run_case(name), mine[0]["cases"][name])
+        assert not errs, "\n".join(errs)
+
+
+def write_reference(path: Path) -> dict:
+    data = {"source": dcpi_source(), "cpu": cpu_fingerprint(), "cases": {name: run_case(name) for name in CASES},
+            "networks": run_networks()}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=None, separators=(",", ":")) + "\n")
-    print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB) from {data['source']}")
+    return data
 
 
 if __name__ == "__main__":
-    if "--write" in sys.argv:
-        write_reference()
+    if "--write" in sys.argv:  # --write [--out PATH] [--store]
+        out = out_path(sys.argv, Path(tempfile.mkdtemp()) / "loss_reference.json")
+        data = write_reference(out)
+        print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB) from {data['source']}")
+        if "--store" in sys.argv:  # add to the stored references, replacing one of the same CPU
+            refs = [r for r in json.loads(REF.read_text())["references"] if r["cpu"] != data["cpu"]]
+            REF.write_text(json.dumps({"references": refs + [data]}, indent=None, separators=(",", ":")) + "\n")
+            print(f"stored in {REF}: {len(refs) + 1} references")
     else:
-        ref = json.loads(REF.read_text())
+        ref = json.loads(REF.read_text())["references"]
         for name in CASES:
-            print(name, compare_case(run_case(name), ref["cases"][name]) or "equal")
+            print(name, [compare_case(run_case(name), r["cases"][name]) or "equal" for r in ref])

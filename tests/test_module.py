@@ -50,7 +50,9 @@ def test_cpg_losses_need_a_flow_net():
     DCPIDepth(create_depth_net("resnet18"), PoseNet(), None, loss=LossConfig(cgdc=False, dpc=False, bsca=False))
 
 
-def test_optimisation_steps_reduce_each_enabled_loss():
+def _optimise(term: str | None, steps: int = 8) -> tuple[dict, dict]:
+    """Terms (and ``loss``) before and after ``steps`` Adam steps on one term, or the whole
+    objective for None, from the same seeded module and batch."""
     torch.manual_seed(0)
     scene = make_scene(B=2, H=64, W=96, t=(0.05, 0.0, -0.5), rot=(0.0, 0.0, 0.0))
     batch = batch_from_scene(scene)
@@ -59,18 +61,35 @@ def test_optimisation_steps_reduce_each_enabled_loss():
     m = make_module(loss=LossConfig(dpc_outlier=None))
     m.train()
     opt = torch.optim.Adam([p for p in m.parameters() if p.requires_grad], lr=3e-4)
+
+    def values(out):
+        return {"loss": out["loss"].item(), **{k: v.item() for k, v in out["terms"].items()}}
+
     first = None
-    for _ in range(8):
+    for _ in range(steps):
         out = m.compute_losses(batch, cpg_on=True, dpc_on=True)
-        if first is None:
-            first = {k: v.item() for k, v in out["terms"].items()}
+        first = first or values(out)
         opt.zero_grad()
-        out["loss"].backward()
+        (out["loss"] if term is None else out["terms"][term]).backward()
         opt.step()
-    last = {k: v.item() for k, v in m.compute_losses(batch, True, True)["terms"].items()}
-    for k in ("photometric", "cgdc", "dpc", "bsca"):
-        assert first[k] > 0, k
-        assert last[k] < first[k], (k, first[k], last[k])
+    return first, values(m.compute_losses(batch, True, True))
+
+
+@pytest.mark.parametrize("term", ["photometric", "cgdc", "dpc", "bsca"])
+def test_optimisation_steps_reduce_each_enabled_loss(term):
+    """Each term's gradient descends it: 8 Adam steps on that term alone cut it by at least 10 %.
+    (Jointly, on a fresh network, the raw L_d of a flat depth is ~570 and its 0.002 weight still
+    dominates: the photometric term may then rise for a few steps, and which way it moves depends on
+    the CPU's rounding. The joint objective must fall; see the next test.)"""
+    first, last = _optimise(term)
+    assert first[term] > 0, term
+    assert last[term] < 0.9 * first[term], (term, first[term], last[term])
+
+
+def test_optimisation_steps_reduce_the_joint_objective():
+    first, last = _optimise(None)
+    assert last["loss"] < 0.9 * first["loss"], (first["loss"], last["loss"])
+    assert last["cgdc"] < first["cgdc"] and last["dpc"] < first["dpc"] and last["bsca"] < first["bsca"]
 
 
 @pytest.mark.parametrize("depth", list_depth_nets())

@@ -1,7 +1,5 @@
 """Opt-in speed options of issue 17: torch.compile of the networks and of the photometric loss
 kernel, checked against eager on the CPU (slow: each compiles for tens of seconds)."""
-import importlib.util
-from pathlib import Path
 
 import pytest
 import torch
@@ -10,51 +8,68 @@ from dcpi.models import PoseNet, create_depth_net
 from dcpi.models.compile import compile_losses, compile_networks
 
 
+def _grad_errors(grads: list[torch.Tensor], oracle: list[torch.Tensor]) -> list[float]:
+    """Per parameter tensor: max |g - g64| / max |g64|."""
+    return [float((g.double() - o).abs().max() / o.abs().max().clamp_min(1e-30)) for g, o in zip(grads, oracle)]
+
+
 @pytest.mark.slow
-def test_compiled_networks_equal_eager():
+def test_compiled_networks_are_as_accurate_as_eager():
+    """Compiled and eager float32 are both measured against the same networks run eagerly in
+    float64. Compiled gradients may not be worse than eager's (2x, or 1e-4 of the tensor's largest
+    entry, whichever is larger); outputs and poses agree with float64 to 1e-5.
+
+    Why not compiled against eager directly: train-mode BatchNorm's backward is a small residual of
+    large sums, and eager float32 on an AVX2 AMD EPYC is off float64 by up to 16 % of a tensor's
+    largest gradient entry (encoder.layer2.1.conv2), where the compiled gradients are within 5e-5.
+    Eager is then the inaccurate side, so "equal to eager" is a test of the CPU, not of compile."""
+    import copy
+
     torch.manual_seed(0)
     depth, pose = create_depth_net("resnet18"), PoseNet()
     model = torch.nn.Module()
     model.depth_net, model.pose_net = depth, pose
     x, y = torch.rand(2, 3, 64, 192), torch.rand(2, 3, 64, 192)
     depth.train()
-
-    def run():
-        depth.zero_grad(set_to_none=True)
-        out = depth(x)
-        sum(d.mean() for d in out.values()).backward()
-        return {s: d.detach() for s, d in out.items()}, [p.grad.clone() for p in depth.parameters()]
-
-    ref_out, ref_grad = run()
     pose.eval()
+    depth64, pose64 = copy.deepcopy(depth).double(), copy.deepcopy(pose).double()
+    with torch.no_grad():  # a loss with a random weight per output pixel (not a plain mean)
+        weights = {s: torch.randn(d.shape, generator=torch.Generator().manual_seed(s)) for s, d in depth(x).items()}
+
+    def run(net, dtype):
+        net.zero_grad(set_to_none=True)
+        out = net(x.to(dtype))
+        sum((d * weights[s].to(dtype)).mean() for s, d in out.items()).backward()
+        return {s: d.detach().double() for s, d in out.items()}, [p.grad.clone() for p in net.parameters()]
+
+    out64, grad64 = run(depth64, torch.float64)
     with torch.no_grad():
-        ref_pose = pose.pose(x, y, 1)
+        pose_64 = pose64.pose(x.double(), y.double(), 1)
+    _, eager_grad = run(depth, torch.float32)
     keys = (list(depth.state_dict()), list(pose.state_dict()))
     assert compile_networks(model) == [depth, pose]
-    got_out, got_grad = run()
+    got_out, got_grad = run(depth, torch.float32)
     with torch.no_grad():
         got_pose = pose.pose(x, y, 1)
     assert (list(depth.state_dict()), list(pose.state_dict())) == keys  # checkpoints unaffected
-    for s in ref_out:
-        torch.testing.assert_close(got_out[s], ref_out[s], rtol=1e-4, atol=1e-5)
-    for g, r in zip(got_grad, ref_grad):
-        torch.testing.assert_close(g, r, rtol=1e-3, atol=1e-5 * r.abs().max().item() + 1e-8)
-    torch.testing.assert_close(got_pose, ref_pose, rtol=1e-4, atol=1e-5)
+    for s in out64:
+        torch.testing.assert_close(got_out[s], out64[s], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got_pose.double(), pose_64, rtol=1e-5, atol=1e-6)
+    names = [n for n, _ in depth64.named_parameters()]
+    eager, compiled = _grad_errors(eager_grad, grad64), _grad_errors(got_grad, grad64)
+    worse = [(n, e, c) for n, e, c in zip(names, eager, compiled) if c > max(2 * e, 1e-4)]
+    assert not worse, f"compiled gradients less accurate than eager's (name, eager, compiled): {worse[:5]}"
 
 
 @pytest.mark.slow
-def test_compiled_loss_kernel_equals_the_reference():
-    """With the compiled SSIM + L1 kernel the objective still matches the pinned reference."""
-    spec = importlib.util.spec_from_file_location("loss_eq", Path(__file__).with_name("test_loss_equality.py"))
-    le = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(le)
-    import json
+def test_compiled_loss_kernel_equals_the_reference(loss_references):
+    """With the compiled SSIM + L1 kernel the objective still matches the reference (c93a79c)."""
+    from tests.test_loss_equality import _equal_to_one, compare_case, run_case
 
-    ref = json.loads(le.REF.read_text())
     compile_losses()
     try:
         for name in ("full", "full_variants"):
-            errs = le.compare_case(le.run_case(name), ref["cases"][name])
+            errs = _equal_to_one(run_case(name), [(lbl, r["cases"]) for lbl, r in loss_references], name, compare_case)
             assert not errs, "\n".join(errs)
     finally:
         compile_losses(False)
