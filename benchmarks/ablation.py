@@ -61,6 +61,7 @@ import numpy as np
 import torch
 
 from dcpi.data import SyntheticDataModule
+from dcpi.data.synthetic import DEFAULT_SCENES
 from dcpi.eval.evaluate import DepthEvaluator
 from dcpi.eval.stats import Interval, paired_bootstrap
 from dcpi.geometry import disp_to_depth
@@ -277,7 +278,7 @@ def stage_a_config(args, family: str, seed: int, data_fp: str, per_epoch: int | 
             "steps": args.a_steps, "every": _a_every(args), "batch_size": args.batch_size, "lr": args.lr,
             "height": args.height, "width": args.width, "clip": args.clip, "pose_init_tz": args.pose_init_tz,
             "texture_contrast": args.texture_contrast,
-            "overrides": overrides, "data": data_fp, **_stride_entry(args)}
+            "overrides": overrides, "data": data_fp, **_stride_entry(args), **_train_scenes_entry(args)}
 
 
 def pair_indices(batch: dict) -> tuple[int, int]:
@@ -292,6 +293,14 @@ def _stride_entry(args) -> dict:
     runs made before the option existed are unchanged)."""
     stride = int(getattr(args, "stride", 1) or 1)
     return {} if stride == 1 else {"stride": stride}
+
+
+def _train_scenes_entry(args) -> dict:
+    """``{"train_scenes": n}`` for a generated set of other than the default 8 training scenes
+    (absent at the default, for the same reason as :func:`_stride_entry`; the data fingerprint
+    differs anyway)."""
+    n = _baseline().train_scenes(args)
+    return {} if n == DEFAULT_SCENES else {"train_scenes": n}
 
 
 def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
@@ -381,7 +390,7 @@ def run_stage_a(args, family: str, seed: int, cfg: dict, key: str, cache_dir: Pa
         data_root=str(args.data_root), texture_contrast=cfg["texture_contrast"], family=family, height=cfg["height"],
         width=cfg["width"], batch_size=cfg["batch_size"], lr=cfg["lr"], clip=cfg["clip"],
         pose_init_tz=cfg["pose_init_tz"], steps=cfg["steps"], every=cfg["every"], seed=seed, threads=None,
-        stride=cfg.get("stride", 1),
+        stride=cfg.get("stride", 1), train_scenes=cfg.get("train_scenes", getattr(args, "train_scenes", None)),
         set=list(args.set) + [f"{k}={json.dumps(v)}" for k, v in cfg["overrides"].items() if k not in given],
         budget_minutes=budget.remaining(), out=str(cache_dir / f"stageA-{key}"))
     if getattr(args, "stage_a_from", None) and not (Path(a.out) / "last.ckpt").exists():
@@ -619,6 +628,9 @@ def main_staged(argv) -> int:
                          "the model's 1e-3); the same as --set smoothness_weight=W, which wins when both are given")
     ap.add_argument("--stride", type=int, default=1,
                     help="frame stride of both stages: the sources are t-stride and t+stride (and the CPG pair t, t+stride)")
+    ap.add_argument("--train-scenes", type=int, default=None,
+                    help=f"training scenes of the generated set (default {DEFAULT_SCENES}; its validation and test "
+                         "scenes do not depend on it); with --data-root: the count that set must have")
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--budget-minutes", type=float, default=None,
@@ -647,7 +659,8 @@ def main_staged(argv) -> int:
         args.set = [*args.set, f"smoothness_weight={json.dumps(args.smoothness_weight)}"]
     budget, t0 = Budget(args.budget_minutes), time.perf_counter()
     args.data_root = str(_baseline().ensure_data(argparse.Namespace(data_root=args.data_root, family="pcg",
-                                                                     texture_contrast=args.texture_contrast)))
+                                                                     texture_contrast=args.texture_contrast,
+                                                                     train_scenes=args.train_scenes)))
     data_fp = _data_fingerprint(args.data_root)
     cache_dir, results_dir = Path(args.cache_dir), Path(args.results_dir)
     report: dict = {"args": vars(args), "families": {}, "complete": True}
@@ -658,7 +671,8 @@ def main_staged(argv) -> int:
                                  pseudo_depth="leres_depth" if FAMILIES[family].get("normal_weight") else None)
         # the family's inputs (pcg+normal: the pseudo depth), as its Stage A prepares them
         _baseline().ensure_data(argparse.Namespace(data_root=args.data_root, family=family,
-                                                   texture_contrast=args.texture_contrast))
+                                                   texture_contrast=args.texture_contrast,
+                                                   train_scenes=args.train_scenes))
         dm.prepare_data()
         dm.setup("fit")
         dm.setup("test")

@@ -35,12 +35,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ablation as ab  # noqa: E402  (the benchmark's build / evaluate / write_curve)
 
 from dcpi.data import SyntheticDataModule  # noqa: E402
+from dcpi.data.synthetic import DEFAULT_SCENES  # noqa: E402
 
 
 def parse(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data-root", default=None, help="default: data_cache/synthetic (or -tc<c>)")
     ap.add_argument("--texture-contrast", type=float, default=1.0)
+    ap.add_argument("--train-scenes", type=int, default=None,
+                    help=f"training scenes of the generated set (default {DEFAULT_SCENES}; its validation and test "
+                         "scenes do not depend on it); with --data-root: the count that set must have")
     ap.add_argument("--family", choices=list(ab.FAMILIES), default="pcg")
     ap.add_argument("--height", type=int, default=None, help="training/test resolution (default: stored)")
     ap.add_argument("--width", type=int, default=None)
@@ -60,10 +64,21 @@ def parse(argv=None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
+def train_scenes(a: argparse.Namespace) -> int:
+    """The run's training scene count (``DEFAULT_SCENES`` for namespaces and records made before
+    ``--train-scenes`` existed)."""
+    n = getattr(a, "train_scenes", None)
+    n = DEFAULT_SCENES if n is None else int(n)
+    if n < 1:
+        raise SystemExit(f"--train-scenes must be >= 1, got {n}")
+    return n
+
+
 def data_root(a: argparse.Namespace) -> Path:
     if a.data_root:
         return Path(a.data_root)
-    return Path("data_cache/synthetic" if a.texture_contrast == 1.0 else f"data_cache/synthetic-tc{a.texture_contrast:g}")
+    name = "data_cache/synthetic" if a.texture_contrast == 1.0 else f"data_cache/synthetic-tc{a.texture_contrast:g}"
+    return Path(name if train_scenes(a) == DEFAULT_SCENES else f"{name}-s{train_scenes(a)}")
 
 
 def ensure_data(a: argparse.Namespace) -> Path:
@@ -74,11 +89,14 @@ def ensure_data(a: argparse.Namespace) -> Path:
     root = data_root(a)
     meta = root / "meta.json"
     if a.data_root and meta.exists():
-        contrast = json.loads(meta.read_text()).get("texture_contrast", 1.0)
+        recorded = json.loads(meta.read_text())
+        contrast = recorded.get("texture_contrast", 1.0)
         if contrast != a.texture_contrast:
             raise SystemExit(f"{meta}: texture_contrast {contrast}, not --texture-contrast {a.texture_contrast}")
+        if getattr(a, "train_scenes", None) is not None and recorded.get("scenes") != train_scenes(a):
+            raise SystemExit(f"{meta}: {recorded.get('scenes')} training scenes, not --train-scenes {train_scenes(a)}")
     else:
-        synthetic.ensure_generated(root, workers=2, texture_contrast=a.texture_contrast)
+        synthetic.ensure_generated(root, scenes=train_scenes(a), workers=2, texture_contrast=a.texture_contrast)
     if ab.FAMILIES[a.family].get("normal_weight"):
         from dcpi.data.pseudo_depth import write_pseudo_depth
 
@@ -152,8 +170,11 @@ def run_config(a: argparse.Namespace) -> dict:
     """What ``<out>/config.json`` records of the run ``a``: everything its weights depend on, with
     the data root resolved (a rerun of the same command, or the same run started by the staged
     ablation's Stage A, records the same)."""
-    cfg = {k: v for k, v in vars(a).items() if k not in ("out", "budget_minutes", "threads", "steps", "stride")}
-    cfg.update(ab._stride_entry(a))  # absent at 1: the configurations recorded before --stride stay valid
+    cfg = {k: v for k, v in vars(a).items()
+           if k not in ("out", "budget_minutes", "threads", "steps", "stride", "train_scenes")}
+    # absent at their defaults: the configurations recorded before --stride / --train-scenes stay valid
+    cfg.update(ab._stride_entry(a))
+    cfg.update(ab._train_scenes_entry(a))
     cfg["data_root"] = str(data_root(a))
     return json.loads(json.dumps(cfg))
 

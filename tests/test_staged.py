@@ -67,13 +67,15 @@ def test_stage_a_key_covers_every_lever(abl):
         keys.add(abl.config_key(variant))
     for field, value in (("a_steps", 801), ("lr", 2e-4), ("batch_size", 8), ("set", ["derotation=subtract"]),
                          ("a_every", 50), ("height", 64), ("width", 224), ("clip", 1.0), ("pose_init_tz", -0.05),
-                         ("texture_contrast", 3.0), ("a_anneal", True), ("stride", 2)):
+                         ("texture_contrast", 3.0), ("a_anneal", True), ("stride", 2), ("train_scenes", 32)):
         other = type("A", (), {**vars(args.__class__), field: value})()
         keys.add(abl.config_key(abl.stage_a_config(other, "pcg", 0, "fp0", per_epoch=38)))
-    assert len(keys) == 16  # every variant has its own key
-    # stride 1 is the configuration of the runs made before --stride existed: the same key
-    unit = type("A", (), {**vars(args.__class__), "stride": 1})()
-    assert "stride" not in base and abl.config_key(abl.stage_a_config(unit, "pcg", 0, "fp0")) == abl.config_key(base)
+    assert len(keys) == 17  # every variant has its own key
+    # stride 1 and 8 training scenes are the configuration of the runs made before --stride and
+    # --train-scenes existed: the same key
+    for field, value in (("stride", 1), ("train_scenes", 8)):
+        unit = type("A", (), {**vars(args.__class__), field: value})()
+        assert field not in base and abl.config_key(abl.stage_a_config(unit, "pcg", 0, "fp0")) == abl.config_key(base)
     # --a-anneal: one cycle over Stage A's epochs (800 steps of 38 batches: 22 epochs), the same key
     # as that value given by --set; an explicit --set value wins
     annealed = type("A", (), {**vars(args.__class__), "a_anneal": True})()
@@ -85,6 +87,38 @@ def test_stage_a_key_covers_every_lever(abl):
     assert abl.stage_a_config(both, "pcg", 0, "fp0", per_epoch=38)["overrides"] == {"lr_cycle_epochs": 5}
     with pytest.raises(ValueError, match="batches per epoch"):
         abl.stage_a_config(annealed, "pcg", 0, "fp0")
+
+
+def test_train_scenes_names_checks_and_generates_the_set(abl, tiny_synthetic, tmp_path, monkeypatch):
+    """--train-scenes: the default root gets a -s<N> suffix (none at the default 8); a set given
+    by --data-root must have that count (unchecked without the option); a default root is
+    generated with it; 0 is refused."""
+    import argparse
+
+    import baseline
+
+    ns = dict(data_root=None, family="pcg", texture_contrast=3.0)
+    assert baseline.data_root(argparse.Namespace(**ns, train_scenes=None)) == Path("data_cache/synthetic-tc3")
+    assert baseline.data_root(argparse.Namespace(**ns, train_scenes=8)) == Path("data_cache/synthetic-tc3")
+    assert baseline.data_root(argparse.Namespace(**ns, train_scenes=32)) == Path("data_cache/synthetic-tc3-s32")
+    assert baseline.data_root(argparse.Namespace(**dict(ns, texture_contrast=1.0), train_scenes=32)) == Path(
+        "data_cache/synthetic-s32")
+    with pytest.raises(SystemExit, match="--train-scenes must be >= 1"):
+        baseline.train_scenes(argparse.Namespace(train_scenes=0))
+    given = dict(ns, data_root=str(tiny_synthetic), texture_contrast=1.0)  # the tiny set has 1 training scene
+    assert baseline.ensure_data(argparse.Namespace(**given, train_scenes=None)) == Path(tiny_synthetic)
+    assert baseline.ensure_data(argparse.Namespace(**given, train_scenes=1)) == Path(tiny_synthetic)
+    with pytest.raises(SystemExit, match="1 training scenes, not --train-scenes 32"):
+        baseline.ensure_data(argparse.Namespace(**given, train_scenes=32))
+    calls = []
+    monkeypatch.setattr("dcpi.data.synthetic.ensure_generated", lambda root, **kw: calls.append((root, kw)))
+    monkeypatch.chdir(tmp_path)
+    baseline.ensure_data(argparse.Namespace(**ns, train_scenes=32))
+    assert calls == [(Path("data_cache/synthetic-tc3-s32"), dict(scenes=32, workers=2, texture_contrast=3.0))]
+    # recorded by a baseline.py run only when it is not the default
+    rec = baseline.run_config(baseline.parse(["--out", "x", "--train-scenes", "32"]))
+    assert rec["train_scenes"] == 32 and rec["data_root"] == "data_cache/synthetic-s32"
+    assert "train_scenes" not in baseline.run_config(baseline.parse(["--out", "x", "--train-scenes", "8"]))
 
 
 def test_set_reads_numbers_as_numbers(abl):
