@@ -26,7 +26,11 @@ It prints ``PCG / networks-only`` (issue 17's goal: <= 1.10 for ResNet18 at B=2,
     python benchmarks/speed.py --backbones resnet18 --sizes 96x320 192x640 [--batch 2 --iters 15
                                --compiled --ref e85ce1e --no-inference --out benchmarks/results/speed_run.md]
 
-Times are medians over ``--iters`` rounds after 2 warm-up rounds.
+Times are medians over ``--iters`` rounds after 2 warm-up rounds; the order of the calls rotates
+from round to round, so no step always runs first. The goal's ratios are also given as a paired
+statistic: the median over rounds of each round's own ratio, with a 95% bootstrap interval over
+the rounds, and a verdict against ``--goal`` (met: the interval lies below it; not met: above it;
+undecided: it contains the goal, so more rounds or a quieter machine are needed).
 """
 from __future__ import annotations
 
@@ -58,18 +62,41 @@ class _Cached(nn.Module):
 CLOCK = time.perf_counter
 
 
-def _interleaved(fns: dict, iters: int, warmup: int = 2) -> dict:
-    """Median seconds per call of each function, timed in rounds (one call of each per round)."""
+def _interleaved(fns: dict, iters: int, warmup: int = 2, rounds: dict | None = None) -> dict:
+    """Median seconds per call of each function, timed in rounds (one call of each per round, the
+    order rotated by one each round). ``rounds``, if given, receives every round's seconds."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     ts = {k: [] for k in fns}
-    for _ in range(iters):
-        for k, fn in fns.items():
+    keys = list(fns)
+    for r in range(iters):
+        for k in keys[r % len(keys):] + keys[:r % len(keys)]:
             t = CLOCK()
-            fn()
+            fns[k]()
             ts[k].append(CLOCK() - t)
+    if rounds is not None:
+        rounds.update(ts)
     return {k: statistics.median(v) for k, v in ts.items()}
+
+
+def paired_ratio(num: list[float], den: list[float], n_boot: int = 4000, seed: int = 0) -> tuple[float, float, float]:
+    """(median, lo, hi): the median over rounds of ``num[i] / den[i]`` and its 95% percentile
+    bootstrap interval (rounds resampled with replacement). Pairing by round removes the drift of
+    the machine's speed that both calls of a round share."""
+    import random
+
+    if len(num) != len(den) or not num:
+        raise ValueError(f"paired_ratio needs rounds of equal, nonzero count, got {len(num)} and {len(den)}")
+    ratios = [a / b for a, b in zip(num, den)]
+    rng = random.Random(seed)
+    boots = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(n_boot))
+    return statistics.median(ratios), boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1]
+
+
+def verdict(lo: float, hi: float, goal: float) -> str:
+    """Whether an interval shows a ratio at most ``goal``."""
+    return "met" if hi <= goal else "not met" if lo > goal else "undecided"
 
 
 def _timeit(fn, iters: int, warmup: int = 2) -> float:
@@ -204,7 +231,9 @@ def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: b
                 pcg_ref()
 
         fns["pcg_ref"] = run_ref
-    t = _interleaved(fns, iters)
+    rounds: dict = {}
+    t = _interleaved(fns, iters, rounds=rounds)
+    t["rounds"] = rounds
     model.flow_net = flow_net
     return t
 
@@ -305,6 +334,7 @@ def main(argv=None) -> int:
     ap.add_argument("--predict", type=Path, default=None, metavar="DIR",
                     help="also time predict on this folder of images (frames/s, eager and ONNX Runtime)")
     ap.add_argument("--predict-batch", type=int, default=8)
+    ap.add_argument("--goal", type=float, default=1.10, help="the PCG / networks-only ratio to test (issue 17: 1.10)")
     args = ap.parse_args(argv)
     if args.compile_losses:
         compile_losses()
@@ -347,6 +377,16 @@ def main(argv=None) -> int:
         lines.append(f"| {name} | {size} | {t['pcg']*1e3:.0f} | {t['nets']*1e3:.0f} | {t['pcg']/t['nets']:.3f} | "
                      f"{t['full']*1e3:.0f} | {t['noflow']*1e3:.0f} | {t['nets_flow']*1e3:.0f} | "
                      f"{t['full']/t['nets_flow']:.3f} |")
+    lines += ["", f"Paired: the median over the {args.iters} rounds of each round's own ratio, its 95% bootstrap interval, "
+              f"and the goal (<= {args.goal:.2f}):", "",
+              "| backbone | size | step | PCG / networks-only, median of per-round ratios | 95% interval | goal |",
+              "|---|---|---|---|---|---|"]
+    for name, size, t in rows:
+        for key, label in (("pcg", "PCG, eager loss"), ("pcg_compiled", "PCG, compiled loss kernel")):
+            if key in t["rounds"]:
+                med, lo, hi = paired_ratio(t["rounds"][key], t["rounds"]["nets"])
+                lines.append(f"| {name} | {size} | {label} | {med:.3f} | [{lo:.3f}, {hi:.3f}] | "
+                             f"{verdict(lo, hi, args.goal)} |")
     if args.compiled:
         lines += ["", "PCG step with the opt-in compiled loss kernel (`compile_losses`; the networks eager in both "
                   "PCG columns and in the floor), same interleaved rounds:", "",

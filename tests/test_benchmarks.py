@@ -77,6 +77,27 @@ def test_speed_script_end_to_end(capsys):
     assert len(row) == 1
     cells = [c.strip() for c in row[0].strip("|").split("|")]
     assert len(cells) == 9 and all(c != "nan" for c in cells[1:]), row
+    paired = [line for line in out.splitlines() if line.startswith("| lite-mono-tiny | 64x192 | PCG, eager loss |")]
+    assert len(paired) == 1 and paired[0].rstrip(" |").rsplit("| ", 1)[1] in ("met", "not met", "undecided"), paired
+
+
+def test_speed_paired_ratio_and_rotation():
+    """The per-round ratio's median and bootstrap interval, the verdict, and the rotated order."""
+    speed = _load("speed")
+    den = [1.0, 2.0, 1.5, 1.0, 3.0, 2.5, 1.2, 1.8]
+    med, lo, hi = speed.paired_ratio([1.2 * d for d in den], den)
+    assert abs(med - 1.2) < 1e-12 and abs(lo - 1.2) < 1e-12 and abs(hi - 1.2) < 1e-12  # exact pairs: no spread
+    # a drift shared by both calls of a round cancels in the pairs, not in the ratio of medians
+    med, lo, hi = speed.paired_ratio([1.05 * d + 0.01 * (-1) ** i for i, d in enumerate(den)], den)
+    assert lo <= med <= hi and 1.03 < lo and hi < 1.07
+    assert speed.verdict(1.05, 1.09, 1.10) == "met" and speed.verdict(1.11, 1.2, 1.10) == "not met"
+    assert speed.verdict(1.08, 1.12, 1.10) == "undecided"
+    with pytest.raises(ValueError, match="equal, nonzero"):
+        speed.paired_ratio([1.0], [1.0, 2.0])
+    calls, rounds = [], {}
+    med = speed._interleaved({k: (lambda k=k: calls.append(k)) for k in "abc"}, iters=3, warmup=0, rounds=rounds)
+    assert calls == list("abcbcacab") and sorted(rounds) == ["a", "b", "c"] and all(len(v) == 3 for v in rounds.values())
+    assert set(med) == {"a", "b", "c"}
 
 
 # the staged protocol's tests are in tests/test_staged.py
