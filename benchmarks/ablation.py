@@ -95,8 +95,14 @@ class OracleFlow(torch.nn.Module):
 
 
 class OracleFeed(L.Callback):
+    """Hands each training batch's ``flow_gt`` to the :class:`OracleFlow`, and takes it back after
+    the step, so that nothing can use a stale batch's GT flow (it raises instead)."""
+
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         pl_module.flow_net.flow = batch["flow_gt"]
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        pl_module.flow_net.flow = None
 
 
 def build(switches: dict, seed: int, overrides: dict | None = None, prior: str = "dis",
@@ -476,6 +482,8 @@ def save_row_grid(model: DCPIDepth, dm: SyntheticDataModule, path: Path, n: int 
     flow_net = model.flow_net if model.flow_net is not None else create_flow_net("opencv_dis", refine=False)
     batch = next(iter(dm.val_dataloader()))
     frames, K, gt = batch["frames"][:n], batch["K"][:n], batch["depth_gt"][:n]
+    if isinstance(flow_net, OracleFlow):  # the oracle rows: these frames' own GT flow
+        flow_net.flow = batch["flow_gt"][:n]
     ti, si = pair_indices(batch)
     depth = model(frames[:, ti])
     T = model.pose_net.pose(frames[:, ti], frames[:, si], 1)

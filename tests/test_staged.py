@@ -121,6 +121,18 @@ def test_train_scenes_names_checks_and_generates_the_set(abl, tiny_synthetic, tm
     assert "train_scenes" not in baseline.run_config(baseline.parse(["--out", "x", "--train-scenes", "8"]))
 
 
+def test_oracle_rows_run_with_their_grids(abl, tiny_synthetic, tmp_path):
+    """--prior gt in the staged protocol: the CPG rows train on each batch's GT flow and their grid
+    triangulates the validation frames' own GT flow (a stale training batch's flow is refused)."""
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "+CGDC", "--seeds", "0", "--prior", "gt")) == 0
+    rec = json.loads((tmp_path / "rows" / "pcg" / "+CGDC-seed0.json").read_text())
+    assert rec["config"]["prior"] == "gt" and (tmp_path / "rows" / "pcg" / "+CGDC-seed0.png").is_file()
+    oracle = abl.OracleFlow()
+    oracle.flow = torch.zeros(2, 2, 8, 8)
+    with pytest.raises(RuntimeError, match="no GT flow for this batch"):
+        oracle(torch.zeros(3, 3, 8, 8), torch.zeros(3, 3, 8, 8))
+
+
 def test_set_reads_numbers_as_numbers(abl):
     """--set key=value: 1e-4 is a number (PyYAML alone reads it as a string), words stay strings,
     lists and booleans parse; an unknown key is refused."""
