@@ -73,7 +73,7 @@ def test_speed_script_end_to_end(capsys):
     assert speed.main(["--height", "64", "--width", "192", "--batch", "1", "--iters", "1",
                        "--backbones", "lite-mono-tiny"]) == 0
     out = capsys.readouterr().out
-    row = [line for line in out.splitlines() if line.startswith("| lite-mono-tiny |")]
+    row = [line for line in out.splitlines() if line.startswith("| lite-mono-tiny |") and "| PCG, " not in line]
     assert len(row) == 1
     cells = [c.strip() for c in row[0].strip("|").split("|")]
     assert len(cells) == 9 and all(c != "nan" for c in cells[1:]), row
