@@ -318,6 +318,9 @@ def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
            "height": args.height, "width": args.width, "clip": args.clip, "prior": args.prior}
     if getattr(args, "b_anneal", False):
         cfg["anneal"] = True
+    cpg = _parse_set(getattr(args, "cpg_set", None) or [])
+    if cpg and any(ROWS[row].values()):  # the PCG-only baseline is untouched: its record is reused
+        cfg["cpg_overrides"] = cpg
     return cfg
 
 
@@ -452,7 +455,8 @@ def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: P
     prior = "none" if not any(sw.values()) else args.prior
     per_epoch = len(dm.train_dataloader())
     epochs = _epochs_for(args.b_steps, per_epoch)
-    model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], **_b_overrides(cfg, epochs)}, prior=prior)
+    model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], **cfg.get("cpg_overrides", {}),
+                             **_b_overrides(cfg, epochs)}, prior=prior)
     load_stage_a(model, cache_dir / f"stageA-{a_key}.pt")
     log = ScheduleLog()
     callbacks = [log, OracleFeed()] if prior == "gt" else [log]
@@ -641,6 +645,11 @@ def main_staged(argv) -> int:
                          "scenes do not depend on it); with --data-root: the count that set must have")
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--cpg-set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="DCPIDepth arguments for Stage B of the rows with the CPG stream only (e.g. the release's "
+                         "routing: cgdc_grad=[depth,pose_tz] bsca_grad=[flow]); Stage A's key and the baseline row's "
+                         "are unchanged, so a baseline record of the same Stage A can be reused. The other rows' "
+                         "records get other keys: give them their own --results-dir")
     ap.add_argument("--budget-minutes", type=float, default=None,
                     help="stop cleanly before the next row, or at Stage A's next curve point, once this much time "
                          "has passed")
@@ -662,6 +671,7 @@ def main_staged(argv) -> int:
         raise SystemExit(f"--prior gt needs --stride 1: the synthetic set stores the GT flow of (t, t+1), "
                          f"not of (t, t+{args.stride})")
     given = _parse_set(args.set)  # validates --set before anything runs
+    _parse_set(args.cpg_set)
     if args.smoothness_weight is not None and "smoothness_weight" not in given:
         # through --set, so that both stages' keys are those of the --set form
         args.set = [*args.set, f"smoothness_weight={json.dumps(args.smoothness_weight)}"]
@@ -720,10 +730,14 @@ def main_staged(argv) -> int:
             if stopped:
                 break
             if a_seed not in fam["stage_a"]:
-                rec = _load_done(cache_dir / f"stageA-{a_key}.json", a_key)
+                # the cache (weights, not committed) may be gone while the rows are done: the
+                # record kept beside the rows still gives the report Stage A's curve and wall time
+                rec = (_load_done(cache_dir / f"stageA-{a_key}.json", a_key)
+                       or _load_done(results_dir / family / f"stageA-seed{a_seed}.json", a_key))
                 if rec is not None:
                     fam["stage_a"][a_seed] = rec
         for seed, rec in fam["stage_a"].items():
+            _write_json(results_dir / family / f"stageA-seed{seed}.json", rec)
             write_curve(rec["curve"], results_dir / family / f"stageA-curve-seed{seed}")
         for seed, curve in fam.get("stage_a_partial", {}).items():
             if curve:

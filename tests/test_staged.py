@@ -187,6 +187,36 @@ def test_stage_a_adopts_a_baseline_run_of_its_configuration(abl, counted, tiny_s
     assert counted["row"] == 1
 
 
+def test_cpg_set_changes_the_cpg_rows_only(abl, monkeypatch):
+    """--cpg-set: the CPG rows' keys and models change; the baseline row's key does not (so its
+    record is reused), nor does Stage A's; a bad key is refused before anything runs."""
+    args = type("A", (), dict(b_steps=200, batch_size=8, lr=3e-4, set=[], height=64, width=224, clip=1.0,
+                              prior="dis", b_lr=1e-4, b_anneal=True, cpg_set=[]))()
+    plain = {r: abl.row_config(args, "pcg", r, 0, "k") for r in abl.ROWS}
+    args.cpg_set = ["cgdc_grad=[depth,pose_tz]", "bsca_grad=[flow]"]
+    routed = {r: abl.row_config(args, "pcg", r, 0, "k") for r in abl.ROWS}
+    assert abl.config_key(routed["baseline"]) == abl.config_key(plain["baseline"])
+    for r in ("+CGDC", "+DPC", "no BSCA", "full"):
+        assert abl.config_key(routed[r]) != abl.config_key(plain[r])
+        assert routed[r]["cpg_overrides"] == {"cgdc_grad": ["depth", "pose_tz"], "bsca_grad": ["flow"]}
+    built = {}
+
+    class Built(Exception):
+        pass
+
+    def spy_build(sw, seed, overrides, prior):  # what the row's model is built with; then stop
+        built.update(overrides)
+        raise Built
+
+    monkeypatch.setattr(abl, "build", spy_build)
+    dm = type("D", (), {"train_dataloader": lambda self: range(38)})()
+    with pytest.raises(Built):
+        abl.run_row(args, dm, "pcg", "full", 0, "k", Path("unused"))
+    assert built["cgdc_grad"] == ["depth", "pose_tz"] and built["bsca_grad"] == ["flow"] and built["lr"] == 1e-4
+    with pytest.raises(SystemExit, match="cgdc_gard"):
+        abl.main_staged(["--cpg-set", "cgdc_gard=[depth]"])
+
+
 def test_stage_b_lr_options_and_their_keys(abl):
     """--b-lr / --b-anneal: unset, a row's configuration (and so its record's key) is the plain one;
     set, they change the key and what the row's model is built with."""
@@ -378,6 +408,14 @@ def test_staged_ablation_end_to_end_resumes_and_caches(abl, counted, tiny_synthe
     assert (rows / "stageA-curve-seed0.csv").read_text().startswith("step,abs_rel_all")
     assert (rows / "stageA-curve-seed1.png").exists()
     assert (rows / "full-seed1.png").exists()  # image | depth | D^G | error
+    # a fresh checkout has the rows but not the cache: the report keeps Stage A from the record
+    # beside the rows, and nothing is trained again
+    for f in (tmp_path / "cache").glob("stageA-*.json"):
+        f.unlink()
+    assert abl.main(_table_args(tiny_synthetic, tmp_path)) == 0
+    assert counted == {"a": 2, "row": 5}
+    again = json.loads((tmp_path / "staged.json").read_text())["families"]["pcg"]
+    assert again["stage_a"] == fam["stage_a"] and again["table"] == fam["table"]
     row = json.loads((rows / "full-seed0.json").read_text())
     assert len(row["per_image"]["static"]["abs_rel"]) == n_test  # every test image, in order
     assert row["schedule"][0]["cpg_on"] and row["schedule"][0]["dpc_on"]  # Stage A was the warm-up
