@@ -125,3 +125,36 @@ def test_baseline_curve_script_resumes_and_stops_on_budget(tiny_set, tmp_path, c
     assert [r["step"] for r in base.read_curve(out)] == [2, 4, 6, 8]
     with pytest.raises(SystemExit, match="another configuration"):
         base.main([a if a != "1e-4" else "3e-4" for a in args] + ["--steps", "6"])
+
+
+def test_compare_rows_is_the_paired_difference(tmp_path, capsys):
+    """benchmarks/compare_rows.py: A - B per region and metric, paired over the same images; an
+    empty region gives no interval; records of different test sets are refused."""
+    import numpy as np
+
+    from dcpi.eval.stats import paired_bootstrap
+
+    cmp = _load("compare_rows")
+    rng = np.random.default_rng(0)
+    per = {r: {m: rng.uniform(0.1, 0.3, 40).tolist() for m in cmp.METRICS} for r in cmp.REGIONS}
+    per["dynamic"] = {m: [float("nan")] * 40 for m in cmp.METRICS}  # no dynamic pixels anywhere
+    worse = {r: {m: [v + 0.01 + 0.001 * i for i, v in enumerate(vals)] for m, vals in by.items()}
+             for r, by in per.items()}
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"per_image": worse}))
+    b.write_text(json.dumps({"per_image": per}))
+    res = cmp.compare(cmp.load_row(a), cmp.load_row(b))
+    want = paired_bootstrap(worse["static"]["abs_rel"], per["static"]["abs_rel"])
+    assert res["static"]["abs_rel"] == want
+    assert res["all"]["rmse"].mean == pytest.approx(0.01 + 0.001 * 19.5) and res["all"]["rmse"].lo > 0
+    assert res["dynamic"]["abs_rel"] is None
+    assert cmp.main([str(a), str(b), "--metrics", "abs_rel"]) == 0
+    out = capsys.readouterr().out
+    assert f"| static | {want.mean:+.4f} [{want.lo:+.4f}, {want.hi:+.4f}] |" in out and "| dynamic | - |" in out
+    short = {r: {m: v[:39] for m, v in by.items()} for r, by in per.items()}
+    b.write_text(json.dumps({"per_image": short}))
+    with pytest.raises(SystemExit, match="different test sets: 40 vs 39"):
+        cmp.compare(cmp.load_row(a), cmp.load_row(b), names=(str(a), str(b)))
+    b.write_text(json.dumps({"regions": {}}))
+    with pytest.raises(SystemExit, match="b.json: no per_image"):
+        cmp.load_row(b)
