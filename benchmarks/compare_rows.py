@@ -52,7 +52,8 @@ def compare(a: dict, b: dict, metrics: list[str] = METRICS, names: tuple[str, st
 
 def format_table(res: dict, names: tuple[str, str]) -> str:
     metrics = list(next(iter(res.values())))
-    head = f"| region | {' | '.join(f'{m}: {names[0]} - {names[1]} (95% CI)' for m in metrics)} |\n"
+    head = f"A = {names[0]}, B = {names[1]}\n\n"
+    head += f"| region | {' | '.join(f'{m}: A - B (95% CI)' for m in metrics)} |\n"
     head += "|---" * (len(metrics) + 1) + "|\n"
     lines = []
     for region, by_metric in res.items():
