@@ -742,6 +742,12 @@ def main_staged(argv) -> int:
         for seed, curve in fam.get("stage_a_partial", {}).items():
             if curve:
                 write_curve(curve, results_dir / family / f"stageA-curve-seed{seed}-partial")
+        # what the family's table cost, whichever run made each part (a rerun that skips finished
+        # rows still reports the whole): Stage A's training and every finished row's Stage B
+        a_wall = sum(float(rec.get("wall_s", 0.0)) for rec in fam["stage_a"].values())
+        b_wall = sum(float(rec["wall_s"]) for by_seed in fam["rows"].values() for rec in by_seed.values())
+        fam["wall_s"] = {"stage_a": a_wall, "rows": b_wall, "total": a_wall + b_wall,
+                         "n_rows": sum(len(by_seed) for by_seed in fam["rows"].values())}
         fam["claims"] = claims(fam["rows"], args.seeds)
         fam["table"] = staged_table(family, fam["rows"], args.seeds)
         print(fam["table"], flush=True)

@@ -416,6 +416,10 @@ def test_staged_ablation_end_to_end_resumes_and_caches(abl, counted, tiny_synthe
     assert counted == {"a": 2, "row": 5}
     again = json.loads((tmp_path / "staged.json").read_text())["families"]["pcg"]
     assert again["stage_a"] == fam["stage_a"] and again["table"] == fam["table"]
+    rows_wall = sum(json.loads(f.read_text())["wall_s"] for f in rows.glob("*-seed*.json") if "stageA" not in f.name)
+    a_wall = sum(r["wall_s"] for r in fam["stage_a"].values())
+    assert again["wall_s"]["n_rows"] == 5 and again["wall_s"]["rows"] == pytest.approx(rows_wall)
+    assert again["wall_s"]["total"] == pytest.approx(rows_wall + a_wall) and a_wall > 0
     row = json.loads((rows / "full-seed0.json").read_text())
     assert len(row["per_image"]["static"]["abs_rel"]) == n_test  # every test image, in order
     assert row["schedule"][0]["cpg_on"] and row["schedule"][0]["dpc_on"]  # Stage A was the warm-up
