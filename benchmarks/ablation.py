@@ -727,15 +727,16 @@ def main_staged(argv) -> int:
                 else:
                     print(f"[{family} {row} seed {seed}] done earlier ({path})", flush=True)
                 fam["rows"].setdefault(row, {})[seed] = done
-            if stopped:
-                break
-            if a_seed not in fam["stage_a"]:
+            if a_seed not in fam["stage_a"] and not (stopped or "").endswith("stage A / seed " + str(a_seed)):
                 # the cache (weights, not committed) may be gone while the rows are done: the
                 # record kept beside the rows still gives the report Stage A's curve and wall time
+                # (also when the budget stopped this seed's rows: its Stage A has finished)
                 rec = (_load_done(cache_dir / f"stageA-{a_key}.json", a_key)
                        or _load_done(results_dir / family / f"stageA-seed{a_seed}.json", a_key))
                 if rec is not None:
                     fam["stage_a"][a_seed] = rec
+            if stopped:
+                break
         for seed, rec in fam["stage_a"].items():
             _write_json(results_dir / family / f"stageA-seed{seed}.json", rec)
             write_curve(rec["curve"], results_dir / family / f"stageA-curve-seed{seed}")

@@ -420,6 +420,15 @@ def test_staged_ablation_end_to_end_resumes_and_caches(abl, counted, tiny_synthe
     a_wall = sum(r["wall_s"] for r in fam["stage_a"].values())
     assert again["wall_s"]["n_rows"] == 5 and again["wall_s"]["rows"] == pytest.approx(rows_wall)
     assert again["wall_s"]["total"] == pytest.approx(rows_wall + a_wall) and a_wall > 0
+    # and when the budget stops a family's rows, the report still has the Stage A that finished
+    (rows / "full-seed1.json").unlink()
+    monkeypatch.setattr(abl.Budget, "exhausted", lambda self: True)
+    assert abl.main(_table_args(tiny_synthetic, tmp_path, "--budget-minutes", "0")) == 0
+    assert counted == {"a": 2, "row": 5}
+    part = json.loads((tmp_path / "staged.json").read_text())
+    assert part["stopped_before"] == "pcg / full / seed 1"
+    assert part["families"]["pcg"]["stage_a"] == fam["stage_a"]
+    monkeypatch.setattr(abl.Budget, "exhausted", lambda self: False)
     row = json.loads((rows / "full-seed0.json").read_text())
     assert len(row["per_image"]["static"]["abs_rel"]) == n_test  # every test image, in order
     assert row["schedule"][0]["cpg_on"] and row["schedule"][0]["dpc_on"]  # Stage A was the warm-up
