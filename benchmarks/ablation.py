@@ -751,6 +751,8 @@ def main_staged(argv) -> int:
                          "n_rows": sum(len(by_seed) for by_seed in fam["rows"].values())}
         fam["claims"] = claims(fam["rows"], args.seeds)
         fam["table"] = staged_table(family, fam["rows"], args.seeds)
+        fam["args"] = dict(vars(args))  # each family's own command (a report may merge several runs)
+        fam["complete"] = not stopped
         print(fam["table"], flush=True)
         if stopped:
             break
@@ -765,8 +767,32 @@ def main_staged(argv) -> int:
         for by_seed in fam["rows"].values():
             for rec in by_seed.values():
                 rec.pop("per_image", None)
+    _merge_earlier_families(slim, Path(args.out))
     _write_json(Path(args.out), slim)
     return 0
+
+
+def _merge_earlier_families(report: dict, out: Path) -> None:
+    """Keep the families of an earlier report at ``out`` that this run did not touch (each with
+    the ``args`` of the run that made it), so that families run by separate commands, e.g. with
+    different Stage A budgets, share one report. A family this run touched replaces its old entry."""
+    if not out.exists():
+        return
+    try:
+        old = json.loads(out.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"{out}: not a JSON report ({e}); move it away or give another --out") from e
+    kept = []
+    for name, fam in old.get("families", {}).items():
+        if name in report["families"]:
+            continue
+        fam.setdefault("args", old.get("args"))
+        fam.setdefault("complete", bool(old.get("complete", False)))
+        report["families"][name] = fam
+        kept.append(name)
+    if kept:
+        report["kept_from_earlier_runs"] = kept
+        report["complete"] = bool(report["complete"]) and all(report["families"][n]["complete"] for n in kept)
 
 
 def main(argv=None) -> int:

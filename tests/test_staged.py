@@ -440,6 +440,10 @@ def test_staged_ablation_end_to_end_resumes_and_caches(abl, counted, tiny_synthe
     assert any((tiny_synthetic / "training").glob("*/leres_depth/*.png"))
     rep = json.loads((tmp_path / "staged.json").read_text())
     assert rep["families"]["pcg+normal"]["rows"]["baseline"]["0"]["schedule"][0]["normal"] > 0
+    # the same --out keeps the family of the earlier command, with that command's arguments
+    assert rep["kept_from_earlier_runs"] == ["pcg"] and rep["families"]["pcg"]["args"]["families"] == ["pcg"]
+    assert rep["families"]["pcg"]["stage_a"] == fam["stage_a"] and rep["families"]["pcg"]["complete"] is False
+    assert rep["families"]["pcg+normal"]["args"]["families"] == ["pcg+normal"] and rep["complete"] is False
 
 
 def test_scratch_protocol_refuses_an_epoch_longer_than_the_data(abl, tiny_synthetic, tmp_path):
