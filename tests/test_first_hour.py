@@ -336,6 +336,7 @@ RULES = [
     (r"benchmarks/ablation\.py --protocol staged",
      "elsewhere:tests/test_staged.py::test_staged_ablation_end_to_end_resumes_and_caches"),
     (r"benchmarks/ablation\.py", "elsewhere:tests/test_benchmarks.py::test_ablation_script_end_to_end"),
+    (r"benchmarks/compare_rows\.py", "elsewhere:tests/test_benchmarks.py::test_compare_rows_is_the_paired_difference"),
     (r"benchmarks/speed\.py", "elsewhere:tests/test_benchmarks.py::test_speed_script_end_to_end"),
     (r"benchmarks/baseline\.py", "elsewhere:tests/test_benchmarks.py::test_baseline_curve_script_resumes_and_stops_on_budget"),
     (r"cli\.py fit --config configs/synthetic\.yaml$", "job"),
