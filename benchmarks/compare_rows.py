@@ -22,9 +22,6 @@ import numpy as np
 
 from dcpi.eval.stats import paired_bootstrap
 
-METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1"]
-REGIONS = ["all", "static", "dynamic"]
-
 
 def load_row(path: Path) -> dict:
     rec = json.loads(Path(path).read_text())
@@ -33,12 +30,17 @@ def load_row(path: Path) -> dict:
     return rec
 
 
-def compare(a: dict, b: dict, metrics: list[str] = METRICS, names: tuple[str, str] = ("A", "B")) -> dict:
-    """{region: {metric: Interval of a - b}} over the test images both rows scored."""
+def compare(a: dict, b: dict, metrics: list[str] | None = None, names: tuple[str, str] = ("A", "B")) -> dict:
+    """{region: {metric: Interval of a - b}} over the test images both rows scored, for the
+    regions and metrics the records hold (``metrics``: a subset of them, in that order)."""
     out: dict = {}
-    for region in REGIONS:
-        for metric in metrics:
-            va = np.asarray(a["per_image"][region][metric], dtype=float)
+    for region, by_metric in a["per_image"].items():
+        if region not in b["per_image"]:
+            raise SystemExit(f"{names[1]} has no per_image.{region} scores ({names[0]} has)")
+        for metric in metrics or list(by_metric):
+            if metric not in by_metric or metric not in b["per_image"][region]:
+                raise SystemExit(f"per_image.{region} has no {metric!r} in {names[0]} or {names[1]}")
+            va = np.asarray(by_metric[metric], dtype=float)
             vb = np.asarray(b["per_image"][region][metric], dtype=float)
             if va.shape != vb.shape:
                 raise SystemExit(f"{names[0]} and {names[1]} scored different test sets: {va.size} vs {vb.size} "
@@ -66,7 +68,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("a", type=Path)
     ap.add_argument("b", type=Path)
-    ap.add_argument("--metrics", nargs="+", default=METRICS, choices=METRICS)
+    ap.add_argument("--metrics", nargs="+", default=None, help="default: every metric of the records")
     args = ap.parse_args(argv)
     names = (str(args.a), str(args.b))
     print(format_table(compare(load_row(args.a), load_row(args.b), args.metrics, names), names), end="")

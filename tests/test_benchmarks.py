@@ -136,8 +136,9 @@ def test_compare_rows_is_the_paired_difference(tmp_path, capsys):
 
     cmp = _load("compare_rows")
     rng = np.random.default_rng(0)
-    per = {r: {m: rng.uniform(0.1, 0.3, 40).tolist() for m in cmp.METRICS} for r in cmp.REGIONS}
-    per["dynamic"] = {m: [float("nan")] * 40 for m in cmp.METRICS}  # no dynamic pixels anywhere
+    metrics = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1"]
+    per = {r: {m: rng.uniform(0.1, 0.3, 40).tolist() for m in metrics} for r in ("all", "static", "dynamic")}
+    per["dynamic"] = {m: [float("nan")] * 40 for m in metrics}  # no dynamic pixels anywhere
     worse = {r: {m: [v + 0.01 + 0.001 * i for i, v in enumerate(vals)] for m, vals in by.items()}
              for r, by in per.items()}
     a, b = tmp_path / "a.json", tmp_path / "b.json"
@@ -148,6 +149,9 @@ def test_compare_rows_is_the_paired_difference(tmp_path, capsys):
     assert res["static"]["abs_rel"] == want
     assert res["all"]["rmse"].mean == pytest.approx(0.01 + 0.001 * 19.5) and res["all"]["rmse"].lo > 0
     assert res["dynamic"]["abs_rel"] is None
+    assert list(res) == ["all", "static", "dynamic"] and list(res["all"]) == metrics  # the records' own
+    with pytest.raises(SystemExit, match="no 'a2'"):
+        cmp.compare(cmp.load_row(a), cmp.load_row(b), ["a2"])
     assert cmp.main([str(a), str(b), "--metrics", "abs_rel"]) == 0
     out = capsys.readouterr().out
     assert f"| static | {want.mean:+.4f} [{want.lo:+.4f}, {want.hi:+.4f}] |" in out and "| dynamic | - |" in out
