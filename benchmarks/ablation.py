@@ -727,7 +727,7 @@ def main_staged(argv) -> int:
                 else:
                     print(f"[{family} {row} seed {seed}] done earlier ({path})", flush=True)
                 fam["rows"].setdefault(row, {})[seed] = done
-            if a_seed not in fam["stage_a"] and not (stopped or "").endswith("stage A / seed " + str(a_seed)):
+            if a_seed not in fam["stage_a"] and a_seed not in fam.get("stage_a_partial", {}):
                 # the cache (weights, not committed) may be gone while the rows are done: the
                 # record kept beside the rows still gives the report Stage A's curve and wall time
                 # (also when the budget stopped this seed's rows: its Stage A has finished)
