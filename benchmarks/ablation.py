@@ -43,7 +43,10 @@ SC-DepthV3-style baseline with the normal loss on the synthetic pseudo depth) an
 ``--results-dir`` at once and skipped by a rerun; ``--budget-minutes`` stops between rows, or at
 Stage A's next curve point, from where a rerun resumes. The report (``--out``) holds every row,
 Stage A's learning curve, the paired-bootstrap 95% intervals of each row against the baseline
-and the paper's three claims judged by them.
+and the paper's three claims judged by them. With ``--diagnose`` it also diagnoses Stage A's
+weights (``diagnose_weights``: D^G from the DIS or the GT flow and the GT or the PoseNet's pose
+against GT depth, the DepthNet's own error, the pose and flow errors), so that a failing claim can
+be traced to the prior, the pose or the masks.
 """
 from __future__ import annotations
 
@@ -212,6 +215,123 @@ def diagnose(dm: SyntheticDataModule, max_batches: int = 20) -> dict:
                 acc.setdefault(f"{tag}_within10pct_static", []).append(within)
                 acc.setdefault(f"{tag}_valid_fraction_static", []).append(valid[static].float().mean().item())
     return {k: float(np.nanmean(v)) for k, v in acc.items()}
+
+
+def masked_abs_rel(depth: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, median_scale: bool,
+                   stat: str = "mean") -> list[float]:
+    """Per image: the mean (or ``stat="median"``) Abs Rel of ``depth`` against ``gt`` over ``mask`` (B,1,H,W), with
+    ``depth`` first scaled per image by median(gt) / median(depth) over the mask when
+    ``median_scale`` (as the evaluation scores a monocular depth); NaN where the mask is empty."""
+    out = []
+    for d, g, m in zip(depth, gt, mask):
+        if not bool(m.any()):
+            out.append(float("nan"))
+            continue
+        d, g = d[m], g[m]
+        if median_scale:
+            d = d * (g.median() / d.median().clamp_min(1e-12))
+        rel = (d - g).abs() / g
+        out.append(float(rel.median() if stat == "median" else rel.mean()))
+    return out
+
+
+def pose_errors(T: torch.Tensor, T_gt: torch.Tensor) -> dict[str, list[float]]:
+    """Per sample: the angle (degrees) between the predicted and the GT translation directions,
+    the rotation error (the angle of R R_gt^T) and the GT rotation's own angle, and the ratio of
+    the translation norms (the PoseNet's scale is free)."""
+    def angle(R):  # rotation angle from the trace, clamped against rounding
+        return torch.rad2deg(torch.acos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+
+    t, t_gt = T[:, :3, 3], T_gt[:, :3, 3]
+    cos = (t * t_gt).sum(-1) / (t.norm(dim=-1) * t_gt.norm(dim=-1)).clamp_min(1e-12)
+    return {"t_dir_err_deg": torch.rad2deg(torch.acos(cos.clamp(-1, 1))).tolist(),
+            "rot_err_deg": angle(T[:, :3, :3] @ T_gt[:, :3, :3].transpose(1, 2)).tolist(),
+            "rot_gt_deg": angle(T_gt[:, :3, :3]).tolist(),
+            "t_norm_ratio": (t.norm(dim=-1) / t_gt.norm(dim=-1).clamp_min(1e-12)).tolist()}
+
+
+@torch.no_grad()
+def diagnose_weights(model: DCPIDepth, dm: SyntheticDataModule, max_batches: int = 10) -> dict:
+    """Which input of the CPG stream fails, on given weights (Stage A's): on the static pixels of
+    the validation scenes (sky excluded), D^G (eq. 6, the least-squares triangulation the loss
+    uses) from each combination of flow (the DIS prior before its refiner, or the GT flow) and
+    pose (the GT pose, or the PoseNet's), scored against GT depth; next to it the DepthNet's own
+    depth (the depth D^G is meant to teach), DIS's end-point error, the PoseNet's pose error, and
+    the fraction of pixels the triangulation keeps. D^G from the PoseNet's pose and the DepthNet
+    are median-scaled per image (their scale is free); D^G from the GT pose is metric and is
+    reported both ways. Per image the mean and the median over its pixels (low-parallax pixels
+    that pass the mask dominate the mean); then means over the images of the first
+    ``max_batches`` validation batches (each image's values are kept under ``per_image``)."""
+    from dcpi import geometry as geo
+
+    was_training = model.training
+    model.eval()
+    dis = create_flow_net("opencv_dis", refine=False)
+    acc: dict[str, list[float]] = {}
+    add = lambda k, v: acc.setdefault(k, []).extend(v)  # noqa: E731
+    loader = dm.val_dataloader() or dm.train_dataloader()
+    n_batches = 0
+    for i, batch in enumerate(loader):
+        if i >= max_batches:
+            break
+        missing = [k for k in ("flow_gt", "pose_gt", "depth_gt", "dynamic_mask") if k not in batch]
+        if missing:
+            raise ValueError(f"the diagnosis needs the synthetic set's {missing} in each batch")
+        n_batches += 1
+        ti, si = pair_indices(batch)
+        img_t, img_s, K, gt = batch["frames"][:, ti], batch["frames"][:, si], batch["K"], batch["depth_gt"]
+        static = (~batch["dynamic_mask"].bool()) & (gt > 0) & (gt < 100)
+        flows = {"gt_flow": batch["flow_gt"], "dis": dis(img_t, img_s)}
+        poses = {"gt_pose": batch["pose_gt"], "posenet": model.pose_net.pose(img_t, img_s, 1)}
+        epe = (flows["dis"] - flows["gt_flow"]).norm(dim=1, keepdim=True)
+        add("dis_epe_static_px", [float(e[m].mean()) if m.any() else float("nan") for e, m in zip(epe, static)])
+        add("gt_flow_magnitude_static_px", [float(f.norm(dim=0, keepdim=True)[m].mean()) if m.any() else float("nan")
+                                            for f, m in zip(flows["gt_flow"], static)])
+        depth = model(img_t)
+        add("depthnet_abs_rel", masked_abs_rel(depth, gt, static, median_scale=True))
+        add("depthnet_abs_rel_median", masked_abs_rel(depth, gt, static, median_scale=True, stat="median"))
+        add("gt_pose_t_norm", batch["pose_gt"][:, :3, 3].norm(dim=-1).tolist())
+        for k, v in pose_errors(poses["posenet"], poses["gt_pose"]).items():
+            add(f"posenet_{k}", v)
+        for fname, f in flows.items():
+            for pname, T in poses.items():
+                d, valid = geo.triangulate_depth(f, K, T)
+                m = valid & static
+                tag = f"dg_{fname}_{pname}"
+                for stat, suffix in (("mean", ""), ("median", "_median")):
+                    add(f"{tag}_abs_rel{suffix}", masked_abs_rel(d, gt, m, median_scale=True, stat=stat))
+                    if pname == "gt_pose":
+                        add(f"{tag}_abs_rel_metric{suffix}", masked_abs_rel(d, gt, m, median_scale=False, stat=stat))
+                add(f"{tag}_valid_static", [float(v[s].float().mean()) if s.any() else float("nan")
+                                            for v, s in zip(valid, static)])
+    model.train(was_training)
+    if not n_batches:
+        raise ValueError("the diagnosis found no validation batch")
+    out = {k: float(np.nanmean(v)) for k, v in acc.items()}
+    out["n_images"] = len(acc["depthnet_abs_rel"])
+    out["per_image"] = acc
+    return out
+
+
+def diagnosis_table(diag: dict) -> str:
+    """The diagnosis as a markdown table: D^G from each (flow, pose) and the DepthNet."""
+    lines = ["| D^G from | mean Abs Rel | median Abs Rel | metric: mean | metric: median | valid (static) |",
+             "|---|---|---|---|---|---|"]
+    f3 = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    for fname, flabel in (("gt_flow", "GT flow"), ("dis", "DIS flow")):
+        for pname, plabel in (("gt_pose", "GT pose"), ("posenet", "PoseNet pose")):
+            tag = f"dg_{fname}_{pname}"
+            lines.append(f"| {flabel} + {plabel} | {f3(diag[tag + '_abs_rel'])} | {f3(diag[tag + '_abs_rel_median'])} | "
+                         f"{f3(diag.get(tag + '_abs_rel_metric'))} | {f3(diag.get(tag + '_abs_rel_metric_median'))} | "
+                         f"{diag[tag + '_valid_static']:.0%} |")
+    lines.append(f"| the DepthNet itself (not D^G) | {f3(diag['depthnet_abs_rel'])} | "
+                 f"{f3(diag['depthnet_abs_rel_median'])} | - | - | |")
+    lines.append("")
+    lines.append(f"DIS end-point error {diag['dis_epe_static_px']:.2f} px (GT flow {diag['gt_flow_magnitude_static_px']:.2f} "
+                 f"px); PoseNet translation direction {diag['posenet_t_dir_err_deg']:.2f} deg off, rotation error "
+                 f"{diag['posenet_rot_err_deg']:.3f} deg (GT rotation {diag['posenet_rot_gt_deg']:.3f} deg); "
+                 f"{diag['n_images']} validation images, static pixels.")
+    return "\n".join(lines) + "\n"
 
 
 def table(results: dict) -> str:
@@ -654,6 +774,10 @@ def main_staged(argv) -> int:
                     help="stop cleanly before the next row, or at Stage A's next curve point, once this much time "
                          "has passed")
     ap.add_argument("--grids", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--diagnose", action="store_true",
+                    help="also diagnose the CPG stream's inputs on Stage A's weights: D^G from the DIS or the GT "
+                         "flow and the GT or the PoseNet's pose against GT depth, the pose error, DIS's error "
+                         "(stageA-diagnosis-seed<n>.json beside the rows)")
     _add_workers_argument(ap)
     ap.add_argument("--cache-dir", default="data_cache/ablation", help="Stage A weights (large; not committed)")
     ap.add_argument("--results-dir", default="benchmarks/results/ablation_staged", help="one JSON per finished row")
@@ -727,6 +851,8 @@ def main_staged(argv) -> int:
                 else:
                     print(f"[{family} {row} seed {seed}] done earlier ({path})", flush=True)
                 fam["rows"].setdefault(row, {})[seed] = done
+            if not stopped:
+                stopped = _stage_a_diagnosis(args, dm, fam, family, a_seed, a_cfg, a_key, cache_dir, results_dir, budget)
             if a_seed not in fam["stage_a"] and a_seed not in fam.get("stage_a_partial", {}):
                 # the cache (weights, not committed) may be gone while the rows are done: the
                 # record kept beside the rows still gives the report Stage A's curve and wall time
@@ -770,6 +896,36 @@ def main_staged(argv) -> int:
     _merge_earlier_families(slim, Path(args.out))
     _write_json(Path(args.out), slim)
     return 0
+
+
+def _stage_a_diagnosis(args, dm, fam: dict, family: str, a_seed: int, a_cfg: dict, a_key: str, cache_dir: Path,
+                       results_dir: Path, budget: Budget) -> str | None:
+    """With ``--diagnose``: :func:`diagnose_weights` on Stage A's weights (trained first if the
+    cache lacks them), written beside the rows at once; without it, an earlier diagnosis of the
+    same Stage A is only read back into the report. Returns what the budget stopped, if anything."""
+    if a_seed in fam.get("stage_a_diagnosis", {}):
+        return None
+    path = results_dir / family / f"stageA-diagnosis-seed{a_seed}.json"
+    done = _load_done(path, a_key)
+    if done is None and getattr(args, "diagnose", False):
+        if budget.exhausted():
+            return f"{family} / stage A diagnosis / seed {a_seed}"
+        if a_seed not in fam["stage_a"]:
+            rec = run_stage_a(args, family, a_seed, a_cfg, a_key, cache_dir, budget)
+            if rec is None:
+                fam["stage_a_partial"] = {a_seed: _baseline().read_curve(cache_dir / f"stageA-{a_key}")}
+                return f"{family} / stage A / seed {a_seed}"
+            fam["stage_a"][a_seed] = rec
+        t0 = time.perf_counter()
+        model = build(ROWS["baseline"], a_seed, {**FAMILIES[family], **_parse_set(args.set)}, prior="none")
+        load_stage_a(model, cache_dir / f"stageA-{a_key}.pt")
+        diag = diagnose_weights(model, dm)
+        done = {"key": a_key, "diagnosis": diag, "table": diagnosis_table(diag), "wall_s": time.perf_counter() - t0}
+        _write_json(path, done)
+        print(f"[{family} stage A seed {a_seed}] diagnosis ({done['wall_s']:.0f}s):\n{done['table']}", flush=True)
+    if done is not None:
+        fam.setdefault("stage_a_diagnosis", {})[a_seed] = done
+    return None
 
 
 def _merge_earlier_families(report: dict, out: Path) -> None:

@@ -453,3 +453,50 @@ def test_scratch_protocol_refuses_an_epoch_longer_than_the_data(abl, tiny_synthe
         abl.main(["--data-root", str(tiny_synthetic), "--steps", "100", "--epochs", "1", "--batch-size", "2",
                   "--out", str(tmp_path / "t.md")])
     assert not (tmp_path / "t.md").exists()
+
+
+def test_masked_abs_rel_and_pose_errors_against_analytic_values(abl):
+    """The diagnosis' scores: a depth twice the GT is Abs Rel 1 metric and 0 median-scaled (mean
+    and median); an
+    empty mask gives NaN; a pose rotated by 3 deg about y and translated sideways against a
+    forward GT motion is 3 deg / 90 deg off, with its translation-norm ratio."""
+    from dcpi.geometry import pose_vec2mat
+
+    gt = 5.0 + torch.rand(2, 1, 6, 7)
+    mask = torch.ones_like(gt, dtype=torch.bool)
+    mask[1] = False
+    metric = abl.masked_abs_rel(2 * gt, gt, mask, median_scale=False)
+    scaled = abl.masked_abs_rel(2 * gt, gt, mask, median_scale=True)
+    assert metric[0] == pytest.approx(1.0, abs=1e-6) and scaled[0] == pytest.approx(0.0, abs=1e-6)
+    assert abl.masked_abs_rel(2 * gt, gt, mask, median_scale=False, stat="median")[0] == pytest.approx(1.0, abs=1e-6)
+    assert all(v != v for v in (metric[1], scaled[1]))  # NaN: nothing to score
+    T_gt = pose_vec2mat(torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]))
+    T = pose_vec2mat(torch.tensor([[0.0, float(torch.deg2rad(torch.tensor(3.0))), 0.0, 0.5, 0.0, 0.0]]))
+    err = abl.pose_errors(T, T_gt)
+    assert err["rot_err_deg"][0] == pytest.approx(3.0, abs=1e-3)
+    assert err["t_dir_err_deg"][0] == pytest.approx(90.0, abs=1e-3)
+    assert err["rot_gt_deg"][0] == pytest.approx(0.0, abs=1e-2) and err["t_norm_ratio"][0] == pytest.approx(0.5)
+
+
+def test_stage_a_diagnosis_control_is_exact_and_is_kept(abl, tiny_synthetic, tmp_path, capsys):
+    """--diagnose scores D^G on Stage A's weights: from the GT flow and the GT pose (the control)
+    it reproduces the GT depth, so the flow, pose and K conventions of the set and of eq. (6)
+    agree; D^G from the untrained PoseNet's pose is worse. The record is written beside the rows
+    and read back into the report by a rerun without --diagnose (nothing retrained)."""
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "--seeds", "0", "--diagnose")) == 0
+    path = tmp_path / "rows" / "pcg" / "stageA-diagnosis-seed0.json"
+    diag = json.loads(path.read_text())["diagnosis"]
+    # per-image medians on the images whose camera moves at least 1 cm: the tiny set's validation
+    # camera barely moves (flows of ~0.4 px; one frame pair 4 mm), where triangulation is ill-posed
+    per = diag["per_image"]
+    moving = [i for i, t in enumerate(per["gt_pose_t_norm"]) if t > 0.01]
+    assert moving, per["gt_pose_t_norm"]
+    assert max(per["dg_gt_flow_gt_pose_abs_rel_metric_median"][i] for i in moving) < 1e-3, per
+    assert min(per["dg_gt_flow_gt_pose_valid_static"][i] for i in moving) > 0.2, per
+    assert min(per["dg_gt_flow_posenet_abs_rel_median"][i] for i in moving) > 0.01, per
+    assert diag["dis_epe_static_px"] >= 0 and diag["n_images"] > 0
+    assert "GT flow + GT pose" in capsys.readouterr().out
+    path.write_text(path.read_text().replace('"n_images"', '"n_images_marker": 1, "n_images"'))
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "--seeds", "0")) == 0
+    report = json.loads((tmp_path / "staged.json").read_text())
+    assert report["families"]["pcg"]["stage_a_diagnosis"]["0"]["diagnosis"]["n_images_marker"] == 1
