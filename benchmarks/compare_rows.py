@@ -5,11 +5,14 @@ row (e.g. the paper's and the release's gradient routing, ``--cpg-set``) needs t
 between the two rows themselves, paired over the same test images::
 
     python benchmarks/compare_rows.py A.json B.json [--metrics abs_rel a1]
+    python benchmarks/compare_rows.py A-seed0.json,A-seed1.json B-seed0.json,B-seed1.json
 
 prints, for every region and metric, the mean of A minus B with its paired bootstrap 95%
-interval over the test images (``dcpi.eval.stats.paired_bootstrap``). Both records must score
-the same test images: their ``per_image`` lists must have the same length, or it stops with the
-file that differs.
+interval over the test images (``dcpi.eval.stats.paired_bootstrap``). A comma-separated list
+of records (one per seed) is averaged per test image first, as the staged table does for its
+seeded rows; both sides must then list the same number of records. All records must score the
+same test images: their ``per_image`` lists must have the same length, or it stops with the file
+that differs.
 """
 from __future__ import annotations
 
@@ -28,6 +31,30 @@ def load_row(path: Path) -> dict:
     if "per_image" not in rec:
         raise SystemExit(f"{path}: no per_image scores (not a staged-ablation row record)")
     return rec
+
+
+def load_rows(spec: str) -> dict:
+    """One record, or the per-image mean of several (``a.json,b.json``: one per seed) as one
+    record; the files must hold the same regions, metrics and number of test images."""
+    paths = [Path(p) for p in str(spec).split(",") if p]
+    if not paths:
+        raise SystemExit(f"no record in {spec!r}")
+    recs = [load_row(p) for p in paths]
+    if len(recs) == 1:
+        return recs[0]
+    first = recs[0]["per_image"]
+    per: dict = {}
+    for region, by_metric in first.items():
+        for metric, vals in by_metric.items():
+            stack = []
+            for p, rec in zip(paths, recs):
+                v = rec["per_image"].get(region, {}).get(metric)
+                if v is None or len(v) != len(vals):
+                    raise SystemExit(f"{p}: per_image.{region}.{metric} is missing or scores another number of "
+                                     f"images than {paths[0]}")
+                stack.append(np.asarray(v, dtype=float))
+            per.setdefault(region, {})[metric] = np.mean(stack, 0).tolist()
+    return {"per_image": per, "n_records": len(recs)}
 
 
 def compare(a: dict, b: dict, metrics: list[str] | None = None, names: tuple[str, str] = ("A", "B")) -> dict:
@@ -66,12 +93,16 @@ def format_table(res: dict, names: tuple[str, str]) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("a", type=Path)
-    ap.add_argument("b", type=Path)
+    ap.add_argument("a", help="a row record, or several (one per seed) separated by commas")
+    ap.add_argument("b", help="the same for B")
     ap.add_argument("--metrics", nargs="+", default=None, help="default: every metric of the records")
     args = ap.parse_args(argv)
     names = (str(args.a), str(args.b))
-    print(format_table(compare(load_row(args.a), load_row(args.b), args.metrics, names), names), end="")
+    a, b = load_rows(args.a), load_rows(args.b)
+    if a.get("n_records", 1) != b.get("n_records", 1):
+        raise SystemExit(f"A lists {a.get('n_records', 1)} records and B {b.get('n_records', 1)}: give one per seed "
+                         f"on each side")
+    print(format_table(compare(a, b, args.metrics, names), names), end="")
     return 0
 
 

@@ -162,3 +162,33 @@ def test_compare_rows_is_the_paired_difference(tmp_path, capsys):
     b.write_text(json.dumps({"regions": {}}))
     with pytest.raises(SystemExit, match="b.json: no per_image"):
         cmp.load_row(b)
+
+
+def test_compare_rows_averages_seeds_per_image(tmp_path, capsys):
+    """Several records per side (one per seed, comma-separated) are averaged per test image
+    before the paired difference, as the staged table's seeded rows are; unequal counts per side
+    and records of another test set are refused."""
+    import numpy as np
+
+    from dcpi.eval.stats import paired_bootstrap
+
+    cmp = _load("compare_rows")
+    rng = np.random.default_rng(1)
+    recs = {}
+    for name in ("a0", "a1", "b0", "b1"):
+        recs[name] = {r: {"abs_rel": rng.uniform(0.1, 0.3, 30).tolist()} for r in ("all", "static")}
+        (tmp_path / f"{name}.json").write_text(json.dumps({"per_image": recs[name]}))
+    a_spec, b_spec = f"{tmp_path / 'a0.json'},{tmp_path / 'a1.json'}", f"{tmp_path / 'b0.json'},{tmp_path / 'b1.json'}"
+    mean = lambda x, y: ((np.asarray(recs[x]["static"]["abs_rel"]) + recs[y]["static"]["abs_rel"]) / 2)  # noqa: E731
+    want = paired_bootstrap(mean("a0", "a1"), mean("b0", "b1"))
+    res = cmp.compare(cmp.load_rows(a_spec), cmp.load_rows(b_spec))
+    assert res["static"]["abs_rel"].mean == pytest.approx(want.mean, abs=1e-12)
+    assert res["static"]["abs_rel"].lo == pytest.approx(want.lo, abs=1e-12)
+    single = cmp.compare(cmp.load_rows(str(tmp_path / "a0.json")), cmp.load_rows(str(tmp_path / "b0.json")))
+    assert single["static"]["abs_rel"].mean != pytest.approx(want.mean, abs=1e-6)  # the average is not one seed
+    assert cmp.main([a_spec, b_spec]) == 0 and "| static |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="A lists 2 records and B 1"):
+        cmp.main([a_spec, str(tmp_path / "b0.json")])
+    (tmp_path / "b1.json").write_text(json.dumps({"per_image": {r: {"abs_rel": [0.2] * 29} for r in ("all", "static")}}))
+    with pytest.raises(SystemExit, match="b1.json: per_image.all.abs_rel"):
+        cmp.load_rows(b_spec)
