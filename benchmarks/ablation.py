@@ -390,6 +390,46 @@ def _add_workers_argument(ap: argparse.ArgumentParser) -> None:
                          "workers afresh, which costs seconds per row and per evaluation on a small set)")
 
 
+#: The defaults of ``DCPIDepth``'s settings (its dataclasses' fields, by their flat names) when the
+#: committed records were made. A default that has changed since then enters the keys of Stage A
+#: and of the rows (``changed_defaults``), so a record made under the old default is not taken for
+#: a finished unit of the new one; values given by the family, ``--set`` or ``--cpg-set`` are in
+#: the keys already. Keys of runs under these defaults carry no such entry, and stay as they were.
+LEGACY_DEFAULTS = {
+    "ssim_alpha": 0.85, "automask": True, "photometric_mean": "valid", "smoothness_weight": 0.001,
+    "mask_out_of_bounds": False, "min_depth": 0.1, "max_depth": 100.0, "cgdc": True, "dpc": True, "bsca": True,
+    "cpg_weight": 0.01, "dpc_weight": 0.2, "bsca_weight": 0.2, "cgdc_outlier": 2.0, "dpc_outlier": 0.2,
+    "bsca_outlier": 0.5, "triangulation": "lsq", "derotation": "homography", "min_parallax": 0.1,
+    "normal_weight": 0.0, "cgdc_grad": ["depth", "pose"], "dpc_grad": ["depth", "pose"],
+    "bsca_grad": ["depth", "pose", "flow"],
+    "lr": 0.0001, "pose_lr": None, "flow_lr": None, "weight_decay": 0.01, "lr_min": 5e-06, "pose_lr_min": None,
+    "lr_cycle_epochs": 31, "lr_cycle_decay": 0.9,
+    "cpg_warmup_epochs": 1, "dpc_start_fraction": 2.0 / 3.0, "dpc_start_epoch": None,
+}
+#: settings that only the CPG stream reads: a PCG-only unit (Stage A, the baseline row) ignores them
+CPG_ONLY = {"cgdc", "dpc", "bsca", "cpg_weight", "dpc_weight", "bsca_weight", "cgdc_outlier", "dpc_outlier",
+            "bsca_outlier", "triangulation", "derotation", "min_parallax", "cgdc_grad", "dpc_grad", "bsca_grad",
+            "flow_lr", "cpg_warmup_epochs", "dpc_start_fraction", "dpc_start_epoch"}
+
+
+def current_defaults() -> dict:
+    """``DCPIDepth``'s settings' defaults now, by their flat names."""
+    from dataclasses import asdict
+
+    from dcpi.losses import LossConfig
+    from dcpi.optim import CPGSchedule, OptimConfig
+
+    return {k: v for c in (LossConfig, OptimConfig, CPGSchedule) for k, v in asdict(c()).items()}
+
+
+def changed_defaults(explicit, pcg_only: bool) -> dict:
+    """The defaults that differ from :data:`LEGACY_DEFAULTS` and that the unit takes as defaults
+    (not in ``explicit``, the names it sets itself); without the CPG-only ones for a PCG-only unit."""
+    now = current_defaults()
+    return {k: now[k] for k, old in LEGACY_DEFAULTS.items()
+            if k in now and k not in explicit and now[k] != old and not (pcg_only and k in CPG_ONLY)}
+
+
 def stage_a_config(args, family: str, seed: int, data_fp: str, per_epoch: int | None = None) -> dict:
     """Everything Stage A's weights depend on (its cache key is a hash of this). With ``--a-anneal``
     (and no ``lr_cycle_epochs`` in ``--set``) the cosine cycle spans Stage A's epochs of ``per_epoch``
@@ -400,11 +440,15 @@ def stage_a_config(args, family: str, seed: int, data_fp: str, per_epoch: int | 
         if per_epoch is None:
             raise ValueError("--a-anneal needs the batches per epoch")
         overrides["lr_cycle_epochs"] = _epochs_for(args.a_steps, per_epoch)
-    return {"version": STAGE_A_VERSION, "family": family, "family_args": FAMILIES[family], "seed": seed,
-            "steps": args.a_steps, "every": _a_every(args), "batch_size": args.batch_size, "lr": args.lr,
-            "height": args.height, "width": args.width, "clip": args.clip, "pose_init_tz": args.pose_init_tz,
-            "texture_contrast": args.texture_contrast,
-            "overrides": overrides, "data": data_fp, **_stride_entry(args), **_train_scenes_entry(args)}
+    cfg = {"version": STAGE_A_VERSION, "family": family, "family_args": FAMILIES[family], "seed": seed,
+           "steps": args.a_steps, "every": _a_every(args), "batch_size": args.batch_size, "lr": args.lr,
+           "height": args.height, "width": args.width, "clip": args.clip, "pose_init_tz": args.pose_init_tz,
+           "texture_contrast": args.texture_contrast,
+           "overrides": overrides, "data": data_fp, **_stride_entry(args), **_train_scenes_entry(args)}
+    changed = changed_defaults({*overrides, *FAMILIES[family], "lr"}, pcg_only=True)
+    if changed:
+        cfg["changed_defaults"] = changed
+    return cfg
 
 
 def pair_indices(batch: dict) -> tuple[int, int]:
@@ -439,8 +483,14 @@ def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
     if getattr(args, "b_anneal", False):
         cfg["anneal"] = True
     cpg = _parse_set(getattr(args, "cpg_set", None) or [])
-    if cpg and any(ROWS[row].values()):  # the PCG-only baseline is untouched: its record is reused
+    pcg_only = not any(ROWS[row].values())
+    if cpg and not pcg_only:  # the PCG-only baseline is untouched: its record is reused
         cfg["cpg_overrides"] = cpg
+    explicit = {*cfg["overrides"], *FAMILIES[family], *(cpg if not pcg_only else {}), *ROWS[row],
+                *_b_overrides(cfg, 1)}  # Stage B sets lr, the CPG schedule (and the cycle) itself
+    changed = changed_defaults(explicit, pcg_only)
+    if changed:
+        cfg["changed_defaults"] = changed
     return cfg
 
 

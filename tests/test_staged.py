@@ -500,3 +500,32 @@ def test_stage_a_diagnosis_control_is_exact_and_is_kept(abl, tiny_synthetic, tmp
     assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "--seeds", "0")) == 0
     report = json.loads((tmp_path / "staged.json").read_text())
     assert report["families"]["pcg"]["stage_a_diagnosis"]["0"]["diagnosis"]["n_images_marker"] == 1
+
+
+def test_a_changed_default_enters_the_keys_of_the_units_that_take_it(abl, monkeypatch):
+    """LEGACY_DEFAULTS is DCPIDepth's defaults as the records were made: today nothing differs, so
+    no key carries ``changed_defaults`` (the committed records stay valid). When a default has
+    changed (simulated by an older snapshot), the CPG rows that take it get it in their key, the
+    PCG-only units (Stage A, the baseline) do not for a CPG-only setting, and a unit that sets the
+    value itself (--set / --cpg-set) keeps its key."""
+    assert abl.current_defaults().items() >= abl.LEGACY_DEFAULTS.items()
+    args = type("A", (), dict(a_steps=800, a_epochs=8, a_every=None, batch_size=4, lr=1e-4, set=[], height=None,
+                              width=None, clip=None, pose_init_tz=None, texture_contrast=1.0, b_steps=200,
+                              b_lr=1e-4, prior="dis", cpg_set=[], b_anneal=True))()
+    monkeypatch.setattr(abl, "_train_scenes_entry", lambda a: {})
+
+    def keys():
+        a_cfg = abl.stage_a_config(args, "pcg", 0, "fp")
+        return a_cfg, {r: abl.row_config(args, "pcg", r, 0, "k") for r in ("baseline", "full")}
+
+    a_cfg, rows = keys()
+    assert "changed_defaults" not in a_cfg and all("changed_defaults" not in c for c in rows.values())
+    legacy = dict(abl.LEGACY_DEFAULTS, cgdc_grad=["depth"], smoothness_weight=1e-4)
+    monkeypatch.setattr(abl, "LEGACY_DEFAULTS", legacy)
+    a_cfg, rows = keys()
+    assert a_cfg["changed_defaults"] == {"smoothness_weight": 1e-3}  # the PCG stream's; not cgdc_grad
+    assert rows["baseline"]["changed_defaults"] == {"smoothness_weight": 1e-3}
+    assert rows["full"]["changed_defaults"] == {"smoothness_weight": 1e-3, "cgdc_grad": ["depth", "pose"]}
+    args.set, args.cpg_set = ["smoothness_weight=1e-3"], ['cgdc_grad=["depth","pose"]']
+    a_cfg, rows = keys()
+    assert "changed_defaults" not in a_cfg and all("changed_defaults" not in c for c in rows.values())
