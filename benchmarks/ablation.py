@@ -412,20 +412,10 @@ CPG_ONLY = {"cgdc", "dpc", "bsca", "cpg_weight", "dpc_weight", "bsca_weight", "c
             "flow_lr", "cpg_warmup_epochs", "dpc_start_fraction", "dpc_start_epoch"}
 
 
-def current_defaults() -> dict:
-    """``DCPIDepth``'s settings' defaults now, by their flat names."""
-    from dataclasses import asdict
-
-    from dcpi.losses import LossConfig
-    from dcpi.optim import CPGSchedule, OptimConfig
-
-    return {k: v for c in (LossConfig, OptimConfig, CPGSchedule) for k, v in asdict(c()).items()}
-
-
 def changed_defaults(explicit, pcg_only: bool) -> dict:
     """The defaults that differ from :data:`LEGACY_DEFAULTS` and that the unit takes as defaults
     (not in ``explicit``, the names it sets itself); without the CPG-only ones for a PCG-only unit."""
-    now = current_defaults()
+    now = DCPIDepth.setting_defaults()
     return {k: now[k] for k, old in LEGACY_DEFAULTS.items()
             if k in now and k not in explicit and now[k] != old and not (pcg_only and k in CPG_ONLY)}
 
@@ -884,13 +874,9 @@ def main_staged(argv) -> int:
                         stopped = f"{family} / {row} / seed {seed}"
                         break
                     if a_seed not in fam["stage_a"]:
-                        rec = run_stage_a(args, family, a_seed, a_cfg, a_key, cache_dir, budget)
-                        if rec is None:  # the budget stopped Stage A at a curve point: a rerun resumes it
-                            stopped = f"{family} / stage A / seed {a_seed}"
-                            # its curve so far, in the report and beside the rows (the cache is not kept)
-                            fam["stage_a_partial"] = {a_seed: _baseline().read_curve(cache_dir / f"stageA-{a_key}")}
+                        stopped = _ensure_stage_a(args, fam, family, a_seed, a_cfg, a_key, cache_dir, budget)
+                        if stopped:
                             break
-                        fam["stage_a"][a_seed] = rec
                         if budget.exhausted():
                             stopped = f"{family} / {row} / seed {seed}"
                             break
@@ -948,6 +934,19 @@ def main_staged(argv) -> int:
     return 0
 
 
+def _ensure_stage_a(args, fam: dict, family: str, a_seed: int, a_cfg: dict, a_key: str, cache_dir: Path,
+                    budget: Budget) -> str | None:
+    """Stage A of ``a_seed`` (cached or trained) into ``fam["stage_a"]``. When the budget stopped it
+    at a curve point (a rerun resumes it), its curve so far goes into ``fam["stage_a_partial"]``, for
+    the report and beside the rows (the cache is not kept), and what stopped is returned."""
+    rec = run_stage_a(args, family, a_seed, a_cfg, a_key, cache_dir, budget)
+    if rec is None:
+        fam["stage_a_partial"] = {a_seed: _baseline().read_curve(cache_dir / f"stageA-{a_key}")}
+        return f"{family} / stage A / seed {a_seed}"
+    fam["stage_a"][a_seed] = rec
+    return None
+
+
 def _stage_a_diagnosis(args, dm, fam: dict, family: str, a_seed: int, a_cfg: dict, a_key: str, cache_dir: Path,
                        results_dir: Path, budget: Budget) -> str | None:
     """With ``--diagnose``: :func:`diagnose_weights` on Stage A's weights (trained first if the
@@ -961,11 +960,9 @@ def _stage_a_diagnosis(args, dm, fam: dict, family: str, a_seed: int, a_cfg: dic
         if budget.exhausted():
             return f"{family} / stage A diagnosis / seed {a_seed}"
         if a_seed not in fam["stage_a"]:
-            rec = run_stage_a(args, family, a_seed, a_cfg, a_key, cache_dir, budget)
-            if rec is None:
-                fam["stage_a_partial"] = {a_seed: _baseline().read_curve(cache_dir / f"stageA-{a_key}")}
-                return f"{family} / stage A / seed {a_seed}"
-            fam["stage_a"][a_seed] = rec
+            stopped = _ensure_stage_a(args, fam, family, a_seed, a_cfg, a_key, cache_dir, budget)
+            if stopped:
+                return stopped
         t0 = time.perf_counter()
         model = build(ROWS["baseline"], a_seed, {**FAMILIES[family], **_parse_set(args.set)}, prior="none")
         load_stage_a(model, cache_dir / f"stageA-{a_key}.pt")

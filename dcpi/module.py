@@ -142,6 +142,12 @@ class DCPIDepth(L.LightningModule):
         """The flat keyword arguments of earlier versions that ``**legacy`` accepts."""
         return {f.name for c in (LossConfig, OptimConfig, CPGSchedule) for f in fields(c)}
 
+    @staticmethod
+    def setting_defaults() -> dict:
+        """The default of every setting (the fields of ``loss``, ``optim`` and ``schedule``) by
+        its flat name, as :meth:`legacy_arguments` names them."""
+        return {f.name: getattr(c(), f.name) for c in (LossConfig, OptimConfig, CPGSchedule) for f in fields(c)}
+
     @property
     def min_depth(self) -> float:
         return self.loss_cfg.min_depth

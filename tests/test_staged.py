@@ -508,7 +508,7 @@ def test_a_changed_default_enters_the_keys_of_the_units_that_take_it(abl, monkey
     changed (simulated by an older snapshot), the CPG rows that take it get it in their key, the
     PCG-only units (Stage A, the baseline) do not for a CPG-only setting, and a unit that sets the
     value itself (--set / --cpg-set) keeps its key."""
-    assert abl.current_defaults().items() >= abl.LEGACY_DEFAULTS.items()
+    assert abl.DCPIDepth.setting_defaults().items() >= abl.LEGACY_DEFAULTS.items()
     args = type("A", (), dict(a_steps=800, a_epochs=8, a_every=None, batch_size=4, lr=1e-4, set=[], height=None,
                               width=None, clip=None, pose_init_tz=None, texture_contrast=1.0, b_steps=200,
                               b_lr=1e-4, prior="dis", cpg_set=[], b_anneal=True))()
