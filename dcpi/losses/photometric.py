@@ -12,6 +12,9 @@ order, several times faster on the CPU), and the target's statistics (its paddin
 (:func:`target_stats`) and reuses them for every source frame and scale. The eager per-pair
 kernel (:class:`_PhotometricError`) has a hand-written backward that performs autograd's own
 floating-point operations in autograd's order, with fewer memory passes (same bits, tested).
+On the CPU the per-pair kernel runs, by default, as one fused C++ loop of the same operations in
+the same order (:mod:`dcpi.losses._fused_cpu`; same bits, tested), built on first use; the torch
+formulation here stays the reference, the GPU path and the fallback.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from dcpi._kernels import CLAMP_GRAD_INCLUSIVE
+from dcpi.losses import _fused_cpu as _fused
 from dcpi.losses.common import masked_mean
 
 C1 = 0.01**2
@@ -125,7 +129,7 @@ class TargetStats(NamedTuple):
 @torch.no_grad()
 def target_stats(target: Tensor) -> TargetStats:
     """:class:`TargetStats` of ``target`` (no gradient: the target is data)."""
-    y = target.detach()
+    y = target.detach().contiguous()  # a frame of (B,F,3,H,W) is a strided view
     yp = _pad(y)
     mu = box3(yp)
     mu2 = mu**2
@@ -237,8 +241,11 @@ class _PhotometricError(torch.autograd.Function):
 
 
 def _photometric_eager(x: Tensor, y: Tensor, yp: Tensor, mu: Tensor, mu2: Tensor, sigma: Tensor, alpha: float) -> Tensor:
-    """:func:`_ssim_l1` without autograd's graph: the hand-written Function when ``x`` needs a
-    gradient, the lean forward otherwise (the identity errors of the auto-mask)."""
+    """:func:`_ssim_l1` without autograd's graph: the fused CPU kernel where it applies
+    (:mod:`dcpi.losses._fused_cpu`, the same bits); else the hand-written Function when ``x``
+    needs a gradient, the lean forward otherwise (the identity errors of the auto-mask)."""
+    if _fused.applies(x):
+        return _fused.photometric_error(x, y, yp, mu, mu2, sigma, alpha, C1, C2)
     if x.requires_grad and torch.is_grad_enabled():
         return _PhotometricError.apply(x, y, yp, mu, mu2, sigma, alpha)
     return _photometric_forward(x, y, yp, mu, mu2, sigma, alpha, keep=False)[0]

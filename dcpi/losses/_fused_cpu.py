@@ -1,0 +1,137 @@
+"""The fused CPU kernel of the per-pair photometric error (``csrc/photometric.cpp``, issue #17).
+
+It computes eq. (2)'s SSIM + L1 error and its gradient with the same float32 operations, in the
+same order, as the torch formulation in :mod:`dcpi.losses.photometric` (the same bits, tested in
+``tests/test_speed_opts.py``), in one pass for the forward and three for the backward instead of
+some ninety memory-bound torch passes.
+
+It is built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ``ninja`` are
+needed; about a minute, then cached under ``TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``).
+Which implementation runs is :func:`set_kernel`'s choice, or the ``DCPI_PHOTOMETRIC_KERNEL``
+environment variable's (``auto``, ``cpp``, ``torch``):
+
+* ``auto`` (default): the fused kernel for float32 CPU tensors when it builds; otherwise the torch
+  formulation, with one warning that says why;
+* ``cpp``: the fused kernel, and an error if it cannot be built;
+* ``torch``: the torch formulation (CUDA tensors always take it).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+from dcpi._kernels import CLAMP_GRAD_INCLUSIVE
+
+SOURCE = Path(__file__).resolve().parent / "csrc" / "photometric.cpp"
+#: -ffp-contract=off: no fused multiply-add, which rounds differently from torch's separate ops
+CFLAGS = ["-O3", "-ffp-contract=off", "-march=native"]
+KERNELS = ("auto", "cpp", "torch")
+
+_kernel = os.environ.get("DCPI_PHOTOMETRIC_KERNEL", "auto")
+_ext = None  # the built module; False once a build has failed
+_error: str | None = None
+
+
+def _check(name: str) -> str:
+    if name not in KERNELS:
+        raise ValueError(f"photometric kernel must be one of {list(KERNELS)}, got {name!r} "
+                         "(set_kernel or DCPI_PHOTOMETRIC_KERNEL)")
+    return name
+
+
+def set_kernel(name: str) -> None:
+    """Choose the per-pair photometric kernel: ``auto``, ``cpp`` or ``torch`` (module docstring).
+    ``cpp`` builds the extension now and raises if it cannot."""
+    global _kernel
+    if _check(name) == "cpp":
+        _load(strict=True)
+    _kernel = name
+
+
+def get_kernel() -> str:
+    return _check(_kernel)
+
+
+def _cpu_tag() -> str:
+    """-march=native compiles for this CPU: the cache name carries its model and flags, so that a
+    home directory shared with another CPU never loads a binary built for this one."""
+    info = platform.machine()
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        info += "".join(ln for ln in lines if ln.startswith(("model name", "flags")))[:4096]
+    except OSError:
+        pass
+    return hashlib.sha1(info.encode()).hexdigest()[:10]
+
+
+def _load(strict: bool = False):
+    global _ext, _error
+    if _ext is None:
+        try:
+            from torch.utils.cpp_extension import load
+
+            _ext = load(name=f"dcpi_photometric_{_cpu_tag()}", sources=[str(SOURCE)], extra_cflags=CFLAGS,
+                        verbose=False)
+        except Exception as e:  # no compiler, no ninja, a read-only cache: fall back, say why
+            _ext, _error = False, f"{type(e).__name__}: {e}"
+    if _ext is False:
+        msg = (f"the fused photometric kernel ({SOURCE.name}) could not be built: {_error}. "
+               "It needs a C++ compiler and ninja (pip install ninja).")
+        if strict:
+            raise RuntimeError(msg)
+        if not getattr(_load, "warned", False):
+            _load.warned = True
+            warnings.warn(msg + " Using the torch formulation (the same values, slower on the CPU).", stacklevel=3)
+        return None
+    return _ext
+
+
+def available() -> bool:
+    """Whether the fused kernel is built (building it now if needed); never raises."""
+    try:
+        return _load() is not None
+    except RuntimeError:
+        return False
+
+
+def applies(x: Tensor) -> bool:
+    """Whether the fused kernel computes the error of ``x`` under the current choice."""
+    k = get_kernel()
+    if k == "torch" or x.device.type != "cpu" or x.dtype != torch.float32:
+        return False
+    return _load(strict=(k == "cpp")) is not None
+
+
+def _c(t: Tensor) -> Tensor:
+    return t if t.is_contiguous() else t.contiguous()
+
+
+class _FusedPhotometricError(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, y, yp, mu_y, mu2, sigma_y, alpha, c1, c2):
+        args = tuple(_c(t) for t in (x, y, yp, mu_y, mu2, sigma_y))
+        ctx.save_for_backward(*args)
+        ctx.consts = (alpha, c1, c2)
+        return _ext.forward(*args, alpha, c1, c2)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        gx = _ext.backward(_c(g), *ctx.saved_tensors, *ctx.consts, CLAMP_GRAD_INCLUSIVE)
+        return gx, None, None, None, None, None, None, None, None
+
+
+def photometric_error(x: Tensor, y: Tensor, yp: Tensor, mu_y: Tensor, mu2: Tensor, sigma_y: Tensor,
+                      alpha: float, c1: float, c2: float) -> Tensor:
+    """(B,1,H,W) error of ``x`` against the target given by its statistics (call :func:`applies`
+    first); differentiable with respect to ``x``."""
+    if x.requires_grad and torch.is_grad_enabled():
+        return _FusedPhotometricError.apply(x, y, yp, mu_y, mu2, sigma_y, alpha, c1, c2)
+    return _ext.forward(*(_c(t) for t in (x, y, yp, mu_y, mu2, sigma_y)), alpha, c1, c2)

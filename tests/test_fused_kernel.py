@@ -1,0 +1,149 @@
+"""The fused CPU photometric kernel (dcpi/losses/csrc/photometric.cpp, issue #17) gives the torch
+formulation's bits: forward and gradient of the per-pair error, and every loss value and gradient
+of the whole objective; plus the kernel choice and its fallback."""
+from __future__ import annotations
+
+import shutil
+import warnings
+
+import pytest
+import torch
+
+from dcpi.losses import _fused_cpu as fz
+from dcpi.losses import photometric as ph
+
+pytestmark = pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
+                                reason="no C++ compiler: the fused kernel cannot be built here")
+
+
+@pytest.fixture
+def kernel():
+    """Restores the kernel choice after a test."""
+    before = fz.get_kernel()
+    yield fz.set_kernel
+    fz.set_kernel(before)
+
+
+def _pair(seed: int, B: int, H: int, W: int):
+    g = torch.Generator().manual_seed(seed)
+    y = torch.rand(B, 3, H, W, generator=g)
+    x = 0.7 * torch.rand(B, 3, H, W, generator=g) + 0.3 * y
+    if H >= 6 and W >= 7:
+        x[0, :, :5, :6] = y[0, :, :5, :6]  # SSIM exactly 1: the clamp at its bound, no gradient
+    if B > 1 and H >= 12 and W >= 20:
+        x[1, :, 8:12, 10:20] = 0.5  # constant patch
+    gout = torch.rand(B, 1, H, W, generator=g) * 1e-4
+    return x, y, gout
+
+
+def _error_and_grad(x0, y, gout, stats=None):
+    x = x0.clone().requires_grad_(True)
+    out = ph.photometric_error(x, y, 0.85, stats)
+    out.backward(gout)
+    return out.detach(), x.grad
+
+
+@pytest.mark.parametrize("seed,B,H,W", [(0, 2, 20, 36), (1, 1, 7, 9), (2, 3, 2, 2), (3, 2, 33, 65)])
+def test_fused_kernel_equals_the_torch_formulation_bit_for_bit(kernel, seed, B, H, W):
+    x0, y, gout = _pair(seed, B, H, W)
+    kernel("torch")
+    ref_out, ref_grad = _error_and_grad(x0, y, gout)
+    ref_fwd = ph.photometric_error(x0, y)
+    kernel("cpp")
+    assert fz.applies(x0)
+    out, grad = _error_and_grad(x0, y, gout)
+    assert torch.equal(out, ref_out), float((out - ref_out).abs().max())
+    assert torch.equal(grad, ref_grad), float((grad - ref_grad).abs().max())
+    with torch.no_grad():  # the forward-only path (identity errors)
+        assert torch.equal(ph.photometric_error(x0, y), ref_fwd)
+
+
+def test_fused_kernel_takes_strided_views_and_shared_stats(kernel):
+    """A frame of a (B,F,3,H,W) clip is a strided view; the target's statistics are shared."""
+    g = torch.Generator().manual_seed(5)
+    clip = torch.rand(2, 3, 3, 18, 30, generator=g)
+    y, x0 = clip[:, 0], clip[:, 1]
+    gout = torch.rand(2, 1, 18, 30, generator=g)
+    results = []
+    for k in ("torch", "cpp"):
+        kernel(k)
+        results.append(_error_and_grad(x0, y, gout, ph.target_stats(y)))
+    assert torch.equal(results[0][0], results[1][0])
+    assert torch.equal(results[0][1], results[1][1])
+
+
+def test_fused_kernel_is_not_a_copy_of_its_input():
+    """Guards the comparison above: the kernel's output moves with its input, as eq. (2) says
+    (zero error for x = y; for x = y + 0.1 at least the L1 part, 0.15 * 0.1)."""
+    fz.set_kernel("cpp")
+    try:
+        y = torch.rand(1, 3, 10, 12, generator=torch.Generator().manual_seed(0))
+        assert float(ph.photometric_error(y, y).abs().max()) == 0.0
+        e = ph.photometric_error(y + 0.1, y)
+        assert float(e.min()) >= 0.15 * 0.1 - 1e-6
+    finally:
+        fz.set_kernel("auto")
+
+
+@pytest.mark.parametrize("case", ["full", "full_variants"])
+def test_objective_with_the_fused_kernel_equals_the_torch_formulation(kernel, case):
+    """Every loss term, mask and input gradient of ``dcpi_objective`` on the loss-equality batch."""
+    from tests.test_loss_equality import CASES, make_inputs
+
+    from dcpi.losses import LossConfig, dcpi_objective
+
+    inp = make_inputs()
+    spec = CASES[case]
+    cfg = LossConfig(**spec["cfg"])
+    leaves = list(inp["disps"].values()) + list(inp["poses"].values()) + [inp["flow"]]
+    results = []
+    for k in ("torch", "cpp"):
+        kernel(k)
+        for leaf in leaves:
+            leaf.grad = None
+        out = dcpi_objective(inp["frames"], inp["frame_ids"], inp["disps"], inp["poses"], inp["K"], cfg,
+                             flow=inp["flow"], pseudo_depth=inp["pseudo_depth"] if spec.get("pseudo_depth") else None,
+                             **spec["kw"])
+        out["loss"].backward()
+        results.append((out, [leaf.grad.clone() for leaf in leaves if leaf.grad is not None]))
+    (a, ga), (b, gb) = results
+    assert a["terms"].keys() == b["terms"].keys()
+    for name in a["terms"]:
+        assert torch.equal(a["terms"][name], b["terms"][name]), name
+    for name in a["masks"]:
+        assert torch.equal(a["masks"][name], b["masks"][name]), name
+    assert len(ga) == len(gb) == 7
+    for x, y in zip(ga, gb):
+        assert torch.equal(x, y)
+
+
+def test_kernel_choice_is_validated(kernel, monkeypatch):
+    with pytest.raises(ValueError, match="auto.*cpp.*torch"):
+        kernel("fast")
+    monkeypatch.setattr(fz, "_kernel", "bogus")
+    with pytest.raises(ValueError, match="DCPI_PHOTOMETRIC_KERNEL"):
+        fz.get_kernel()
+
+
+def test_non_float32_or_torch_choice_takes_the_torch_formulation(kernel):
+    kernel("cpp")
+    assert fz.applies(torch.zeros(1, 3, 4, 4))
+    assert not fz.applies(torch.zeros(1, 3, 4, 4, dtype=torch.float64))
+    kernel("torch")
+    assert not fz.applies(torch.zeros(1, 3, 4, 4))
+
+
+def test_a_failed_build_falls_back_with_a_warning_or_raises_when_asked(kernel, monkeypatch):
+    monkeypatch.setattr(fz, "_ext", False)
+    monkeypatch.setattr(fz, "_error", "OSError: no compiler")
+    monkeypatch.setattr(fz._load, "warned", False, raising=False)
+    kernel("auto")
+    x, y, _ = _pair(0, 1, 8, 10)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        assert not fz.applies(x)
+        out = ph.photometric_error(x, y)  # the torch formulation
+    assert any("photometric.cpp" in str(m.message) and "no compiler" in str(m.message) for m in w)
+    assert out.shape == (1, 1, 8, 10)
+    with pytest.raises(RuntimeError, match="photometric.cpp.*no compiler"):
+        kernel("cpp")
