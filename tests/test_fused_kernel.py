@@ -88,9 +88,8 @@ def test_fused_kernel_is_not_a_copy_of_its_input():
 @pytest.mark.parametrize("case", ["full", "full_variants"])
 def test_objective_with_the_fused_kernel_equals_the_torch_formulation(kernel, case):
     """Every loss term, mask and input gradient of ``dcpi_objective`` on the loss-equality batch."""
-    from tests.test_loss_equality import CASES, make_inputs
-
     from dcpi.losses import LossConfig, dcpi_objective
+    from tests.test_loss_equality import CASES, make_inputs
 
     inp = make_inputs()
     spec = CASES[case]
