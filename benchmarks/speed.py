@@ -43,6 +43,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from dcpi.losses import _fused_cpu as fused
 from dcpi.models import PoseNet, create_depth_net, create_flow_net, list_depth_nets
 from dcpi.models.compile import compile_losses
 from dcpi.module import DCPIDepth
@@ -334,10 +335,16 @@ def main(argv=None) -> int:
     ap.add_argument("--predict", type=Path, default=None, metavar="DIR",
                     help="also time predict on this folder of images (frames/s, eager and ONNX Runtime)")
     ap.add_argument("--predict-batch", type=int, default=8)
+    ap.add_argument("--kernel", choices=list(fused.KERNELS), default=None,
+                    help="the per-pair photometric kernel (dcpi.losses._fused_cpu.set_kernel; default: "
+                         "DCPI_PHOTOMETRIC_KERNEL or auto)")
     ap.add_argument("--goal", type=float, default=1.10, help="the PCG / networks-only ratio to test (issue 17: 1.10)")
     args = ap.parse_args(argv)
     if args.compile_losses:
         compile_losses()
+    if args.kernel:
+        fused.set_kernel(args.kernel)
+    kernel = "fused C++" if fused.applies(torch.zeros(1, 3, 2, 2)) else "torch formulation"
     if args.threads:
         torch.set_num_threads(args.threads)
     global CLOCK
@@ -346,7 +353,7 @@ def main(argv=None) -> int:
     B = args.batch
     head = (f"device cpu, threads {torch.get_num_threads()}, batch {B}, sizes "
             f"{', '.join(f'{h}x{w}' for h, w in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
-            f"medians of {args.clock} time, torch {torch.__version__}"
+            f"medians of {args.clock} time, torch {torch.__version__}, photometric kernel: {kernel}"
             + (", compiled photometric kernel" if args.compile_losses else ""))
     print(head, flush=True)
     rows, inf_rows = [], []
@@ -382,7 +389,8 @@ def main(argv=None) -> int:
               "| backbone | size | step | PCG / networks-only, median of per-round ratios | 95% interval | goal |",
               "|---|---|---|---|---|---|"]
     for name, size, t in rows:
-        for key, label in (("pcg", "PCG, eager loss"), ("pcg_compiled", "PCG, compiled loss kernel")):
+        for key, label in (("pcg", "PCG, eager loss"), ("pcg_compiled", "PCG, compiled loss kernel"),
+                           ("pcg_ref", f"PCG, loss code of {args.ref}")):
             if key in t["rounds"]:
                 med, lo, hi = paired_ratio(t["rounds"][key], t["rounds"]["nets"])
                 lines.append(f"| {name} | {size} | {label} | {med:.3f} | [{lo:.3f}, {hi:.3f}] | "
