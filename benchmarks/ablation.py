@@ -467,13 +467,15 @@ def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
     """Everything a Stage B row depends on (its record's key is a hash of this; ``b_anneal`` enters
     only when set). Stage B runs exactly ``b_steps`` steps over the data's own epochs, so the epoch
     count follows from the data and the batch, which Stage A's key covers."""
+    pcg_only = not any(ROWS[row].values())
+    # the PCG-only baseline runs without a prior whatever --prior says (run_row), so its key keeps
+    # the default's value: one record serves the DIS and the oracle tables
     cfg = {"stage_a": a_key, "row": row, "switches": ROWS[row], "steps": args.b_steps, "batch_size": args.batch_size,
            "lr": _b_lr(args), "seed": seed, "overrides": _parse_set(args.set),
-           "height": args.height, "width": args.width, "clip": args.clip, "prior": args.prior}
+           "height": args.height, "width": args.width, "clip": args.clip, "prior": "dis" if pcg_only else args.prior}
     if getattr(args, "b_anneal", False):
         cfg["anneal"] = True
     cpg = _parse_set(getattr(args, "cpg_set", None) or [])
-    pcg_only = not any(ROWS[row].values())
     if cpg and not pcg_only:  # the PCG-only baseline is untouched: its record is reused
         cfg["cpg_overrides"] = cpg
     explicit = {*cfg["overrides"], *FAMILIES[family], *(cpg if not pcg_only else {}), *ROWS[row],
