@@ -43,7 +43,11 @@ def _model():
         from dcpi.optim import CPGSchedule
     except ImportError:  # the reference (c93a79c): flat arguments
         return DCPIDepth(**nets, cpg_warmup_epochs=0, dpc_start_epoch=0, log_images_every_n_steps=0)
-    return DCPIDepth(**nets, schedule=CPGSchedule(cpg_warmup_epochs=0, dpc_start_epoch=0))
+    from dcpi.losses import LossConfig
+
+    # the routing of c93a79c's defaults (today's defaults are the release's routing, issue #14)
+    loss = LossConfig(cgdc_grad=["depth", "pose"], dpc_grad=["depth", "pose"], bsca_grad=["depth", "pose", "flow"])
+    return DCPIDepth(**nets, loss=loss, schedule=CPGSchedule(cpg_warmup_epochs=0, dpc_start_epoch=0))
 
 
 def run(root: str | Path) -> dict[str, float]:

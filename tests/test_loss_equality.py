@@ -39,15 +39,19 @@ B, H, W = 2, 96, 320
 N_SAMPLES = 256
 
 # cfg overrides per case (dcpi.losses.LossConfig fields) and objective keyword arguments
+#: the gradient routing of c93a79c's defaults, pinned: today's defaults are the release's routing
+#: (issue #14), which the "full_variants" case covers in part
+PAPER_ROUTING = dict(cgdc_grad=["depth", "pose"], dpc_grad=["depth", "pose"], bsca_grad=["depth", "pose", "flow"])
 CASES = {
     "pcg": dict(cfg={}, kw=dict(cpg_on=False, dpc_on=False)),
-    "full": dict(cfg={}, kw=dict(cpg_on=True, dpc_on=True)),
+    "full": dict(cfg=dict(PAPER_ROUTING), kw=dict(cpg_on=True, dpc_on=True)),
     "full_variants": dict(
         cfg=dict(photometric_mean="all", mask_out_of_bounds=True, derotation="subtract", triangulation="paper",
                  normal_weight=0.1, cgdc_grad=["depth", "pose_tz"], dpc_grad=["depth", "pose", "flow"],
                  bsca_grad=["flow"]),
         kw=dict(cpg_on=True, dpc_on=True), pseudo_depth=True),
-    "no_automask_cgdc_only": dict(cfg=dict(automask=False, dpc=False, bsca=False), kw=dict(cpg_on=True, dpc_on=False)),
+    "no_automask_cgdc_only": dict(cfg=dict(automask=False, dpc=False, bsca=False, **PAPER_ROUTING),
+                                  kw=dict(cpg_on=True, dpc_on=False)),
 }
 
 
@@ -157,7 +161,7 @@ def run_networks() -> dict:
     flow = nets["flow"](frames[:, 0], frames[:, 2])
     net_sum = [float(d.detach().double().sum()) for d in disps.values()] + \
         [float(T.detach().double().sum()) for T in poses.values()] + [float(flow.detach().double().abs().sum())]
-    out = dcpi_objective(frames, inp["frame_ids"], disps, poses, inp["K"], LossConfig(), flow=flow, cpg_on=True,
+    out = dcpi_objective(frames, inp["frame_ids"], disps, poses, inp["K"], LossConfig(**PAPER_ROUTING), flow=flow, cpg_on=True,
                          dpc_on=True)
     out["loss"].backward()
     grads = {f"{k}.{p}": float(t.grad.double().norm()) for k, n in nets.items()

@@ -50,15 +50,15 @@ def test_cpg_losses_need_a_flow_net():
     DCPIDepth(create_depth_net("resnet18"), PoseNet(), None, loss=LossConfig(cgdc=False, dpc=False, bsca=False))
 
 
-def _optimise(term: str | None, steps: int = 8) -> tuple[dict, dict]:
+def _optimise(term: str | None, steps: int = 8, **loss) -> tuple[dict, dict]:
     """Terms (and ``loss``) before and after ``steps`` Adam steps on one term, or the whole
-    objective for None, from the same seeded module and batch."""
+    objective for None, from the same seeded module and batch (``loss``: LossConfig fields)."""
     torch.manual_seed(0)
     scene = make_scene(B=2, H=64, W=96, t=(0.05, 0.0, -0.5), rot=(0.0, 0.0, 0.0))
     batch = batch_from_scene(scene)
     # a freshly initialised DepthNet predicts a nearly flat depth, so |C^D| ~ 0 and every pixel
     # is a DPC outlier (>= 0.2); the mask is widened here so that L_d is measurable at step 0
-    m = make_module(loss=LossConfig(dpc_outlier=None))
+    m = make_module(loss=LossConfig(dpc_outlier=None, **loss))
     m.train()
     opt = torch.optim.Adam([p for p in m.parameters() if p.requires_grad], lr=3e-4)
 
@@ -80,8 +80,10 @@ def test_optimisation_steps_reduce_each_enabled_loss(term):
     """Each term's gradient descends it: 8 Adam steps on that term alone cut it by at least 10 %.
     (Jointly, on a fresh network, the raw L_d of a flat depth is ~570 and its 0.002 weight still
     dominates: the photometric term may then rise for a few steps, and which way it moves depends on
-    the CPU's rounding. The joint objective must fall; see the next test.)"""
-    first, last = _optimise(term)
+    the CPU's rounding. The joint objective must fall; see the next test.) L_b is descended
+    through depth and pose here (the paper's routing): with the default (the release's), it
+    updates only the FlowNet, whose few refiner weights move it too little in 8 steps."""
+    first, last = _optimise(term, **({"bsca_grad": ["depth", "pose", "flow"]} if term == "bsca" else {}))
     assert first[term] > 0, term
     assert last[term] < 0.9 * first[term], (term, first[term], last[term])
 
@@ -159,7 +161,7 @@ def test_settings_are_typed_dataclasses_stored_as_plain_dicts():
     # the default instances are not shared between modules
     a, b = make_module(), make_module()
     a.loss_cfg.cgdc_grad.append("flow")
-    assert b.loss_cfg.cgdc_grad == ["depth", "pose"] and LossConfig().cgdc_grad == ["depth", "pose"]
+    assert b.loss_cfg.cgdc_grad == ["depth", "pose_tz"] and LossConfig().cgdc_grad == ["depth", "pose_tz"]
 
 
 def test_flat_arguments_of_earlier_versions_go_to_their_dataclass():

@@ -217,6 +217,18 @@ def test_cpg_set_changes_the_cpg_rows_only(abl, monkeypatch):
         abl.main_staged(["--cpg-set", "cgdc_gard=[depth]"])
 
 
+def test_prior_changes_the_cpg_rows_keys_only(abl):
+    """--prior gt: the PCG-only baseline trains without a prior either way, so its key (and
+    record) is the DIS table's; every CPG row's key differs."""
+    args = type("A", (), dict(b_steps=200, batch_size=8, lr=3e-4, set=[], height=64, width=224, clip=1.0,
+                              prior="dis", b_lr=1e-4, b_anneal=True, cpg_set=[]))()
+    dis = {r: abl.config_key(abl.row_config(args, "pcg", r, 0, "k")) for r in abl.ROWS}
+    args.prior = "gt"
+    gt = {r: abl.config_key(abl.row_config(args, "pcg", r, 0, "k")) for r in abl.ROWS}
+    assert gt["baseline"] == dis["baseline"]
+    assert all(gt[r] != dis[r] for r in abl.ROWS if r != "baseline")
+
+
 def test_stage_b_lr_options_and_their_keys(abl):
     """--b-lr / --b-anneal: unset, a row's configuration (and so its record's key) is the plain one;
     set, they change the key and what the row's model is built with."""
@@ -503,12 +515,14 @@ def test_stage_a_diagnosis_control_is_exact_and_is_kept(abl, tiny_synthetic, tmp
 
 
 def test_a_changed_default_enters_the_keys_of_the_units_that_take_it(abl, monkeypatch):
-    """LEGACY_DEFAULTS is DCPIDepth's defaults as the records were made: today nothing differs, so
-    no key carries ``changed_defaults`` (the committed records stay valid). When a default has
-    changed (simulated by an older snapshot), the CPG rows that take it get it in their key, the
-    PCG-only units (Stage A, the baseline) do not for a CPG-only setting, and a unit that sets the
-    value itself (--set / --cpg-set) keeps its key."""
-    assert abl.DCPIDepth.setting_defaults().items() >= abl.LEGACY_DEFAULTS.items()
+    """LEGACY_DEFAULTS is DCPIDepth's defaults as the records were made. Today the gradient routing
+    differs (the release's since 2026-12-20): the CPG rows that take it get it in their key, so the
+    default table's CPG rows rerun; Stage A and the baseline keep theirs (the routing is CPG-only),
+    and so does a row that sets the routing itself (the release-routing records, --cpg-set). A
+    further change (simulated by an older snapshot) enters the same way."""
+    now = abl.DCPIDepth.setting_defaults()
+    routing = {"cgdc_grad": ["depth", "pose_tz"], "dpc_grad": ["depth", "pose_tz"], "bsca_grad": ["flow"]}
+    assert {k: v for k, v in now.items() if k in abl.LEGACY_DEFAULTS and abl.LEGACY_DEFAULTS[k] != v} == routing
     args = type("A", (), dict(a_steps=800, a_epochs=8, a_every=None, batch_size=4, lr=1e-4, set=[], height=None,
                               width=None, clip=None, pose_init_tz=None, texture_contrast=1.0, b_steps=200,
                               b_lr=1e-4, prior="dis", cpg_set=[], b_anneal=True))()
@@ -519,13 +533,17 @@ def test_a_changed_default_enters_the_keys_of_the_units_that_take_it(abl, monkey
         return a_cfg, {r: abl.row_config(args, "pcg", r, 0, "k") for r in ("baseline", "full")}
 
     a_cfg, rows = keys()
-    assert "changed_defaults" not in a_cfg and all("changed_defaults" not in c for c in rows.values())
-    legacy = dict(abl.LEGACY_DEFAULTS, cgdc_grad=["depth"], smoothness_weight=1e-4)
+    assert "changed_defaults" not in a_cfg and "changed_defaults" not in rows["baseline"]
+    assert rows["full"]["changed_defaults"] == routing
+    args.cpg_set = [f"{k}={json.dumps(v)}" for k, v in routing.items()]  # as the release-routing records
+    assert "changed_defaults" not in keys()[1]["full"]
+    args.cpg_set = []
+    legacy = dict(abl.LEGACY_DEFAULTS, smoothness_weight=1e-4)
     monkeypatch.setattr(abl, "LEGACY_DEFAULTS", legacy)
     a_cfg, rows = keys()
-    assert a_cfg["changed_defaults"] == {"smoothness_weight": 1e-3}  # the PCG stream's; not cgdc_grad
+    assert a_cfg["changed_defaults"] == {"smoothness_weight": 1e-3}  # the PCG stream's; not the routing
     assert rows["baseline"]["changed_defaults"] == {"smoothness_weight": 1e-3}
-    assert rows["full"]["changed_defaults"] == {"smoothness_weight": 1e-3, "cgdc_grad": ["depth", "pose"]}
-    args.set, args.cpg_set = ["smoothness_weight=1e-3"], ['cgdc_grad=["depth","pose"]']
+    assert rows["full"]["changed_defaults"] == {"smoothness_weight": 1e-3, **routing}
+    args.set, args.cpg_set = ["smoothness_weight=1e-3"], [f"{k}={json.dumps(v)}" for k, v in routing.items()]
     a_cfg, rows = keys()
     assert "changed_defaults" not in a_cfg and all("changed_defaults" not in c for c in rows.values())

@@ -15,8 +15,10 @@ Total: ``L_pcg + lambda (L_c + w_d L_d + w_b L_b) + w_n L_n``.
 Gradient routing (which of depth, pose, flow each CPG loss may update) is explicit in
 ``LossConfig``: each ``*_grad`` list names the inputs a loss may update. ``"pose"`` routes the
 full 6-DoF ``T``; ``"pose_tz"`` only its forward translation ``t_z`` (the official release's L_c:
-rotation and ``t_x, t_y`` get no gradient). The defaults: the FlowNet is updated only by L_b
-(F^O is detached in L_c and L_d, as the paper says), F^Rot is detached in L_d. ``docs/fidelity.md``
+rotation and ``t_x, t_y`` get no gradient). The defaults, measured (``docs/fidelity.md``,
+section 11): L_c and L_d reach the pose through ``t_z`` only and L_b trains only the FlowNet (the
+release's routing); the FlowNet is updated only by L_b (F^O is detached in L_c and L_d, as the
+paper says; the release does not detach it); F^Rot is detached in L_d. ``docs/fidelity.md``
 records paper vs release vs ours for each.
 """
 from __future__ import annotations
@@ -79,8 +81,10 @@ class LossConfig:
         normal_weight: weight of the SC-DepthV3-style normal loss on a pseudo depth (0: off; the
             release's KITTI script: 0.01).
         cgdc_grad, dpc_grad, bsca_grad: what each loss may update, a subset of ``depth``,
-            ``pose`` (the full T), ``pose_tz`` (its t_z only, the release's L_c) and ``flow``
-            (the release's L_b is ``[flow]``).
+            ``pose`` (the full T), ``pose_tz`` (its t_z only, the release's L_c) and ``flow``.
+            Defaults: the release's ``[depth, pose_tz]``, ``[depth, pose_tz]``, ``[flow]``; the
+            paper's reading (both streams updated by every loss) is ``[depth, pose]``,
+            ``[depth, pose]``, ``[depth, pose, flow]``.
     """
 
     ssim_alpha: float = 0.85
@@ -103,9 +107,10 @@ class LossConfig:
     derotation: Literal["subtract", "homography"] = "homography"  # exact, or eq. (9) as printed
     min_parallax: float = 0.1
     normal_weight: float = 0.0
-    cgdc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose"])
-    dpc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose"])
-    bsca_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose", "flow"])
+    # the release's routing (measured the better on the full image, docs/fidelity.md section 11)
+    cgdc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose_tz"])
+    dpc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose_tz"])
+    bsca_grad: list[GradTarget] = field(default_factory=lambda: ["flow"])
 
     def __post_init__(self) -> None:
         check_field_types(self)
