@@ -236,7 +236,9 @@ def test_stage_b_lr_options_and_their_keys(abl):
                               height=96, width=320, clip=1.0, prior="dis", b_lr=None, b_anneal=False))()
     plain = {"stage_a": "k", "row": "full", "switches": abl.ROWS["full"], "steps": 200, "batch_size": 8,
               "lr": 3e-4, "seed": 0, "overrides": {"lr_cycle_epochs": 53}, "height": 96, "width": 320, "clip": 1.0,
-              "prior": "dis"}
+              "prior": "dis",  # and the routing default changed on 2026-12-20 (LEGACY_DEFAULTS):
+              "changed_defaults": {"cgdc_grad": ["depth", "pose_tz"], "dpc_grad": ["depth", "pose_tz"],
+                                   "bsca_grad": ["flow"]}}
     cfg = abl.row_config(args, "pcg", "full", 0, "k")
     assert abl.config_key(cfg) == abl.config_key(plain)
     assert abl._b_overrides(cfg, 6) == {"lr": 3e-4, "cpg_warmup_epochs": 0, "dpc_start_epoch": 0}
