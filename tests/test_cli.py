@@ -1,6 +1,7 @@
 """The user-facing surface: cli.py fit/validate/test/predict/export, in-process, on a tiny
 synthetic set."""
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -53,7 +54,8 @@ def trained(tiny_root, tmp_path_factory):
     run = logdir / "synthetic" / "version_0"
     # re-running into the same log directory must not fail on the saved config
     assert cli.main(["fit", *args]) == 0
-    return tiny_root, logdir, run
+    yield tiny_root, logdir, run
+    shutil.rmtree(logdir, ignore_errors=True)  # checkpoints of 322 MB: free the disk after the module
 
 
 def test_reload_from_saved_config_and_checkpoint(trained, tmp_path, capsys):

@@ -6,6 +6,7 @@ import errno
 import hashlib
 import json
 import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -38,7 +39,8 @@ def run(tiny_root, tmp_path_factory):
                      "--test_after_fit", "false"]) == 0
     r = logs / "synthetic" / "version_0"
     best = next(p for p in (r / "checkpoints").glob("*.ckpt") if p.name != "last.ckpt")
-    return {"dir": r, "cfg": str(r / "config.yaml"), "last": str(r / "checkpoints" / "last.ckpt"), "best": str(best)}
+    yield {"dir": r, "cfg": str(r / "config.yaml"), "last": str(r / "checkpoints" / "last.ckpt"), "best": str(best)}
+    shutil.rmtree(logs, ignore_errors=True)  # checkpoints of 322 MB: free the disk after the module
 
 
 def one_error_line(capsys) -> str:

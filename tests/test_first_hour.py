@@ -9,6 +9,7 @@ import os
 import queue
 import re
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -59,7 +60,8 @@ def job(tmp_path_factory):
         rc = bench.main(["--workdir", str(d), "--", *SMALL_DATA, *SMALL_BUDGET])
     out, err = (d / "stdout.txt").read_text(), (d / "stderr.txt").read_text()
     assert rc == 0, out[-3000:] + err[-3000:]
-    return {"dir": d, "out": out, "err": err, "report": report.getvalue(), "run": d / "logs" / "synthetic" / "version_0"}
+    yield {"dir": d, "out": out, "err": err, "report": report.getvalue(), "run": d / "logs" / "synthetic" / "version_0"}
+    shutil.rmtree(d.parent, ignore_errors=True)  # two checkpoints of 322 MB: free the disk after the module
 
 
 # ------------------------------------------------------------------ 1. the main job, reduced

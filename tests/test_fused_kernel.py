@@ -3,6 +3,7 @@ formulation's bits: forward and gradient of the per-pair error, and every loss v
 of the whole objective; plus the kernel choice and its fallback."""
 from __future__ import annotations
 
+import os
 import shutil
 import warnings
 
@@ -135,7 +136,7 @@ def test_non_float32_or_torch_choice_takes_the_torch_formulation(kernel):
 def test_a_failed_build_falls_back_with_a_warning_or_raises_when_asked(kernel, monkeypatch):
     monkeypatch.setattr(fz, "_ext", False)
     monkeypatch.setattr(fz, "_error", "OSError: no compiler")
-    monkeypatch.setattr(fz._load, "warned", False, raising=False)
+    monkeypatch.setattr(fz, "_warned", False)
     kernel("auto")
     x, y, _ = _pair(0, 1, 8, 10)
     with warnings.catch_warnings(record=True) as w:
@@ -144,5 +145,20 @@ def test_a_failed_build_falls_back_with_a_warning_or_raises_when_asked(kernel, m
         out = ph.photometric_error(x, y)  # the torch formulation
     assert any("photometric.cpp" in str(m.message) and "no compiler" in str(m.message) for m in w)
     assert out.shape == (1, 1, 8, 10)
+    with warnings.catch_warnings(record=True) as w:  # said once per process, not at every call
+        warnings.simplefilter("always")
+        assert not fz.applies(x)
+    assert not w
     with pytest.raises(RuntimeError, match="photometric.cpp.*no compiler"):
         kernel("cpp")
+
+
+def test_the_ninja_package_binary_is_put_on_path(monkeypatch):
+    """A venv's python run by its full path (venv not activated) has no ninja on PATH; the loader
+    adds the ninja package's BIN_DIR, once, before building."""
+    ninja = pytest.importorskip("ninja")
+    monkeypatch.setenv("PATH", "/usr/bin")
+    fz._ninja_on_path()
+    assert os.environ["PATH"].split(os.pathsep) == [ninja.BIN_DIR, "/usr/bin"]
+    fz._ninja_on_path()
+    assert os.environ["PATH"].split(os.pathsep) == [ninja.BIN_DIR, "/usr/bin"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import warnings
 import zlib
 from pathlib import Path
@@ -62,7 +63,9 @@ def _reference(name: str) -> dict[str, torch.Tensor]:
 
 @pytest.fixture(scope="module")
 def release_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("releases")
+    d = tmp_path_factory.mktemp("releases")
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
 
 
 # ----------------------------------------------------------------------------- reference agreement
@@ -234,7 +237,9 @@ def _resnet_release(tmp_path: Path, height: int = 64, width: int = 128) -> tuple
 
 @pytest.fixture(scope="module")
 def resnet_release(tmp_path_factory):
-    return _resnet_release(tmp_path_factory.mktemp("r18rel"))
+    d = tmp_path_factory.mktemp("r18rel")
+    yield _resnet_release(d)
+    shutil.rmtree(d, ignore_errors=True)
 
 
 def _trained_like(net: torch.nn.Module) -> None:

@@ -16,6 +16,7 @@ epoch metrics.
 """
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -187,6 +188,15 @@ SWITCHES = {
     "all_off": ({"loss.cgdc": False, "loss.dpc": False, "loss.bsca": False}, "ddp"),
 }
 _DDP_RUNS: dict = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _free_ddp_runs():
+    """The cached DDP runs hold 411 MB of checkpoints each: delete them when the module ends."""
+    yield
+    for run in _DDP_RUNS.values():
+        shutil.rmtree(run["dir"], ignore_errors=True)
+    _DDP_RUNS.clear()
 
 
 def ddp_fit(name, tiny_root, probe, tmp_path_factory):

@@ -2,7 +2,7 @@
 
 It computes eq. (2)'s SSIM + L1 error and its gradient with the same float32 operations, in the
 same order, as the torch formulation in :mod:`dcpi.losses.photometric` (the same bits, tested in
-``tests/test_speed_opts.py``), in one pass for the forward and three for the backward instead of
+``tests/test_fused_kernel.py``), in one pass for the forward and three for the backward instead of
 some ninety memory-bound torch passes.
 
 It is built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ``ninja`` are
@@ -37,6 +37,7 @@ KERNELS = ("auto", "cpp", "torch")
 _kernel = os.environ.get("DCPI_PHOTOMETRIC_KERNEL", "auto")
 _ext = None  # the built module; False once a build has failed
 _error: str | None = None
+_warned = False  # the fallback warning is given once per process
 
 
 def _check(name: str) -> str:
@@ -71,12 +72,26 @@ def _cpu_tag() -> str:
     return hashlib.sha1(info.encode()).hexdigest()[:10]
 
 
+def _ninja_on_path() -> None:
+    """torch's builder runs ``ninja`` from PATH; the ``ninja`` package's binary is there only when
+    its environment is activated (a venv's python run by its full path is not), so add it."""
+    try:
+        import ninja
+    except ImportError:
+        return
+    bin_dir = getattr(ninja, "BIN_DIR", None)
+    path = os.environ.get("PATH", "")
+    if bin_dir and bin_dir not in path.split(os.pathsep):
+        os.environ["PATH"] = bin_dir + (os.pathsep + path if path else "")
+
+
 def _load(strict: bool = False):
-    global _ext, _error
+    global _ext, _error, _warned
     if _ext is None:
         try:
             from torch.utils.cpp_extension import load
 
+            _ninja_on_path()
             _ext = load(name=f"dcpi_photometric_{_cpu_tag()}", sources=[str(SOURCE)], extra_cflags=CFLAGS,
                         verbose=False)
         except Exception as e:  # no compiler, no ninja, a read-only cache: fall back, say why
@@ -86,8 +101,8 @@ def _load(strict: bool = False):
                "It needs a C++ compiler and ninja (pip install ninja).")
         if strict:
             raise RuntimeError(msg)
-        if not getattr(_load, "warned", False):
-            _load.warned = True
+        if not _warned:
+            _warned = True
             warnings.warn(msg + " Using the torch formulation (the same values, slower on the CPU).", stacklevel=3)
         return None
     return _ext
@@ -131,7 +146,8 @@ class _FusedPhotometricError(torch.autograd.Function):
 def photometric_error(x: Tensor, y: Tensor, yp: Tensor, mu_y: Tensor, mu2: Tensor, sigma_y: Tensor,
                       alpha: float, c1: float, c2: float) -> Tensor:
     """(B,1,H,W) error of ``x`` against the target given by its statistics (call :func:`applies`
-    first); differentiable with respect to ``x``."""
+    first); differentiable with respect to ``x``. ``c1``, ``c2`` are SSIM's constants, passed by
+    :mod:`dcpi.losses.photometric`, which owns them (it imports this module, not the reverse)."""
     if x.requires_grad and torch.is_grad_enabled():
         return _FusedPhotometricError.apply(x, y, yp, mu_y, mu2, sigma_y, alpha, c1, c2)
     return _ext.forward(*(_c(t) for t in (x, y, yp, mu_y, mu2, sigma_y)), alpha, c1, c2)
