@@ -692,19 +692,21 @@ def _iv(iv: Interval | None) -> dict | None:
 
 def claims(rows: dict, seeds: list[int]) -> dict:
     """The paper's three Table V claims, each judged by paired 95 % intervals (lower Abs Rel,
-    SqRel, RMSE, RMSE log and higher delta1 are better)."""
+    SqRel, RMSE, RMSE log and higher delta1 are better). ``holds`` is None (not False) where the
+    table lacks the rows that a claim needs (e.g. a table of baseline and full only)."""
     out: dict = {}
     per_metric = {m: _diff(rows, "full", "baseline", "all", m, seeds) for m in METRICS}
     better = {m: iv is not None and (iv.hi < 0 if m != "a1" else iv.lo > 0) for m, iv in per_metric.items()}
-    out["full_beats_baseline_on_every_metric"] = {"holds": all(better.values()) and bool(better),
+    holds1 = None if any(iv is None for iv in per_metric.values()) else all(better.values())
+    out["full_beats_baseline_on_every_metric"] = {"holds": holds1,
                                                   "intervals": {m: _iv(v) for m, v in per_metric.items()}}
     cg = _diff(rows, "+CGDC", "+DPC", "all", "abs_rel", seeds)  # negative: CGDC's gain is the larger
-    out["cgdc_largest_single_gain"] = {"holds": cg is not None and cg.hi < 0, "cgdc_minus_dpc": _iv(cg),
+    out["cgdc_largest_single_gain"] = {"holds": None if cg is None else bool(cg.hi < 0), "cgdc_minus_dpc": _iv(cg),
                                        "cgdc_vs_baseline": _iv(_diff(rows, "+CGDC", "baseline", "all", "abs_rel", seeds)),
                                        "dpc_vs_baseline": _iv(_diff(rows, "+DPC", "baseline", "all", "abs_rel", seeds))}
     dyn = _diff(rows, "no BSCA", "full", "dynamic", "abs_rel", seeds)
     sta = _diff(rows, "no BSCA", "full", "static", "abs_rel", seeds)
-    holds = dyn is not None and sta is not None and dyn.lo > 0 and dyn.mean > sta.mean
+    holds = None if dyn is None or sta is None else bool(dyn.lo > 0 and dyn.mean > sta.mean)
     out["removing_bsca_hurts_dynamic_most"] = {"holds": holds, "dynamic": _iv(dyn), "static": _iv(sta)}
     return out
 
