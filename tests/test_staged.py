@@ -551,13 +551,13 @@ def test_a_changed_default_enters_the_keys_of_the_units_that_take_it(abl, monkey
     assert "changed_defaults" not in a_cfg and all("changed_defaults" not in c for c in rows.values())
 
 
-def _rows(shift: dict, n: int = 40) -> dict:
+def _rows(shift: dict, metrics: list[str], n: int = 40) -> dict:
     """Per-image scores of constructed rows: each row is the baseline moved by ``shift[row][region]``
     (Abs Rel, Sq Rel, RMSE, RMSE log lower, delta1 higher by the same amount), with per-image noise."""
     import numpy as np
 
     g = np.random.default_rng(0)
-    base = {r: {m: 0.2 + 0.02 * g.standard_normal(n) for m in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")}
+    base = {r: {m: 0.2 + 0.02 * g.standard_normal(n) for m in metrics}
             for r in ("all", "static", "dynamic")}
     rows = {}
     for row, by_region in {"baseline": {}, **shift}.items():
@@ -572,7 +572,7 @@ def test_claims_hold_fail_and_say_not_run(abl):
     not, and is None where the table lacks the rows it needs."""
     good = {"full": {"all": 0.05, "static": 0.05, "dynamic": 0.05}, "+CGDC": {"all": 0.04}, "+DPC": {"all": 0.01},
             "no BSCA": {"all": 0.01, "static": 0.049, "dynamic": 0.0}}
-    c = abl.claims(_rows(good), [0])
+    c = abl.claims(_rows(good, abl.METRICS), [0])
     assert c["full_beats_baseline_on_every_metric"]["holds"] is True
     assert c["cgdc_largest_single_gain"]["holds"] is True
     assert c["cgdc_largest_single_gain"]["cgdc_minus_dpc"]["mean"] == pytest.approx(0.01 - 0.04, abs=2e-3)
@@ -580,12 +580,12 @@ def test_claims_hold_fail_and_say_not_run(abl):
     bad = {**good, "full": {"all": -0.01, "static": 0.05, "dynamic": 0.05},  # full worse on the full image
            "+CGDC": {"all": 0.0},  # no gain: +DPC's is the larger
            "no BSCA": {"all": 0.0, "static": 0.0, "dynamic": 0.05}}  # as full on dynamic, worse on static
-    c = abl.claims(_rows(bad), [0])
+    c = abl.claims(_rows(bad, abl.METRICS), [0])
     assert c["full_beats_baseline_on_every_metric"]["holds"] is False
     assert c["cgdc_largest_single_gain"]["holds"] is False
     assert c["removing_bsca_hurts_dynamic_most"]["holds"] is False
     only = {"full": good["full"]}  # a table of baseline and full only
-    c = abl.claims(_rows(only), [0])
+    c = abl.claims(_rows(only, abl.METRICS), [0])
     assert c["full_beats_baseline_on_every_metric"]["holds"] is True
     assert c["cgdc_largest_single_gain"]["holds"] is None
     assert c["removing_bsca_hurts_dynamic_most"]["holds"] is None
