@@ -15,7 +15,10 @@ step budget; only the switches differ:
 Each row is evaluated on the synthetic test scenes (never seen in training) for the full image,
 static and dynamic regions (median scaling, sky excluded), and a markdown table is printed and
 written to ``--out``. Each row also records its loss schedule: per epoch, whether the CPG losses
-and DPC were on and the epoch means of the loss terms and valid-mask fractions.
+and DPC were on and the epoch means of the loss terms and valid-mask fractions. Each finished row
+is written at once to ``--results-dir`` (default ``<--out's stem>_rows/``) under a key of its whole
+configuration (today's ``DCPIDepth`` defaults included), and a rerun skips it; ``--budget-minutes``
+stops between rows (the table is written once every row has finished).
 
 ``--diagnose`` reports the quality of the CPG stream's inputs on the validation scenes: depth
 triangulated from a flow (the DIS prior, and the GT flow as a control) and the GT pose, against
@@ -1002,6 +1005,16 @@ def _merge_earlier_families(report: dict, out: Path) -> None:
         report["complete"] = bool(report["complete"]) and all(report["families"][n]["complete"] for n in kept)
 
 
+def scratch_row_config(args, row: str, overrides: dict, data_fp: str) -> dict:
+    """Everything a from-scratch row depends on (its record's key is a hash of this): the row's
+    switches, the budget, the prior, ``--set`` and the data, and every ``DCPIDepth`` setting's
+    current default, so that a record made before a default changed is not taken for a finished
+    row of today's defaults."""
+    return {"protocol": "scratch", "row": row, "switches": ROWS[row], "seed": args.seed, "steps": args.steps,
+            "epochs": args.epochs, "batch_size": args.batch_size, "prior": args.prior, "overrides": overrides,
+            "data": data_fp, "defaults": DCPIDepth.setting_defaults()}
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = argparse.ArgumentParser(add_help=False)
@@ -1025,7 +1038,14 @@ def main(argv=None) -> int:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="DCPIDepth arguments for every row, e.g. derotation=homography")
     ap.add_argument("--out", default="benchmarks/results/ablation.md")
+    ap.add_argument("--results-dir", default=None,
+                    help="one JSON per finished row, skipped by a rerun of the same configuration "
+                         "(default: beside --out, <its stem>_rows/)")
+    ap.add_argument("--budget-minutes", type=float, default=None,
+                    help="stop cleanly between rows once this wall time is spent (a rerun goes on)")
     args = ap.parse_args(argv)
+    if args.results_dir is None:
+        args.results_dir = str(Path(args.out).with_name(Path(args.out).stem + "_rows"))
     overrides = _parse_set(args.set)
     torch.set_num_threads(max(1, torch.get_num_threads()))
     dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=args.workers)
@@ -1039,20 +1059,38 @@ def main(argv=None) -> int:
                          f"training split of {args.data_root} has {available} batches of {args.batch_size}; "
                          f"raise --epochs to at least {_epochs_for(args.steps, available)}")
     results, timings, schedules = {}, {}, {}
+    budget, data_fp, kept = Budget(args.budget_minutes), _data_fingerprint(args.data_root), []
     for row in args.rows:
-        t0 = time.perf_counter()
-        model = build(ROWS[row], args.seed, overrides, args.prior)
-        log = ScheduleLog()
-        callbacks = [log, OracleFeed()] if args.prior == "gt" else [log]
-        trainer = L.Trainer(accelerator="cpu", devices=1, max_epochs=args.epochs, limit_train_batches=per_epoch,
-                            limit_val_batches=0, logger=False, enable_checkpointing=False, callbacks=callbacks,
-                            enable_progress_bar=False, enable_model_summary=False, deterministic=False)
-        trainer.fit(model, datamodule=dm)
-        results[row] = evaluate(model, dm)
-        timings[row] = time.perf_counter() - t0
-        schedules[row] = log.epochs
+        cfg = scratch_row_config(args, row, overrides, data_fp)
+        path = Path(args.results_dir) / f"{row.replace(' ', '_')}-seed{args.seed}.json"
+        rec = _load_done(path, config_key(cfg))
+        if rec is not None:
+            kept.append(row)
+            print(f"[{row}] kept from {path} ({rec['wall_s']:.0f}s when it ran)", flush=True)
+        elif budget.exhausted():
+            print(f"[{row}] not run: --budget-minutes {args.budget_minutes:g} spent; rerun to go on", flush=True)
+            continue
+        else:
+            t0 = time.perf_counter()
+            model = build(ROWS[row], args.seed, overrides, args.prior)
+            log = ScheduleLog()
+            callbacks = [log, OracleFeed()] if args.prior == "gt" else [log]
+            trainer = L.Trainer(accelerator="cpu", devices=1, max_epochs=args.epochs, limit_train_batches=per_epoch,
+                                limit_val_batches=0, logger=False, enable_checkpointing=False, callbacks=callbacks,
+                                enable_progress_bar=False, enable_model_summary=False, deterministic=False)
+            trainer.fit(model, datamodule=dm)
+            rec = {"key": config_key(cfg), "config": cfg, **evaluate(model, dm, per_image=True), "schedule": log.epochs,
+                   "wall_s": time.perf_counter() - t0}
+            _write_json(path, rec)  # at once: an interrupted run keeps its finished rows
+        results[row] = {"regions": rec["regions"]}
+        timings[row] = rec["wall_s"]
+        schedules[row] = rec["schedule"]
         a = results[row]["regions"]["all"]
         print(f"[{row}] {timings[row]:.0f}s  abs_rel {a['abs_rel']:.4f}", flush=True)
+    missing = [r for r in args.rows if r not in results]
+    if missing:  # the budget stopped the run: no partial table under --out
+        print(f"not finished: {', '.join(missing)}; the finished rows are in {args.results_dir}", flush=True)
+        return 0
     prior = "GT flow as the prior (oracle)" if args.prior == "gt" else "DIS prior + refiner"
     md = (f"Synthetic ablation (Table V style): ResNet18 + PoseNet from scratch, {prior}, "
           f"{per_epoch * args.epochs} steps x batch {args.batch_size}, {args.epochs} epochs "
@@ -1064,12 +1102,14 @@ def main(argv=None) -> int:
             f"- {k}: {v:.4f}" for k, v in diag.items()) + "\n"
     for row, epochs in schedules.items():
         md += f"\nLoss schedule, {row} (epoch means of the training losses):\n\n" + schedule_table(epochs)
-    md += "\nWall time per row (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + "\n"
+    md += "\nWall time per row (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + (
+        f" (kept from earlier runs: {', '.join(kept)})" if kept else "") + "\n"
     print(md)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(md)
     (out.with_suffix(".json")).write_text(json.dumps({"results": results, "timings": timings, "schedules": schedules,
+                                                     "kept_from_earlier_runs": kept,
                                                      "diagnostics": diag if args.diagnose else None, "args": vars(args)},
                                                      indent=1, default=float))
     return 0

@@ -213,15 +213,20 @@ def reference_loss_code(commit: str):
 
 
 def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: bool = False,
-                  ref: str | None = None) -> dict:
+                  ref: str | None = None, full: bool = True) -> dict:
+    """Median seconds of each step kind over ``iters`` interleaved rounds, and every round's times
+    (``rounds``). ``full=False`` times only the goal's steps (``pcg``, ``nets`` and the optional
+    ``pcg_compiled`` / ``pcg_ref``): shorter rounds, so more of them in the same time; the full-step
+    kinds are then NaN."""
     batch = make_batch(B, H, W)
     model = build_model(backbone)
     flow_net = model.flow_net
-    with torch.no_grad():
-        cached = _Cached(flow_net(batch["frames"][:, 0], batch["frames"][:, 2]))
-    fns = {"pcg": step_fn(model, batch, False, flow_net), "nets": networks_only_fn(model, batch),
-           "full": step_fn(model, batch, True, flow_net), "noflow": step_fn(model, batch, True, cached),
-           "nets_flow": networks_only_fn(model, batch, with_flow=True)}
+    fns = {"pcg": step_fn(model, batch, False, flow_net), "nets": networks_only_fn(model, batch)}
+    if full:
+        with torch.no_grad():
+            cached = _Cached(flow_net(batch["frames"][:, 0], batch["frames"][:, 2]))
+        fns.update({"full": step_fn(model, batch, True, flow_net), "noflow": step_fn(model, batch, True, cached),
+                    "nets_flow": networks_only_fn(model, batch, with_flow=True)})
     if compiled:
         fns["pcg_compiled"] = step_fn(model, batch, False, flow_net, compiled_losses=True)
     if ref:
@@ -234,6 +239,8 @@ def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: b
         fns["pcg_ref"] = run_ref
     rounds: dict = {}
     t = _interleaved(fns, iters, rounds=rounds)
+    for key in ("full", "noflow", "nets_flow"):
+        t.setdefault(key, float("nan"))
     t["rounds"] = rounds
     model.flow_net = flow_net
     return t
@@ -339,6 +346,9 @@ def main(argv=None) -> int:
                     help="the per-pair photometric kernel (dcpi.losses._fused_cpu.set_kernel; default: "
                          "DCPI_PHOTOMETRIC_KERNEL or auto)")
     ap.add_argument("--goal", type=float, default=1.10, help="the PCG / networks-only ratio to test (issue 17: 1.10)")
+    ap.add_argument("--pcg-only", action="store_true",
+                    help="time only the goal's steps (PCG and networks-only, with --ref / --compiled): rounds of a "
+                         "third of the time, for more --iters on a noisy machine; the full-step columns are n/a")
     args = ap.parse_args(argv)
     if args.compile_losses:
         compile_losses()
@@ -354,18 +364,20 @@ def main(argv=None) -> int:
     head = (f"device cpu, threads {torch.get_num_threads()}, batch {B}, sizes "
             f"{', '.join(f'{h}x{w}' for h, w in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
             f"medians of {args.clock} time, torch {torch.__version__}, photometric kernel: {kernel}"
+            + (", PCG and networks-only steps only" if args.pcg_only else "")
             + (", compiled photometric kernel" if args.compile_losses else ""))
     print(head, flush=True)
     rows, inf_rows = [], []
     for name in args.backbones:
         for H, W in sizes:
             try:
-                t = time_training(name, B, H, W, args.iters, compiled=args.compiled, ref=args.ref)
+                t = time_training(name, B, H, W, args.iters, compiled=args.compiled, ref=args.ref,
+                                  full=not args.pcg_only)
             except Exception as e:  # no C++ compiler for inductor, say: report, time the rest
                 if not args.compiled:
                     raise
                 print(f"[{name} {H}x{W}] compiled loss kernel: {type(e).__name__}: {e}", flush=True)
-                t = time_training(name, B, H, W, args.iters, ref=args.ref)
+                t = time_training(name, B, H, W, args.iters, ref=args.ref, full=not args.pcg_only)
             rows.append((name, f"{H}x{W}", t))
             print(f"[{name} {H}x{W}] pcg {t['pcg']*1e3:.0f} ms, networks-only {t['nets']*1e3:.0f} ms "
                   f"(PCG / networks {t['pcg']/t['nets']:.3f}); full {t['full']*1e3:.0f} ms, full w/o flow net "

@@ -2,11 +2,14 @@
 
 * ``tiny_synthetic``: one session-scoped tiny synthetic set (1+1+1 scenes of 5 frames at
   64x128, generator seed 0), generated once per test run. Tests that modify a set copy it first.
+* ``module_tmp``: ``mktemp`` for a module's large outputs; what it made is deleted when the
+  module ends.
 * ``synthetic_cli_args``: the command-line arguments that point ``configs/synthetic.yaml`` at a
   set and a log folder with no workers and batch 2.
 """
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -41,6 +44,23 @@ def synthetic_cli_args(root: str | Path, logdir: str | Path, batch_size: int = 2
 def tiny_synthetic(tmp_path_factory) -> Path:
     """The session's tiny synthetic set (read-only: copy it before changing a file)."""
     return make_tiny_synthetic(tmp_path_factory.mktemp("tiny_synthetic") / "set")
+
+
+@pytest.fixture(scope="module")
+def module_tmp(tmp_path_factory):
+    """``module_tmp(name)``: a new folder (``tmp_path_factory.mktemp``) for a module-scoped
+    fixture's outputs, deleted with everything in it when the module ends. The trained fixtures
+    write checkpoints of 322-411 MB; kept until the session ended they filled the CI's disk
+    (9.5-14 GB), deleted per module the suite peaks at about 3.3 GB."""
+    made: list[Path] = []
+
+    def make(name: str) -> Path:
+        made.append(tmp_path_factory.mktemp(name))
+        return made[-1]
+
+    yield make
+    for d in made:
+        shutil.rmtree(d, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)

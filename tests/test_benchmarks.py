@@ -40,6 +40,7 @@ def test_ablation_script_end_to_end(tiny_set, tmp_path):
         for region in ("all", "static", "dynamic"):
             assert f"| {row} | {region} |" in md
     assert "overrides {'derotation': 'homography'}" in md
+    assert {p.name for p in (tmp_path / "abl_rows").iterdir()} == {"baseline-seed0.json", "full-seed0.json"}
     res = json.loads(out.with_suffix(".json").read_text())
     # the schedule: CPG off in epoch 0, on from epoch 1, DPC from the first epoch > 2/3 * 4 (the
     # release's rule: epoch 3); the baseline's CPG terms are exactly 0 throughout
@@ -79,6 +80,25 @@ def test_speed_script_end_to_end(capsys):
     assert len(cells) == 9 and all(c != "nan" for c in cells[1:]), row
     paired = [line for line in out.splitlines() if line.startswith("| lite-mono-tiny | 64x192 | PCG, eager loss |")]
     assert len(paired) == 1 and paired[0].rstrip(" |").rsplit("| ", 1)[1] in ("met", "not met", "undecided"), paired
+
+
+def test_speed_pcg_only_times_the_goals_steps_only(monkeypatch):
+    """--pcg-only builds and times only the PCG and networks-only steps (the full-step kinds are
+    NaN, not measured), and still gives the goal's paired ratio."""
+    speed = _load("speed")
+    timed = []
+
+    def interleaved(fns, iters, rounds=None, **kw):  # the kinds that would be timed; 1 s each
+        timed.append(sorted(fns))
+        rounds.update({k: [1.0] * iters for k in fns})
+        return {k: 1.0 for k in fns}
+
+    monkeypatch.setattr(speed, "_interleaved", interleaved)
+    t = speed.time_training("lite-mono-tiny", 1, 64, 192, 1, full=False)
+    assert timed == [["nets", "pcg"]] and sorted(t["rounds"]) == ["nets", "pcg"]
+    assert t["pcg"] == t["nets"] == 1.0 and all(t[k] != t[k] for k in ("full", "noflow", "nets_flow"))
+    speed.time_training("lite-mono-tiny", 1, 64, 192, 1)
+    assert timed[1] == ["full", "nets", "nets_flow", "noflow", "pcg"]
 
 
 def test_speed_paired_ratio_and_rotation():

@@ -1,7 +1,6 @@
 """The user-facing surface: cli.py fit/validate/test/predict/export, in-process, on a tiny
 synthetic set."""
 import json
-import shutil
 from pathlib import Path
 
 import cv2
@@ -45,17 +44,16 @@ def test_fit_validate_test_predict_fast_dev_run_every_backbone(backbone, tiny_ro
 
 
 @pytest.fixture(scope="module")
-def trained(tiny_root, tmp_path_factory):
-    """A real (2-step) fit that writes config.yaml and checkpoints."""
-    logdir = tmp_path_factory.mktemp("logs")
+def trained(tiny_root, module_tmp):
+    """A real (2-step) fit that writes config.yaml and checkpoints (deleted after the module)."""
+    logdir = module_tmp("logs")
     args = common(tiny_root, logdir) + ["--trainer.max_steps", "2", "--trainer.limit_val_batches", "1",
                                         "--trainer.logger.init_args.version", "0"]
     assert cli.main(["fit", *args]) == 0
     run = logdir / "synthetic" / "version_0"
     # re-running into the same log directory must not fail on the saved config
     assert cli.main(["fit", *args]) == 0
-    yield tiny_root, logdir, run
-    shutil.rmtree(logdir, ignore_errors=True)  # checkpoints of 322 MB: free the disk after the module
+    return tiny_root, logdir, run
 
 
 def test_reload_from_saved_config_and_checkpoint(trained, tmp_path, capsys):

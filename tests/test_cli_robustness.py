@@ -6,7 +6,6 @@ import errno
 import hashlib
 import json
 import re
-import shutil
 from pathlib import Path
 
 import cv2
@@ -31,16 +30,15 @@ def data_args(root):
 
 
 @pytest.fixture(scope="module")
-def run(tiny_root, tmp_path_factory):
-    """A 1-step fit: config.yaml, a weights-only best and a complete last.ckpt."""
-    logs = tmp_path_factory.mktemp("logs")
+def run(tiny_root, module_tmp):
+    """A 1-step fit: config.yaml, a weights-only best and a complete last.ckpt (deleted after the module)."""
+    logs = module_tmp("logs")
     assert cli.main(["fit", "--config", CONFIG, *data_args(tiny_root), "--trainer.max_steps", "1",
                      "--trainer.limit_val_batches", "1", "--trainer.logger.init_args.save_dir", str(logs),
                      "--test_after_fit", "false"]) == 0
     r = logs / "synthetic" / "version_0"
     best = next(p for p in (r / "checkpoints").glob("*.ckpt") if p.name != "last.ckpt")
-    yield {"dir": r, "cfg": str(r / "config.yaml"), "last": str(r / "checkpoints" / "last.ckpt"), "best": str(best)}
-    shutil.rmtree(logs, ignore_errors=True)  # checkpoints of 322 MB: free the disk after the module
+    return {"dir": r, "cfg": str(r / "config.yaml"), "last": str(r / "checkpoints" / "last.ckpt"), "best": str(best)}
 
 
 def one_error_line(capsys) -> str:

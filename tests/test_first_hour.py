@@ -9,7 +9,6 @@ import os
 import queue
 import re
 import shlex
-import shutil
 import signal
 import subprocess
 import sys
@@ -44,14 +43,14 @@ def run_cli(args, cwd, timeout=TIMEOUT, **kw):
 
 
 @pytest.fixture(scope="module")
-def job(tmp_path_factory):
+def job(module_tmp):
     """`python cli.py fit --config configs/synthetic.yaml` from a fresh folder, through
     benchmarks/main_job.py (output redirected: not a terminal), with the reduced budget given as
     command-line overrides."""
     import contextlib
     import io
 
-    d = tmp_path_factory.mktemp("first_hour") / "work"
+    d = module_tmp("first_hour") / "work"  # two checkpoints of 322 MB, deleted after the module
     spec = importlib.util.spec_from_file_location("bench_main_job", ROOT / "benchmarks" / "main_job.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
@@ -60,8 +59,7 @@ def job(tmp_path_factory):
         rc = bench.main(["--workdir", str(d), "--", *SMALL_DATA, *SMALL_BUDGET])
     out, err = (d / "stdout.txt").read_text(), (d / "stderr.txt").read_text()
     assert rc == 0, out[-3000:] + err[-3000:]
-    yield {"dir": d, "out": out, "err": err, "report": report.getvalue(), "run": d / "logs" / "synthetic" / "version_0"}
-    shutil.rmtree(d.parent, ignore_errors=True)  # two checkpoints of 322 MB: free the disk after the module
+    return {"dir": d, "out": out, "err": err, "report": report.getvalue(), "run": d / "logs" / "synthetic" / "version_0"}
 
 
 # ------------------------------------------------------------------ 1. the main job, reduced

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import warnings
 import zlib
 from pathlib import Path
@@ -62,10 +61,8 @@ def _reference(name: str) -> dict[str, torch.Tensor]:
 
 
 @pytest.fixture(scope="module")
-def release_dir(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("releases")
-    yield d
-    shutil.rmtree(d, ignore_errors=True)
+def release_dir(module_tmp) -> Path:
+    return module_tmp("releases")
 
 
 # ----------------------------------------------------------------------------- reference agreement
@@ -236,10 +233,8 @@ def _resnet_release(tmp_path: Path, height: int = 64, width: int = 128) -> tuple
 
 
 @pytest.fixture(scope="module")
-def resnet_release(tmp_path_factory):
-    d = tmp_path_factory.mktemp("r18rel")
-    yield _resnet_release(d)
-    shutil.rmtree(d, ignore_errors=True)
+def resnet_release(module_tmp):
+    return _resnet_release(module_tmp("r18rel"))
 
 
 def _trained_like(net: torch.nn.Module) -> None:

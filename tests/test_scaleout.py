@@ -16,7 +16,6 @@ epoch metrics.
 """
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -187,40 +186,36 @@ SWITCHES = {
     "bsca_off": ({"loss.bsca": False}, "ddp"),
     "all_off": ({"loss.cgdc": False, "loss.dpc": False, "loss.bsca": False}, "ddp"),
 }
-_DDP_RUNS: dict = {}
+@pytest.fixture(scope="module")
+def ddp_fit(tiny_root, probe, module_tmp):
+    """``ddp_fit(name)``: a 2-epoch, 2-process DDP fit (1 step of batch 1 per rank and epoch),
+    cached per switch set for the module (its 411 MB of checkpoints are deleted after it)."""
+    runs: dict = {}
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _free_ddp_runs():
-    """The cached DDP runs hold 411 MB of checkpoints each: delete them when the module ends."""
-    yield
-    for run in _DDP_RUNS.values():
-        shutil.rmtree(run["dir"], ignore_errors=True)
-    _DDP_RUNS.clear()
-
-
-def ddp_fit(name, tiny_root, probe, tmp_path_factory):
-    """A 2-epoch, 2-process DDP fit (1 step of batch 1 per rank and epoch), cached per switch set."""
-    if name not in _DDP_RUNS:
+    def fit(name):
+        if name in runs:
+            return runs[name]
         model, strategy = SWITCHES[name]
-        d = tmp_path_factory.mktemp(f"ddp_{name}")
+        d = module_tmp(f"ddp_{name}")
         args = ["fit", *base_args(tiny_root, d / "logs", d / "probe", batch=1), *DDP,
                 "--trainer.strategy", strategy, "--trainer.max_epochs", "2",
                 "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"]
         for k, v in model.items():
             args += [f"--model.init_args.{k}", json.dumps(v)]
         check(run_probe(probe, args))
-        _DDP_RUNS[name] = {"dir": d, "probe": d / "probe",
-                           "ckpt": d / "logs" / "synthetic" / "version_0" / "checkpoints" / "last.ckpt"}
-    return _DDP_RUNS[name]
+        runs[name] = {"dir": d, "probe": d / "probe",
+                      "ckpt": d / "logs" / "synthetic" / "version_0" / "checkpoints" / "last.ckpt"}
+        return runs[name]
+
+    return fit
 
 
 # ------------------------------------------------------------------------------------ 1. DDP
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(SWITCHES))
-def test_ddp_two_epochs_every_switch_combination(name, tiny_root, probe, tmp_path_factory):
+def test_ddp_two_epochs_every_switch_combination(name, ddp_fit):
     model, strategy = SWITCHES[name]
-    run = ddp_fit(name, tiny_root, probe, tmp_path_factory)
+    run = ddp_fit(name)
     r0, r1 = records(run["probe"], 0), records(run["probe"], 1)
     start = events(r0, "train_start")[0]
     assert start["world_size"] == 2 and start["strategy"] == "DDPStrategy"
@@ -272,11 +267,11 @@ def test_plain_ddp_with_bsca_in_warmup_reports_unused_parameters(tiny_root, prob
 
 
 @pytest.mark.slow
-def test_ddp_validation_metrics_equal_one_process(tiny_root, probe, tmp_path_factory, tmp_path, monkeypatch):
+def test_ddp_validation_metrics_equal_one_process(tiny_root, probe, ddp_fit, tmp_path, monkeypatch):
     """Validate one checkpoint (trained without warm-up, so CGDC, DPC and BSCA are all on at
     epoch 0) on the 4 validation samples: 2 processes x batch 1 (a subprocess), and in this
     process 1 x batch 1 and 1 x batch 2 (the same global batch per step as the 2-process run)."""
-    ckpt = ddp_fit("all_on_no_warmup", tiny_root, probe, tmp_path_factory)["ckpt"]
+    ckpt = ddp_fit("all_on_no_warmup")["ckpt"]
     monkeypatch.syspath_prepend(str(probe.parent))
     cli = _load_cli()
     got = {}

@@ -469,6 +469,38 @@ def test_scratch_protocol_refuses_an_epoch_longer_than_the_data(abl, tiny_synthe
     assert not (tmp_path / "t.md").exists()
 
 
+def test_scratch_protocol_writes_each_row_at_once_and_a_rerun_skips_it(abl, tiny_synthetic, tmp_path, monkeypatch):
+    """The from-scratch protocol writes every finished row to --results-dir at once; a rerun of the
+    same configuration trains nothing and writes the same table; a changed default (or --steps)
+    is another configuration and trains again; a spent --budget-minutes stops before a row and
+    writes no partial table."""
+    built = []
+    build = abl.build
+    monkeypatch.setattr(abl, "build", lambda *a, **k: built.append(a[0]) or build(*a, **k))
+    def argv(steps=1, rows=("baseline", "+DPC"), *extra):
+        return ["--data-root", str(tiny_synthetic), "--steps", str(steps), "--epochs", str(steps), "--batch-size",
+                "2", "--rows", *rows, "--results-dir", str(tmp_path / "rows"), "--out", str(tmp_path / "t.md"), *extra]
+
+    assert abl.main(argv()) == 0 and len(built) == 2
+    rec = json.loads((tmp_path / "rows" / "+DPC-seed0.json").read_text())
+    assert rec["config"]["switches"] == abl.ROWS["+DPC"] and rec["key"] == abl.config_key(rec["config"])
+    assert len(rec["per_image"]["static"]["abs_rel"]) > 0 and rec["wall_s"] > 0
+    first = json.loads((tmp_path / "t.json").read_text())
+    (tmp_path / "t.md").unlink()
+    assert abl.main(argv()) == 0 and len(built) == 2  # nothing retrained
+    again = json.loads((tmp_path / "t.json").read_text())
+    assert again["results"] == first["results"] and again["kept_from_earlier_runs"] == ["baseline", "+DPC"]
+    assert "kept from earlier runs: baseline, +DPC" in (tmp_path / "t.md").read_text()
+    # a budget already spent: the row of a new configuration is not started, and no table is written
+    (tmp_path / "t.md").unlink()
+    assert abl.main(argv(2, ("baseline",), "--budget-minutes", "0")) == 0
+    assert len(built) == 2 and not (tmp_path / "t.md").exists()
+    # today's defaults are in the key: a changed default retrains the row
+    defaults = abl.DCPIDepth.setting_defaults()
+    monkeypatch.setattr(abl.DCPIDepth, "setting_defaults", staticmethod(lambda: {**defaults, "cpg_weight": 0.02}))
+    assert abl.main(argv(1, ("+DPC",))) == 0 and built[2:] == [abl.ROWS["+DPC"]]
+
+
 def test_masked_abs_rel_and_pose_errors_against_analytic_values(abl):
     """The diagnosis' scores: a depth twice the GT is Abs Rel 1 metric and 0 median-scaled (mean
     and median); an
