@@ -710,8 +710,22 @@ def claims(rows: dict, seeds: list[int]) -> dict:
     dyn = _diff(rows, "no BSCA", "full", "dynamic", "abs_rel", seeds)
     sta = _diff(rows, "no BSCA", "full", "static", "abs_rel", seeds)
     holds = None if dyn is None or sta is None else bool(dyn.lo > 0 and dyn.mean > sta.mean)
-    out["removing_bsca_hurts_dynamic_most"] = {"holds": holds, "dynamic": _iv(dyn), "static": _iv(sta)}
+    out["removing_bsca_hurts_dynamic_most"] = {"holds": holds, "dynamic": _iv(dyn), "static": _iv(sta),
+                                               "same_scores": _same_scores(rows, "no BSCA", "full", seeds)}
     return out
+
+
+def _same_scores(rows: dict, a: str, b: str, seeds: list[int]) -> bool | None:
+    """True where rows ``a`` and ``b`` score every test image alike in every region and metric, for
+    every seed both have: the two switch sets trained the same model (e.g. no BSCA and full with an
+    oracle prior when L_b reaches only the FlowNet, which the oracle does not have). None where a row
+    is missing."""
+    common = [s for s in seeds if s in rows.get(a, {}) and s in rows.get(b, {})]
+    if not common:
+        return None
+    return all(np.array_equal(np.asarray(rows[a][s]["per_image"][r][m]), np.asarray(rows[b][s]["per_image"][r][m]),
+                              equal_nan=True)
+               for s in common for r in rows[a][s]["per_image"] for m in rows[a][s]["per_image"][r])
 
 
 def write_curve(curve: list[dict], path: Path) -> None:

@@ -616,9 +616,17 @@ def test_claims_hold_fail_and_say_not_run(abl):
     assert c["full_beats_baseline_on_every_metric"]["holds"] is False
     assert c["cgdc_largest_single_gain"]["holds"] is False
     assert c["removing_bsca_hurts_dynamic_most"]["holds"] is False
+    assert c["removing_bsca_hurts_dynamic_most"]["same_scores"] is False
+    same = _rows(good, abl.METRICS)
+    # the same model: every image scored alike
+    same["no BSCA"] = {0: {"per_image": {r: dict(v) for r, v in same["full"][0]["per_image"].items()}}}
+    c = abl.claims(same, [0])
+    claim = c["removing_bsca_hurts_dynamic_most"]
+    assert claim["same_scores"] is True and claim["holds"] is False and claim["dynamic"]["mean"] == 0
     only = {"full": good["full"]}  # a table of baseline and full only
     c = abl.claims(_rows(only, abl.METRICS), [0])
     assert c["full_beats_baseline_on_every_metric"]["holds"] is True
     assert c["cgdc_largest_single_gain"]["holds"] is None
     assert c["removing_bsca_hurts_dynamic_most"]["holds"] is None
+    assert c["removing_bsca_hurts_dynamic_most"]["same_scores"] is None
     assert abl.claims({}, [0])["full_beats_baseline_on_every_metric"]["holds"] is None
