@@ -675,10 +675,15 @@ def save_row_grid(model: DCPIDepth, dm: SyntheticDataModule, path: Path, n: int 
     return path
 
 
+def _common_seeds(rows: dict, a: str, b: str, seeds: list[int]) -> list[int]:
+    """The seeds of ``seeds`` that rows ``a`` and ``b`` both have, in order."""
+    return [s for s in seeds if s in rows.get(a, {}) and s in rows.get(b, {})]
+
+
 def _diff(rows: dict, a: str, b: str, region: str, metric: str, seeds: list[int]) -> Interval | None:
     """Paired bootstrap of row a minus row b over test images (per image: the mean over the
     seeds both rows have)."""
-    common = [s for s in seeds if s in rows.get(a, {}) and s in rows.get(b, {})]
+    common = _common_seeds(rows, a, b, seeds)
     if not common:
         return None
     da = np.mean([rows[a][s]["per_image"][region][metric] for s in common], 0)
@@ -704,8 +709,10 @@ def claims(rows: dict, seeds: list[int]) -> dict:
     out["full_beats_baseline_on_every_metric"] = {"holds": holds1,
                                                   "intervals": {m: _iv(v) for m, v in per_metric.items()}}
     cg = _diff(rows, "+CGDC", "+DPC", "all", "abs_rel", seeds)  # negative: CGDC's gain is the larger
-    out["cgdc_largest_single_gain"] = {"holds": None if cg is None else bool(cg.hi < 0), "cgdc_minus_dpc": _iv(cg),
-                                       "cgdc_vs_baseline": _iv(_diff(rows, "+CGDC", "baseline", "all", "abs_rel", seeds)),
+    cb = _diff(rows, "+CGDC", "baseline", "all", "abs_rel", seeds)
+    # a gain at all, and the larger one: +CGDC merely losing less than +DPC is not "the largest gain"
+    out["cgdc_largest_single_gain"] = {"holds": None if cg is None or cb is None else bool(cg.hi < 0 and cb.hi < 0),
+                                       "cgdc_minus_dpc": _iv(cg), "cgdc_vs_baseline": _iv(cb),
                                        "dpc_vs_baseline": _iv(_diff(rows, "+DPC", "baseline", "all", "abs_rel", seeds))}
     dyn = _diff(rows, "no BSCA", "full", "dynamic", "abs_rel", seeds)
     sta = _diff(rows, "no BSCA", "full", "static", "abs_rel", seeds)
@@ -715,12 +722,34 @@ def claims(rows: dict, seeds: list[int]) -> dict:
     return out
 
 
+def claims_lines(c: dict) -> str:
+    """:func:`claims` as a markdown list: each claim's verdict (holds / fails / not judged where a row is
+    missing) and the intervals that decided it."""
+    def ivs(iv: dict | None) -> str:
+        return "-" if iv is None else f"{iv['mean']:+.4f} [{iv['lo']:+.4f}, {iv['hi']:+.4f}]"
+
+    def verdict(holds) -> str:
+        return "not judged (a row is missing)" if holds is None else ("holds" if holds else "fails")
+
+    c1, c2, c3 = (c["full_beats_baseline_on_every_metric"], c["cgdc_largest_single_gain"],
+                  c["removing_bsca_hurts_dynamic_most"])
+    return "\n".join([
+        f"1. full beats the baseline on every metric: **{verdict(c1['holds'])}** (full - baseline, full image: "
+        + ", ".join(f"{m} {ivs(iv)}" for m, iv in c1["intervals"].items()) + ")",
+        f"2. CGDC gives the largest single gain: **{verdict(c2['holds'])}** (+CGDC - +DPC {ivs(c2['cgdc_minus_dpc'])}; "
+        f"+CGDC - baseline {ivs(c2['cgdc_vs_baseline'])}; +DPC - baseline {ivs(c2['dpc_vs_baseline'])})",
+        f"3. removing BSCA hurts the dynamic regions most: **{verdict(c3['holds'])}** (no BSCA - full, dynamic "
+        f"{ivs(c3['dynamic'])}, static {ivs(c3['static'])}" + ("; the two rows score every image alike"
+                                                            if c3["same_scores"] else "") + ")",
+    ]) + "\n"
+
+
 def _same_scores(rows: dict, a: str, b: str, seeds: list[int]) -> bool | None:
     """True where rows ``a`` and ``b`` score every test image alike in every region and metric, for
     every seed both have: the two switch sets trained the same model (e.g. no BSCA and full with an
     oracle prior when L_b reaches only the FlowNet, which the oracle does not have). None where a row
     is missing."""
-    common = [s for s in seeds if s in rows.get(a, {}) and s in rows.get(b, {})]
+    common = _common_seeds(rows, a, b, seeds)
     if not common:
         return None
     return all(np.array_equal(np.asarray(rows[a][s]["per_image"][r][m]), np.asarray(rows[b][s]["per_image"][r][m]),
@@ -1072,7 +1101,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"--steps {args.steps} / --epochs {args.epochs} = {per_epoch} batches per epoch, but the "
                          f"training split of {args.data_root} has {available} batches of {args.batch_size}; "
                          f"raise --epochs to at least {_epochs_for(args.steps, available)}")
-    results, timings, schedules = {}, {}, {}
+    results, timings, schedules, by_row = {}, {}, {}, {}
     budget, data_fp, kept = Budget(args.budget_minutes), _data_fingerprint(args.data_root), []
     for row in args.rows:
         cfg = scratch_row_config(args, row, overrides, data_fp)
@@ -1097,6 +1126,7 @@ def main(argv=None) -> int:
                    "wall_s": time.perf_counter() - t0}
             _write_json(path, rec)  # at once: an interrupted run keeps its finished rows
         results[row] = {"regions": rec["regions"]}
+        by_row[row] = {args.seed: rec}
         timings[row] = rec["wall_s"]
         schedules[row] = rec["schedule"]
         a = results[row]["regions"]["all"]
@@ -1110,6 +1140,10 @@ def main(argv=None) -> int:
           f"{per_epoch * args.epochs} steps x batch {args.batch_size}, {args.epochs} epochs "
           f"(CPG off in epoch 0, DPC from epoch {dpc_start_epoch(args.epochs)}), seed {args.seed}"
           + (f", overrides {overrides}" if overrides else "") + ".\n\n" + table(results))
+    judged = claims(by_row, [args.seed])
+    md += ("\nEach row against the baseline, paired over the test images (95% bootstrap interval of the Abs Rel "
+           "difference), and the paper's three claims judged on them:\n\n" + staged_table("scratch", by_row, [args.seed])
+           + "\n" + claims_lines(judged))
     if args.diagnose:
         diag = diagnose(dm)
         md += "\nCPG input diagnostics (validation scenes, GT pose, static pixels):\n\n" + "\n".join(
@@ -1123,7 +1157,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(md)
     (out.with_suffix(".json")).write_text(json.dumps({"results": results, "timings": timings, "schedules": schedules,
-                                                     "kept_from_earlier_runs": kept,
+                                                     "kept_from_earlier_runs": kept, "claims": judged,
                                                      "diagnostics": diag if args.diagnose else None, "args": vars(args)},
                                                      indent=1, default=float))
     return 0

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -486,6 +487,15 @@ def test_scratch_protocol_writes_each_row_at_once_and_a_rerun_skips_it(abl, tiny
     assert rec["config"]["switches"] == abl.ROWS["+DPC"] and rec["key"] == abl.config_key(rec["config"])
     assert len(rec["per_image"]["static"]["abs_rel"]) > 0 and rec["wall_s"] > 0
     first = json.loads((tmp_path / "t.json").read_text())
+    # the paper's claims, judged on the per-image scores: +DPC - baseline is their mean difference; a
+    # claim whose rows are missing (+CGDC, no BSCA, full) is not judged, and the report says so
+    base = json.loads((tmp_path / "rows" / "baseline-seed0.json").read_text())
+    want = float(np.mean(np.subtract(rec["per_image"]["all"]["abs_rel"], base["per_image"]["all"]["abs_rel"])))
+    c = first["claims"]
+    assert c["cgdc_largest_single_gain"]["dpc_vs_baseline"]["mean"] == pytest.approx(want, abs=1e-12)
+    assert c["cgdc_largest_single_gain"]["holds"] is None and c["removing_bsca_hurts_dynamic_most"]["holds"] is None
+    md = (tmp_path / "t.md").read_text()
+    assert "2. CGDC gives the largest single gain: **not judged" in md and f"{want:+.4f} [" in md
     (tmp_path / "t.md").unlink()
     assert abl.main(argv()) == 0 and len(built) == 2  # nothing retrained
     again = json.loads((tmp_path / "t.json").read_text())
@@ -617,6 +627,10 @@ def test_claims_hold_fail_and_say_not_run(abl):
     assert c["cgdc_largest_single_gain"]["holds"] is False
     assert c["removing_bsca_hurts_dynamic_most"]["holds"] is False
     assert c["removing_bsca_hurts_dynamic_most"]["same_scores"] is False
+    # both single rows lose against the baseline, +CGDC less than +DPC: that is no gain, so no largest gain
+    losing = {**good, "+CGDC": {"all": -0.02}, "+DPC": {"all": -0.05}}
+    c = abl.claims(_rows(losing, abl.METRICS), [0])["cgdc_largest_single_gain"]
+    assert c["cgdc_minus_dpc"]["hi"] < 0 and c["cgdc_vs_baseline"]["lo"] > 0 and c["holds"] is False
     same = _rows(good, abl.METRICS)
     # the same model: every image scored alike
     same["no BSCA"] = {0: {"per_image": {r: dict(v) for r, v in same["full"][0]["per_image"].items()}}}
