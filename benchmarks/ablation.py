@@ -1101,7 +1101,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"--steps {args.steps} / --epochs {args.epochs} = {per_epoch} batches per epoch, but the "
                          f"training split of {args.data_root} has {available} batches of {args.batch_size}; "
                          f"raise --epochs to at least {_epochs_for(args.steps, available)}")
-    results, timings, schedules, by_row = {}, {}, {}, {}
+    by_row: dict = {}  # row -> {seed: its record}; the tables, timings and schedules come from it
     budget, data_fp, kept = Budget(args.budget_minutes), _data_fingerprint(args.data_root), []
     for row in args.rows:
         cfg = scratch_row_config(args, row, overrides, data_fp)
@@ -1125,16 +1125,15 @@ def main(argv=None) -> int:
             rec = {"key": config_key(cfg), "config": cfg, **evaluate(model, dm, per_image=True), "schedule": log.epochs,
                    "wall_s": time.perf_counter() - t0}
             _write_json(path, rec)  # at once: an interrupted run keeps its finished rows
-        results[row] = {"regions": rec["regions"]}
         by_row[row] = {args.seed: rec}
-        timings[row] = rec["wall_s"]
-        schedules[row] = rec["schedule"]
-        a = results[row]["regions"]["all"]
-        print(f"[{row}] {timings[row]:.0f}s  abs_rel {a['abs_rel']:.4f}", flush=True)
-    missing = [r for r in args.rows if r not in results]
+        print(f"[{row}] {rec['wall_s']:.0f}s  abs_rel {rec['regions']['all']['abs_rel']:.4f}", flush=True)
+    missing = [r for r in args.rows if r not in by_row]
     if missing:  # the budget stopped the run: no partial table under --out
         print(f"not finished: {', '.join(missing)}; the finished rows are in {args.results_dir}", flush=True)
         return 0
+    results = {row: {"regions": by_seed[args.seed]["regions"]} for row, by_seed in by_row.items()}
+    timings = {row: by_seed[args.seed]["wall_s"] for row, by_seed in by_row.items()}
+    schedules = {row: by_seed[args.seed]["schedule"] for row, by_seed in by_row.items()}
     prior = "GT flow as the prior (oracle)" if args.prior == "gt" else "DIS prior + refiner"
     md = (f"Synthetic ablation (Table V style): ResNet18 + PoseNet from scratch, {prior}, "
           f"{per_epoch * args.epochs} steps x batch {args.batch_size}, {args.epochs} epochs "
