@@ -100,15 +100,65 @@ class OracleFlow(torch.nn.Module):
         return f.to(img_t)
 
 
+class OraclePose(torch.nn.Module):
+    """The GT pose ``T_{t->s}`` of the current training batch in place of the PoseNet (no
+    parameters), its translation times ``scale``: the DepthNet it trains with keeps the scale it
+    learnt with the PoseNet (:func:`posenet_scale`), so the pose is the only thing that changes.
+    :class:`OracleFeed` hands it each batch's ``poses_gt`` (in ``frame_ids`` order) before the step."""
+
+    def __init__(self, scale: float) -> None:
+        super().__init__()
+        self.scale = float(scale)
+        self.poses: torch.Tensor | None = None
+        self.frame_ids: list[int] | None = None
+
+    def pose(self, img_t: torch.Tensor, img_s: torch.Tensor, frame_id: int) -> torch.Tensor:
+        P = self.poses
+        if P is None or P.shape[0] != img_t.shape[0] or frame_id not in (self.frame_ids or []):
+            raise RuntimeError(f"OraclePose: no GT pose of frame {frame_id} for this batch (the batch needs 'poses_gt')")
+        T = P[:, self.frame_ids.index(frame_id)].to(img_t).clone()
+        T[:, :3, 3] *= self.scale
+        return T
+
+
 class OracleFeed(L.Callback):
-    """Hands each training batch's ``flow_gt`` to the :class:`OracleFlow`, and takes it back after
-    the step, so that nothing can use a stale batch's GT flow (it raises instead)."""
+    """Hands each training batch's ``flow_gt`` to an :class:`OracleFlow` and its ``poses_gt`` to an
+    :class:`OraclePose`, and takes them back after the step, so that nothing can use a stale
+    batch's GT (it raises instead)."""
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        pl_module.flow_net.flow = batch["flow_gt"]
+        if isinstance(pl_module.flow_net, OracleFlow):
+            pl_module.flow_net.flow = batch["flow_gt"]
+        if isinstance(pl_module.pose_net, OraclePose):
+            if "poses_gt" not in batch:
+                raise RuntimeError("--pose gt: the training batch has no 'poses_gt' (stride 1 and offsets -1/0/+1 only)")
+            pl_module.pose_net.poses = batch["poses_gt"]
+            pl_module.pose_net.frame_ids = [int(i) for i in batch["frame_ids"][0].tolist()]
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        pl_module.flow_net.flow = None
+        if isinstance(pl_module.flow_net, OracleFlow):
+            pl_module.flow_net.flow = None
+        if isinstance(pl_module.pose_net, OraclePose):
+            pl_module.pose_net.poses = None
+
+
+@torch.no_grad()
+def posenet_scale(pose_net: PoseNet, dm: SyntheticDataModule, max_batches: int = 10) -> float:
+    """The scale a trained PoseNet has chosen: the median over the first ``max_batches``
+    validation batches of ``|t| / |t_gt|`` for the pair (t, t+1)."""
+    was = pose_net.training
+    pose_net.eval()
+    ratios = []
+    for i, batch in enumerate(dm.val_dataloader()):
+        if i >= max_batches:
+            break
+        ti, si = pair_indices(batch)
+        T = pose_net.pose(batch["frames"][:, ti], batch["frames"][:, si], 1)
+        ratios.append(T[:, :3, 3].norm(dim=-1) / batch["pose_gt"][:, :3, 3].norm(dim=-1).clamp_min(1e-12))
+    pose_net.train(was)
+    if not ratios:
+        raise ValueError("posenet_scale: no validation batch")
+    return float(torch.cat(ratios).median())
 
 
 def build(switches: dict, seed: int, overrides: dict | None = None, prior: str = "dis",
@@ -478,6 +528,8 @@ def row_config(args, family: str, row: str, seed: int, a_key: str) -> dict:
            "height": args.height, "width": args.width, "clip": args.clip, "prior": "dis" if pcg_only else args.prior}
     if getattr(args, "b_anneal", False):
         cfg["anneal"] = True
+    if getattr(args, "pose", "net") == "gt":  # absent otherwise: the keys of the PoseNet's rows are unchanged
+        cfg["pose"] = "gt"
     cpg = _parse_set(getattr(args, "cpg_set", None) or [])
     if cpg and not pcg_only:  # the PCG-only baseline is untouched: its record is reused
         cfg["cpg_overrides"] = cpg
@@ -623,8 +675,12 @@ def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: P
     model = build(sw, seed, {**FAMILIES[family], **cfg["overrides"], **cfg.get("cpg_overrides", {}),
                              **_b_overrides(cfg, epochs)}, prior=prior)
     load_stage_a(model, cache_dir / f"stageA-{a_key}.pt")
+    scale = None
+    if cfg.get("pose") == "gt":  # the oracle pose at the scale Stage A's PoseNet chose
+        scale = posenet_scale(model.pose_net, dm)
+        model.pose_net = OraclePose(scale)
     log = ScheduleLog()
-    callbacks = [log, OracleFeed()] if prior == "gt" else [log]
+    callbacks = [log, OracleFeed()] if prior == "gt" or scale is not None else [log]
     trainer = _trainer(args.b_steps, per_epoch, callbacks, args.clip)
     trainer.fit(model, datamodule=dm)
     if trainer.global_step != args.b_steps:
@@ -634,14 +690,18 @@ def run_row(args, dm, family: str, row: str, seed: int, a_key: str, cache_dir: P
     grid = None
     if args.grids:
         grid = str(save_row_grid(model, dm, Path(args.results_dir) / family / f"{row.replace(' ', '_')}-seed{seed}.png"))
-    return {"key": config_key(cfg), "config": cfg, "regions": res["regions"], "per_image": res["per_image"],
-            "schedule": log.epochs, "wall_s": time.perf_counter() - t0, "grid": grid}
+    out = {"key": config_key(cfg), "config": cfg, "regions": res["regions"], "per_image": res["per_image"],
+           "schedule": log.epochs, "wall_s": time.perf_counter() - t0, "grid": grid}
+    if scale is not None:
+        out["oracle_pose_scale"] = scale
+    return out
 
 
 @torch.no_grad()
 def save_row_grid(model: DCPIDepth, dm: SyntheticDataModule, path: Path, n: int = 3) -> Path:
     """For ``n`` validation frames: image | predicted depth | D^G (triangulated from the row's
-    flow, or the DIS prior for PCG-only rows, and the PoseNet's pose) | |D - D_gt| / D_gt."""
+    flow, or the DIS prior for PCG-only rows, and the PoseNet's pose, or with ``--pose gt`` the
+    frames' own scaled GT pose) | |D - D_gt| / D_gt."""
     import cv2
 
     from dcpi import geometry as geo
@@ -653,6 +713,9 @@ def save_row_grid(model: DCPIDepth, dm: SyntheticDataModule, path: Path, n: int 
     frames, K, gt = batch["frames"][:n], batch["K"][:n], batch["depth_gt"][:n]
     if isinstance(flow_net, OracleFlow):  # the oracle rows: these frames' own GT flow
         flow_net.flow = batch["flow_gt"][:n]
+    if isinstance(model.pose_net, OraclePose):  # and their own GT pose
+        model.pose_net.poses = batch["poses_gt"][:n]
+        model.pose_net.frame_ids = [int(i) for i in batch["frame_ids"][0].tolist()]
     ti, si = pair_indices(batch)
     depth = model(frames[:, ti])
     T = model.pose_net.pose(frames[:, ti], frames[:, si], 1)
@@ -854,6 +917,10 @@ def main_staged(argv) -> int:
                     help=f"training scenes of the generated set (default {DEFAULT_SCENES}; its validation and test "
                          "scenes do not depend on it); with --data-root: the count that set must have")
     ap.add_argument("--prior", choices=["dis", "gt"], default="dis")
+    ap.add_argument("--pose", choices=["net", "gt"], default="net",
+                    help="gt: Stage B of every row (the baseline's too) uses the synthetic set's GT pose, at the scale "
+                         "Stage A's PoseNet chose, instead of the PoseNet (a diagnostic: how far the PoseNet holds the "
+                         "depth back); give it its own --results-dir")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--cpg-set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="DCPIDepth arguments for Stage B of the rows with the CPG stream only (e.g. the release's "
@@ -884,6 +951,9 @@ def main_staged(argv) -> int:
     if args.stride != 1 and args.prior == "gt":  # the stored GT flow is of the pair (t, t+1) only
         raise SystemExit(f"--prior gt needs --stride 1: the synthetic set stores the GT flow of (t, t+1), "
                          f"not of (t, t+{args.stride})")
+    if args.stride != 1 and args.pose == "gt":  # poses_gt: offsets -1, 0, +1 only
+        raise SystemExit(f"--pose gt needs --stride 1: the synthetic set's poses_gt are of the frames t-1 and t+1, "
+                         f"not t-{args.stride} and t+{args.stride}")
     given = _parse_set(args.set)  # validates --set before anything runs
     _parse_set(args.cpg_set)
     if args.smoothness_weight is not None and "smoothness_weight" not in given:

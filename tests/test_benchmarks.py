@@ -212,3 +212,47 @@ def test_compare_rows_averages_seeds_per_image(tmp_path, capsys):
     (tmp_path / "b1.json").write_text(json.dumps({"per_image": {r: {"abs_rel": [0.2] * 29} for r in ("all", "static")}}))
     with pytest.raises(SystemExit, match="b1.json: per_image.all.abs_rel"):
         cmp.load_rows(b_spec)
+
+
+def test_depth_bands_split_the_protocols_static_scores_by_gt_depth(tiny_set):
+    """A prediction that is the GT clamped at 20 m (the median of the valid GT is below 20 m, so
+    median scaling leaves it as it is): the bands below 20 m score exactly 0, those above score
+    what the GT alone says (Abs Rel mean(1 - 20/gt), δ1 the share below 25 m); the shares are
+    those of the static pixels the protocol scores (GT in (1e-3, 80), no sky, not dynamic)."""
+    import numpy as np
+    import torch
+
+    from dcpi.data import SyntheticDataModule
+
+    bands = _load("depth_bands")
+    dm = SyntheticDataModule(str(tiny_set), batch_size=2, num_workers=0, height=64, width=192)
+    dm.setup("test")
+    batches = list(dm.test_dataloader())
+    gts = iter([b["depth_gt"] for b in batches])
+    static = []
+    for b in batches:
+        gt = b["depth_gt"][:, 0].numpy()
+        valid = (gt > 1e-3) & (gt < 80) & b["eval_mask"][:, 0].numpy().astype(bool)
+        assert all(np.median(g[v]) < 20 for g, v in zip(gt, valid))  # the premise of the expected values
+        static.append(gt[valid & ~b["dynamic_mask"][:, 0].numpy().astype(bool)])
+    static = np.concatenate(static)
+
+    def predict(images):
+        gt = next(gts)
+        assert gt.shape[-2:] == images.shape[-2:] and gt.shape[0] == images.shape[0]
+        return torch.where(gt > 0, gt.clamp(max=20.0), torch.ones_like(gt))
+
+    rows = bands.band_stats(predict, batches, (0.0, 10.0, 20.0, 40.0, 80.0))
+    assert [r["lo"] for r in rows] == [0.0, 10.0, 20.0, 40.0, None]
+    for r in rows[:4]:
+        m = (static >= r["lo"]) & (static < r["hi"])
+        assert r["pixels"] == int(m.sum()) and r["share"] == pytest.approx(m.mean())
+        if r["hi"] <= 20:
+            assert r["abs_rel"] == pytest.approx(0.0, abs=1e-6) and r["a1"] == 1.0
+        else:
+            assert m.any()
+            assert r["abs_rel"] == pytest.approx(float(np.mean(1 - 20 / static[m])), rel=1e-5)
+            assert r["a1"] == pytest.approx(float(np.mean(static[m] < 25)))
+            assert r["pred_over_gt"] == pytest.approx(float(np.mean(20 / static[m])), rel=1e-5)
+    assert rows[-1]["share"] == 1.0 and rows[-1]["pixels"] == static.size
+    assert "| 20-40 m |" in bands.table(rows)

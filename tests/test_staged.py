@@ -134,6 +134,56 @@ def test_oracle_rows_run_with_their_grids(abl, tiny_synthetic, tmp_path):
         oracle(torch.zeros(3, 3, 8, 8), torch.zeros(3, 3, 8, 8))
 
 
+def test_oracle_pose_rows_train_on_the_scaled_gt_pose(abl, tiny_synthetic, tmp_path, monkeypatch):
+    """--pose gt: Stage B of every row (the baseline's too) takes each batch's GT pose, its
+    translation at the scale Stage A's PoseNet chose (recorded), in place of the PoseNet; the
+    oracle refuses a batch it was not handed; every row's key changes, and without the option
+    no key does."""
+    calls = []
+    pose = abl.OraclePose.pose
+    monkeypatch.setattr(abl.OraclePose, "pose", lambda self, *a: calls.append(a[2]) or pose(self, *a))
+    assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "+CGDC", "--seeds", "0", "--pose", "gt")) == 0
+    assert sorted(set(calls)) == [-1, 1]
+    for row in ("baseline", "+CGDC"):
+        rec = json.loads((tmp_path / "rows" / "pcg" / f"{row}-seed0.json").read_text())
+        assert rec["config"]["pose"] == "gt" and rec["oracle_pose_scale"] > 0
+    # the scale is the median |t| / |t_gt| of Stage A's PoseNet on the validation pairs
+    from dcpi.data import SyntheticDataModule
+
+    dm = SyntheticDataModule(str(tiny_synthetic), batch_size=2, num_workers=0)
+    dm.setup("fit")
+    model = abl.build(abl.ROWS["baseline"], 0, prior="none")
+    abl.load_stage_a(model, next((tmp_path / "cache").glob("stageA-*.pt")))
+    batch = next(iter(dm.val_dataloader()))
+    ti, si = abl.pair_indices(batch)
+    with torch.no_grad():
+        model.pose_net.eval()
+        t = model.pose_net.pose(batch["frames"][:, ti], batch["frames"][:, si], 1)[:, :3, 3].norm(dim=-1)
+    want = (t / batch["pose_gt"][:, :3, 3].norm(dim=-1)).median()
+    assert abl.posenet_scale(model.pose_net, dm, max_batches=1) == pytest.approx(float(want), rel=1e-6)
+    assert (tmp_path / "rows" / "pcg" / "baseline-seed0.png").is_file()  # its grid used the frames' own GT pose
+
+    oracle = abl.OraclePose(0.5)
+    with pytest.raises(RuntimeError, match="no GT pose of frame -1"):
+        oracle.pose(torch.zeros(2, 3, 8, 8), None, -1)
+    P = torch.eye(4).repeat(2, 3, 1, 1)
+    P[:, 1, :3, 3] = torch.tensor([1.0, 2.0, -4.0])
+    oracle.poses, oracle.frame_ids = P, [0, -1, 1]
+    T = oracle.pose(torch.zeros(2, 3, 8, 8), None, -1)
+    assert torch.equal(T[:, :3, 3], torch.tensor([[0.5, 1.0, -2.0]] * 2)) and torch.equal(T[:, :3, :3], P[:, 1, :3, :3])
+    assert torch.equal(P[:, 1, :3, 3], torch.tensor([[1.0, 2.0, -4.0]] * 2))  # the batch's tensor is untouched
+    with pytest.raises(RuntimeError, match="no GT pose"):
+        oracle.pose(torch.zeros(3, 3, 8, 8), None, 1)  # another batch's size
+
+    args = type("A", (), dict(b_steps=200, batch_size=8, lr=3e-4, set=[], height=64, width=224, clip=1.0,
+                              prior="dis", b_lr=1e-4, b_anneal=True, cpg_set=[]))()
+    before = {r: abl.config_key(abl.row_config(args, "pcg", r, 0, "k")) for r in abl.ROWS}
+    args.pose = "net"
+    assert {r: abl.config_key(abl.row_config(args, "pcg", r, 0, "k")) for r in abl.ROWS} == before
+    args.pose = "gt"
+    assert all(abl.config_key(abl.row_config(args, "pcg", r, 0, "k")) != before[r] for r in abl.ROWS)
+
+
 def test_set_reads_numbers_as_numbers(abl):
     """--set key=value: 1e-4 is a number (PyYAML alone reads it as a string), words stay strings,
     lists and booleans parse; an unknown key is refused."""

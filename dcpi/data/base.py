@@ -123,6 +123,7 @@ class TrainItem:
     depth_gt: Optional[np.ndarray] = None  # (h',w') float32
     flow_gt: Optional[np.ndarray] = None  # (2,h',w') float32, pixels of its own size
     pose_gt: Optional[np.ndarray] = None  # (4,4)
+    poses_gt: Optional[np.ndarray] = None  # (F,4,4): T target -> each frame, frame_ids order
     dynamic_mask: Optional[np.ndarray] = None  # (h',w') bool
 
 
@@ -236,8 +237,9 @@ class SequenceDataset(Dataset):
             extras["dynamic_mask"] = torch.from_numpy(np.ascontiguousarray(resize_nearest(item.dynamic_mask, H, W)))[None]
         if item.flow_gt is not None:
             extras["flow_gt"] = torch.from_numpy(np.ascontiguousarray(resize_flow(item.flow_gt.astype(np.float32), H, W)))
-        if item.pose_gt is not None:
-            extras["pose_gt"] = torch.as_tensor(item.pose_gt, dtype=torch.float32)
+        for k in ("pose_gt", "poses_gt"):
+            if getattr(item, k) is not None:
+                extras[k] = torch.as_tensor(getattr(item, k), dtype=torch.float32)
 
         if flip:
             frames = frames.flip(-1)
@@ -249,8 +251,9 @@ class SequenceDataset(Dataset):
                 f = extras["flow_gt"].flip(-1)
                 f[0] = -f[0]
                 extras["flow_gt"] = f
-            if "pose_gt" in extras:
-                extras["pose_gt"] = flip_pose(extras["pose_gt"])
+            for k in ("pose_gt", "poses_gt"):
+                if k in extras:
+                    extras[k] = flip_pose(extras[k])
 
         frames_aug = apply_jitter(frames, aug.jitter) if (aug is not None and aug.jitter is not None) else frames
         sample = {

@@ -26,7 +26,10 @@ GT extras (``load_gt_extras``, used by the synthetic set) are read per target fr
 ``depth/<t>.npy`` (H,W) -> ``depth_gt``; ``flow/<t>.npy`` (2,H,W) flow t -> t+1 in pixels ->
 ``flow_gt``; ``pose/<t>.txt`` 4x4 ``T`` (target -> frame t+1 camera) -> ``pose_gt``;
 ``dynamic/<t>.png`` -> ``dynamic_mask``. Flow and pose are loaded only when ``stride == 1`` and
-``+1`` is among ``frame_ids`` (they describe the pair (t, t+1)). If the stored resolution differs
+``+1`` is among ``frame_ids`` (they describe the pair (t, t+1)). When every offset is -1, 0 or +1,
+``poses_gt`` (F,4,4) holds ``T`` target -> each frame of the snippet in ``frame_ids`` order: the
+identity for the target, ``pose/<t>.txt`` for +1 and the inverse of ``pose/<t-1>.txt`` (frame t-1
+-> t) for -1. If the stored resolution differs
 from the requested one, depth and masks are resized with centre-aligned nearest neighbour and
 flow is resampled the same way with its vectors scaled by the resize factors.
 """
@@ -272,6 +275,7 @@ class FolderDataset(_FolderData):
             samples = [smp for smp in samples if None not in smp[1]]  # lenient index only (check_missing)
         self.samples = samples
         self._want_pair_gt = self.stride == 1 and 1 in self.frame_ids
+        self._want_snippet_poses = self._want_pair_gt and set(self.offsets) <= {-1, 0, 1}
         self._extra_kinds = self._check_extras() if self.load_gt_extras else set()
 
     def _scene_snippets(self, name: str, cache: dict, bridged: list) -> list:
@@ -320,14 +324,18 @@ class FolderDataset(_FolderData):
 
     def _check_extras(self) -> set:
         """GT extras (depth, dynamic, flow, pose): which kinds every scene has, each for every
-        target frame that needs it; a scene without a kind the others have, or a target frame
-        without its file, is an error listing every such file."""
+        target frame that needs it (and, for ``poses_gt``, frame t-1's pose file); a scene without a
+        kind the others have, or a frame without its file, is an error listing every such file."""
         kinds = {"depth": ".npy", "dynamic": ".png"}
         if self._want_pair_gt:
             kinds.update(flow=".npy", pose=".txt")
         scenes: dict = {}
+        prev = self.offsets.index(-1) if self._want_snippet_poses and -1 in self.offsets else None
+        pose_stems: dict = {}  # poses_gt also reads frame t-1's pose file
         for d, names, _ in self.samples:
             scenes.setdefault(d, set()).add(os.path.splitext(names[0])[0])
+            if prev is not None:
+                pose_stems.setdefault(d, set()).add(os.path.splitext(names[prev])[0])
         present = {d: {k for k in kinds if (d / k).is_dir()} for d in scenes}
         common = set.intersection(*present.values()) if present else set()
         every = set.union(*present.values()) if present else set()
@@ -337,7 +345,7 @@ class FolderDataset(_FolderData):
                 problems.append((str(d / k), f"missing GT folder {d / k} (other scenes have {k}/)"))
             for k in sorted(have & common):
                 listed = set(list_dir(d / k))
-                for stem in sorted(scenes[d]):
+                for stem in sorted(scenes[d] | (pose_stems.get(d, set()) if k == "pose" else set())):
                     if stem + kinds[k] not in listed:
                         f = d / k / (stem + kinds[k])
                         problems.append((str(f), f"missing GT file {f}"))
@@ -348,8 +356,12 @@ class FolderDataset(_FolderData):
                                    problems)
             broken = {os.path.dirname(os.path.dirname(p)) + "/" + os.path.splitext(os.path.basename(p))[0]
                       for p, _ in problems}
-            self.samples = [smp for smp in self.samples
-                            if f"{smp[0]}/{os.path.splitext(smp[1][0])[0]}" not in broken]
+            # a sample needs its target's files, and with poses_gt frame t-1's pose file too
+            broken_pose = {os.path.dirname(os.path.dirname(p)) + "/" + os.path.splitext(os.path.basename(p))[0]
+                           for p, _ in problems if os.path.basename(os.path.dirname(p)) == "pose"}
+            stem = lambda smp, j: f"{smp[0]}/{os.path.splitext(smp[1][j])[0]}"  # noqa: E731
+            self.samples = [smp for smp in self.samples if stem(smp, 0) not in broken
+                            and (prev is None or stem(smp, prev) not in broken_pose)]
         return common
 
     def _load_train(self, index: int) -> TrainItem:
@@ -385,6 +397,22 @@ class FolderDataset(_FolderData):
             item.flow_gt = f.astype(np.float32)
         if "pose" in kinds:
             item.pose_gt = read_pose_txt(d / "pose" / f"{stem}.txt")
+            if self._want_snippet_poses:
+                item.poses_gt = np.stack([self._snippet_pose(d, item, o) for o in self.offsets])
+
+    def _snippet_pose(self, d: Path, item: TrainItem, offset: int) -> np.ndarray:
+        """``T`` target -> the frame at ``offset`` (-1, 0 or +1) of the snippet."""
+        if offset == 0:
+            return np.eye(4)
+        if offset == 1:
+            return item.pose_gt
+        prev = os.path.splitext(os.path.basename(item.paths[self.offsets.index(-1)]))[0]
+        path = d / "pose" / f"{prev}.txt"
+        T = read_pose_txt(path)  # frame t-1 -> t
+        try:
+            return np.linalg.inv(T)
+        except np.linalg.LinAlgError:
+            raise DatasetError(f"pose file {path} is not invertible", path) from None
 
 
 class FolderTestDataset(_FolderData):

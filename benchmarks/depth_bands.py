@@ -1,0 +1,110 @@
+"""Where a trained DepthNet's error is: the test scenes' static-region scores by GT depth band.
+
+Every test image is scored as the synthetic protocol scores it (``dcpi.eval.evaluate_sample``:
+GT in (1e-3, 80) m, sky left out, the per-image median ratio of the whole valid image, the
+prediction clamped), and its static pixels are then split by GT depth (``--bands``). Per band:
+its share of the static pixels, Abs Rel and δ1 over its pixels (pooled over the images, so a band
+is weighted by its pixels, unlike the protocol's mean over images) and the mean of pred / GT
+(below 1: too near). The last row pools every band; its Abs Rel is the pixel-weighted one, which
+differs from the protocol's per-image mean.
+
+    python benchmarks/depth_bands.py --weights data_cache/ablation/stageA-<key>.pt \\
+        --data-root data_cache/synthetic-tc3-s32 --height 64 --width 224
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from dcpi.eval.evaluate import evaluate_sample  # noqa: E402
+
+DEFAULT_BANDS = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 80.0)
+
+
+def band_stats(predict: Callable[[torch.Tensor], torch.Tensor], batches: Iterable[dict],
+               bands: tuple = DEFAULT_BANDS, protocol: str = "synthetic") -> list[dict]:
+    """``predict(images) -> depth (B,1,h,w)``; ``batches`` of the test sample contract (with
+    ``dynamic_mask``). One dict per band (``lo``, ``hi``, ``share``, ``abs_rel``, ``a1``,
+    ``pred_over_gt``, ``pixels``), then the pooled row (``lo`` = ``hi`` = None)."""
+    err: dict[int, list] = {i: [] for i in range(len(bands) - 1)}
+    ratio: dict[int, list] = {i: [] for i in range(len(bands) - 1)}
+    for batch in batches:
+        depth = predict(batch["image"])
+        for j in range(depth.shape[0]):
+            masks = {k: batch[k][j, 0] for k in ("eval_mask", "dynamic_mask") if k in batch}
+            if "dynamic_mask" not in masks:
+                raise ValueError("band_stats needs the test set's dynamic_mask (the static regions)")
+            r = evaluate_sample(depth[j, 0], batch["depth_gt"][j, 0], protocol, kind="depth", keep_maps=True,
+                                **masks)
+            if r.skipped:
+                continue
+            gt, pred = r.maps["gt"], r.maps["pred_depth"]
+            static = r.maps["valid"] & ~masks["dynamic_mask"].numpy().astype(bool)
+            for i in range(len(bands) - 1):
+                m = static & (gt >= bands[i]) & (gt < bands[i + 1])
+                err[i].append(np.abs(pred[m] - gt[m]) / gt[m])
+                ratio[i].append(pred[m] / gt[m])
+    rows, pooled_e, pooled_r = [], [], []
+    total = sum(sum(len(e) for e in err[i]) for i in err)
+    for i in err:
+        e, q = np.concatenate(err[i] or [np.zeros(0)]), np.concatenate(ratio[i] or [np.zeros(0)])
+        pooled_e.append(e), pooled_r.append(q)
+        rows.append(_row(bands[i], bands[i + 1], e, q, total))
+    rows.append(_row(None, None, np.concatenate(pooled_e), np.concatenate(pooled_r), total))
+    return rows
+
+
+def _row(lo, hi, e: np.ndarray, q: np.ndarray, total: int) -> dict:
+    n = int(e.size)
+    nan = float("nan")
+    return {"lo": lo, "hi": hi, "pixels": n, "share": n / total if total else nan,
+            "abs_rel": float(e.mean()) if n else nan,
+            "a1": float((np.maximum(q, 1 / np.maximum(q, 1e-12)) < 1.25).mean()) if n else nan,
+            "pred_over_gt": float(q.mean()) if n else nan}
+
+
+def table(rows: list[dict]) -> str:
+    out = ["| GT depth | share of static pixels | Abs Rel | δ1 | mean pred / GT |", "|---|---|---|---|---|"]
+    for r in rows:
+        name = "all (pooled)" if r["lo"] is None else f"{r['lo']:g}-{r['hi']:g} m"
+        out.append(f"| {name} | {r['share']:.3f} | {r['abs_rel']:.3f} | {r['a1']:.3f} | {r['pred_over_gt']:.3f} |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    import ablation as ab
+
+    from dcpi.data import SyntheticDataModule
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", required=True, help="a Stage A file of benchmarks/ablation.py (stageA-<key>.pt)")
+    ap.add_argument("--data-root", required=True)
+    ap.add_argument("--height", type=int, default=None)
+    ap.add_argument("--width", type=int, default=None)
+    ap.add_argument("--bands", type=float, nargs="+", default=list(DEFAULT_BANDS))
+    ap.add_argument("--batch-size", type=int, default=8)
+    args = ap.parse_args(argv)
+    bands = tuple(args.bands)
+    if len(bands) < 2 or any(b >= a for a, b in zip(bands[1:], bands)):
+        raise SystemExit(f"--bands must be at least two increasing edges, got {list(bands)}")
+    dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=0, height=args.height,
+                             width=args.width)
+    dm.setup("test")
+    model = ab.build(ab.ROWS["baseline"], 0, prior="none")
+    ab.load_stage_a(model, Path(args.weights))
+    model.eval()
+    with torch.no_grad():
+        rows = band_stats(model, dm.test_dataloader(), bands)
+    print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
