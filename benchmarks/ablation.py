@@ -1032,7 +1032,7 @@ def main_staged(argv) -> int:
         fam["wall_s"] = {"stage_a": a_wall, "rows": b_wall, "total": a_wall + b_wall,
                          "n_rows": sum(len(by_seed) for by_seed in fam["rows"].values())}
         fam["claims"] = claims(fam["rows"], args.seeds)
-        fam["table"] = staged_table(family, fam["rows"], args.seeds)
+        fam["table"] = staged_table(family, fam["rows"], args.seeds) + "\n" + claims_lines(fam["claims"])
         fam["args"] = dict(vars(args))  # each family's own command (a report may merge several runs)
         fam["complete"] = not stopped
         print(fam["table"], flush=True)

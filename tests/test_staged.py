@@ -4,6 +4,7 @@ runs every row from its weights; finished rows are skipped on a rerun and a budg
 between units (or at Stage A's next curve point, from where a rerun resumes)."""
 import importlib
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -144,6 +145,11 @@ def test_oracle_pose_rows_train_on_the_scaled_gt_pose(abl, tiny_synthetic, tmp_p
     monkeypatch.setattr(abl.OraclePose, "pose", lambda self, *a: calls.append(a[2]) or pose(self, *a))
     assert abl.main(_args(tiny_synthetic, tmp_path, "--rows", "baseline", "+CGDC", "--seeds", "0", "--pose", "gt")) == 0
     assert sorted(set(calls)) == [-1, 1]
+    table = json.loads((tmp_path / "staged.json").read_text())["families"]["pcg"]["table"]
+    assert "| +CGDC | 0 | static |" in table  # the report's table, then its claims judged
+    assert "1. full beats the baseline on every metric: **not judged (a row is missing)**" in table
+    assert "2. CGDC gives the largest single gain: **not judged" in table
+    assert re.search(r"\+CGDC - baseline [+-]\d\.\d{4} \[", table)  # the interval that exists is given
     for row in ("baseline", "+CGDC"):
         rec = json.loads((tmp_path / "rows" / "pcg" / f"{row}-seed0.json").read_text())
         assert rec["config"]["pose"] == "gt" and rec["oracle_pose_scale"] > 0
