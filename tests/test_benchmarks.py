@@ -256,3 +256,28 @@ def test_depth_bands_split_the_protocols_static_scores_by_gt_depth(tiny_set):
             assert r["pred_over_gt"] == pytest.approx(float(np.mean(20 / static[m])), rel=1e-5)
     assert rows[-1]["share"] == 1.0 and rows[-1]["pixels"] == static.size
     assert "| 20-40 m |" in bands.table(rows)
+
+
+def test_depth_bands_script_end_to_end(tiny_set, tmp_path, capsys, monkeypatch):
+    """The documented command on a Stage A file of benchmarks/ablation.py's format; bad bands are
+    refused before anything loads."""
+    import sys
+
+    import torch
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    for name in ("ablation", "baseline"):
+        sys.modules.pop(name, None)
+    import ablation as ab
+
+    model = ab.build(ab.ROWS["baseline"], 0, prior="none")
+    weights = tmp_path / "stageA-x.pt"
+    torch.save({"depth_net": model.depth_net.state_dict(), "pose_net": model.pose_net.state_dict()}, weights)
+    bands = _load("depth_bands")
+    assert bands.main(["--weights", str(weights), "--data-root", str(tiny_set), "--bands", "0", "20", "80"]) == 0
+    out = capsys.readouterr().out
+    assert "| 0-20 m |" in out and "| 20-80 m |" in out and "| all (pooled) | 1.000 |" in out
+    with pytest.raises(SystemExit, match="increasing"):
+        bands.main(["--weights", str(weights), "--data-root", str(tiny_set), "--bands", "20", "10"])
+    for name in ("ablation", "baseline"):
+        sys.modules.pop(name, None)
