@@ -43,6 +43,7 @@ from typing import Literal, Optional, Sequence
 import numpy as np
 
 from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_problems, read_pseudo_depth
+from .gt_extras import GTExtras
 from .io import (
     IMAGE_EXTS,
     DatasetError,
@@ -56,7 +57,6 @@ from .io import (
     read_intrinsics_txt,
     read_mask,
     read_points_npy,
-    read_pose_txt,
     read_sparse_npz,
     read_text_file,
 )
@@ -181,7 +181,7 @@ class _FolderData(SequenceDataset):
         raise NotImplementedError
 
 
-class FolderDataset(_FolderData):
+class FolderDataset(GTExtras, _FolderData):
     """Training and validation snippets of the folder layout (``split`` ``"train"`` or ``"val"``):
     the train/val sample contract of ``docs/batch.md`` (``frames``, ``frames_aug``, ``K``,
     ``K_scales``, optional ``pseudo_depth`` and GT extras). The arguments are those of
@@ -322,48 +322,6 @@ class FolderDataset(_FolderData):
             out.append((sc["dir"], [names[i + o] for o in self.offsets], sc["K"]))
         return out
 
-    def _check_extras(self) -> set:
-        """GT extras (depth, dynamic, flow, pose): which kinds every scene has, each for every
-        target frame that needs it (and, for ``poses_gt``, frame t-1's pose file); a scene without a
-        kind the others have, or a frame without its file, is an error listing every such file."""
-        kinds = {"depth": ".npy", "dynamic": ".png"}
-        if self._want_pair_gt:
-            kinds.update(flow=".npy", pose=".txt")
-        scenes: dict = {}
-        prev = self.offsets.index(-1) if self._want_snippet_poses and -1 in self.offsets else None
-        pose_stems: dict = {}  # poses_gt also reads frame t-1's pose file
-        for d, names, _ in self.samples:
-            scenes.setdefault(d, set()).add(os.path.splitext(names[0])[0])
-            if prev is not None:
-                pose_stems.setdefault(d, set()).add(os.path.splitext(names[prev])[0])
-        present = {d: {k for k in kinds if (d / k).is_dir()} for d in scenes}
-        common = set.intersection(*present.values()) if present else set()
-        every = set.union(*present.values()) if present else set()
-        problems = []
-        for d, have in present.items():
-            for k in sorted(every - have):
-                problems.append((str(d / k), f"missing GT folder {d / k} (other scenes have {k}/)"))
-            for k in sorted(have & common):
-                listed = set(list_dir(d / k))
-                for stem in sorted(scenes[d] | (pose_stems.get(d, set()) if k == "pose" else set())):
-                    if stem + kinds[k] not in listed:
-                        f = d / k / (stem + kinds[k])
-                        problems.append((str(f), f"missing GT file {f}"))
-        if problems:
-            if not index_problems(problems):
-                msgs = [m for _, m in problems]
-                raise DatasetError(listing(f"{len(msgs)} missing GT extra(s) for {self.root}", msgs), problems[0][0],
-                                   problems)
-            broken = {os.path.dirname(os.path.dirname(p)) + "/" + os.path.splitext(os.path.basename(p))[0]
-                      for p, _ in problems}
-            # a sample needs its target's files, and with poses_gt frame t-1's pose file too
-            broken_pose = {os.path.dirname(os.path.dirname(p)) + "/" + os.path.splitext(os.path.basename(p))[0]
-                           for p, _ in problems if os.path.basename(os.path.dirname(p)) == "pose"}
-            stem = lambda smp, j: f"{smp[0]}/{os.path.splitext(smp[1][j])[0]}"  # noqa: E731
-            self.samples = [smp for smp in self.samples if stem(smp, 0) not in broken
-                            and (prev is None or stem(smp, prev) not in broken_pose)]
-        return common
-
     def _load_train(self, index: int) -> TrainItem:
         d, names, K = self.samples[index]
         paths = [d / n for n in names]
@@ -374,45 +332,6 @@ class FolderDataset(_FolderData):
         if self.load_gt_extras:
             self._load_extras(item, d, stem)
         return item
-
-    def _load_extras(self, item: TrainItem, d: Path, stem: str) -> None:
-        src_hw = item.images[0].shape[:2]
-        kinds = self._extra_kinds
-        if "depth" in kinds:
-            item.depth_gt = read_dense_npy(d / "depth" / f"{stem}.npy", ref_hw=src_hw)
-        if "dynamic" in kinds:
-            item.dynamic_mask = read_mask(d / "dynamic" / f"{stem}.png")
-        if "flow" in kinds:
-            p = d / "flow" / f"{stem}.npy"
-            try:
-                f = np.load(p, allow_pickle=False)
-            except FileNotFoundError:
-                raise DatasetError(f"missing flow file {p}", p) from None
-            except (ValueError, OSError, EOFError) as e:
-                raise DatasetError(f"cannot read flow file {p}: {e}", p) from None
-            if f.ndim != 3 or f.shape[0] != 2:
-                raise DatasetError(f"flow file {p} must have shape (2,H,W), got {f.shape}", p)
-            if not np.all(np.isfinite(f)):
-                raise DatasetError(f"flow file {p}: {int(np.count_nonzero(~np.isfinite(f)))} NaN/inf value(s)", p)
-            item.flow_gt = f.astype(np.float32)
-        if "pose" in kinds:
-            item.pose_gt = read_pose_txt(d / "pose" / f"{stem}.txt")
-            if self._want_snippet_poses:
-                item.poses_gt = np.stack([self._snippet_pose(d, item, o) for o in self.offsets])
-
-    def _snippet_pose(self, d: Path, item: TrainItem, offset: int) -> np.ndarray:
-        """``T`` target -> the frame at ``offset`` (-1, 0 or +1) of the snippet."""
-        if offset == 0:
-            return np.eye(4)
-        if offset == 1:
-            return item.pose_gt
-        prev = os.path.splitext(os.path.basename(item.paths[self.offsets.index(-1)]))[0]
-        path = d / "pose" / f"{prev}.txt"
-        T = read_pose_txt(path)  # frame t-1 -> t
-        try:
-            return np.linalg.inv(T)
-        except np.linalg.LinAlgError:
-            raise DatasetError(f"pose file {path} is not invertible", path) from None
 
 
 class FolderTestDataset(_FolderData):
