@@ -45,8 +45,10 @@ def _model():
         return DCPIDepth(**nets, cpg_warmup_epochs=0, dpc_start_epoch=0, log_images_every_n_steps=0)
     from dcpi.losses import LossConfig
 
-    # the routing of c93a79c's defaults (today's defaults are the release's routing, issue #14)
-    loss = LossConfig(cgdc_grad=["depth", "pose"], dpc_grad=["depth", "pose"], bsca_grad=["depth", "pose", "flow"])
+    # c93a79c's defaults: the paper's routing and the mean over valid pixels (today's defaults are
+    # the release's routing and Monodepth2's mean over all pixels, issue #14)
+    loss = LossConfig(cgdc_grad=["depth", "pose"], dpc_grad=["depth", "pose"], bsca_grad=["depth", "pose", "flow"],
+                      photometric_mean="valid")
     return DCPIDepth(**nets, loss=loss, schedule=CPGSchedule(cpg_warmup_epochs=0, dpc_start_epoch=0))
 
 

@@ -39,11 +39,13 @@ B, H, W = 2, 96, 320
 N_SAMPLES = 256
 
 # cfg overrides per case (dcpi.losses.LossConfig fields) and objective keyword arguments
-#: the gradient routing of c93a79c's defaults, pinned: today's defaults are the release's routing
-#: (issue #14), which the "full_variants" case covers in part
-PAPER_ROUTING = dict(cgdc_grad=["depth", "pose"], dpc_grad=["depth", "pose"], bsca_grad=["depth", "pose", "flow"])
+#: c93a79c's defaults, pinned: the paper's gradient routing and the photometric mean over valid
+#: pixels. Today's defaults are the release's routing and Monodepth2's mean over all pixels (issue
+#: #14), which the "full_variants" case covers
+PAPER_ROUTING = dict(cgdc_grad=["depth", "pose"], dpc_grad=["depth", "pose"], bsca_grad=["depth", "pose", "flow"],
+                     photometric_mean="valid")
 CASES = {
-    "pcg": dict(cfg={}, kw=dict(cpg_on=False, dpc_on=False)),
+    "pcg": dict(cfg=dict(photometric_mean="valid"), kw=dict(cpg_on=False, dpc_on=False)),
     "full": dict(cfg=dict(PAPER_ROUTING), kw=dict(cpg_on=True, dpc_on=True)),
     "full_variants": dict(
         cfg=dict(photometric_mean="all", mask_out_of_bounds=True, derotation="subtract", triangulation="paper",

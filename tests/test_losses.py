@@ -65,14 +65,14 @@ def test_ssim_identity_and_range():
 def test_min_reprojection_automask():
     rep = [torch.tensor([[[[0.1, 0.5]]]]), torch.tensor([[[[0.3, 0.4]]]])]
     idt = [torch.tensor([[[[0.2, 0.3]]]]), torch.tensor([[[[0.9, 0.9]]]])]
-    loss, mn, mask = min_reprojection_loss(rep, idt)
+    loss, mn, mask = min_reprojection_loss(rep, idt, mean_over="valid")
     assert mask.tolist() == [[[[True, False]]]]
     assert loss.item() == pytest.approx(0.1)
-    loss, _, mask = min_reprojection_loss(rep, None)
+    loss, _, mask = min_reprojection_loss(rep, None, mean_over="valid")
     assert mask.all() and loss.item() == pytest.approx(0.25)
     # Monodepth2's mean: every pixel counts, an auto-masked one with its identity error
     rep_g = [r.clone().requires_grad_() for r in rep]
-    loss, _, mask = min_reprojection_loss(rep_g, idt, mean_over="all")
+    loss, _, mask = min_reprojection_loss(rep_g, idt)  # the default
     assert mask.tolist() == [[[[True, False]]]]
     assert loss.item() == pytest.approx((0.1 + (0.3 + 1e-5)) / 2)
     loss.backward()

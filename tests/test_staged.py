@@ -293,9 +293,10 @@ def test_stage_b_lr_options_and_their_keys(abl):
                               height=96, width=320, clip=1.0, prior="dis", b_lr=None, b_anneal=False))()
     plain = {"stage_a": "k", "row": "full", "switches": abl.ROWS["full"], "steps": 200, "batch_size": 8,
               "lr": 3e-4, "seed": 0, "overrides": {"lr_cycle_epochs": 53}, "height": 96, "width": 320, "clip": 1.0,
-              "prior": "dis",  # and the routing default changed on 2026-12-20 (LEGACY_DEFAULTS):
-              "changed_defaults": {"cgdc_grad": ["depth", "pose_tz"], "dpc_grad": ["depth", "pose_tz"],
-                                   "bsca_grad": ["flow"]}}
+              "prior": "dis",  # the routing default changed on 2026-12-20, the photometric mean on
+              # 2026-12-21 (LEGACY_DEFAULTS):
+              "changed_defaults": {"photometric_mean": "all", "cgdc_grad": ["depth", "pose_tz"],
+                                   "dpc_grad": ["depth", "pose_tz"], "bsca_grad": ["flow"]}}
     cfg = abl.row_config(args, "pcg", "full", 0, "k")
     assert abl.config_key(cfg) == abl.config_key(plain)
     assert abl._b_overrides(cfg, 6) == {"lr": 3e-4, "cpg_warmup_epochs": 0, "dpc_start_epoch": 0}
@@ -616,13 +617,15 @@ def test_stage_a_diagnosis_control_is_exact_and_is_kept(abl, tiny_synthetic, tmp
 
 def test_a_changed_default_enters_the_keys_of_the_units_that_take_it(abl, monkeypatch):
     """LEGACY_DEFAULTS is DCPIDepth's defaults as the records were made. Today the gradient routing
-    differs (the release's since 2026-12-20): the CPG rows that take it get it in their key, so the
-    default table's CPG rows rerun; Stage A and the baseline keep theirs (the routing is CPG-only),
-    and so does a row that sets the routing itself (the release-routing records, --cpg-set). A
-    further change (simulated by an older snapshot) enters the same way."""
+    differs (the release's since 2026-12-20) and so does the photometric mean (Monodepth2's over all
+    pixels since 2026-12-21). The units that take a changed default get it in their key, so they
+    rerun: the routing (CPG-only) enters only the CPG rows, the photometric mean every unit. A unit
+    that sets them itself (``--set``, ``--cpg-set``, as the records made before the switches) keeps
+    its key. A further change (simulated by an older snapshot) enters the same way."""
     now = abl.DCPIDepth.setting_defaults()
     routing = {"cgdc_grad": ["depth", "pose_tz"], "dpc_grad": ["depth", "pose_tz"], "bsca_grad": ["flow"]}
-    assert {k: v for k, v in now.items() if k in abl.LEGACY_DEFAULTS and abl.LEGACY_DEFAULTS[k] != v} == routing
+    pm = {"photometric_mean": "all"}
+    assert {k: v for k, v in now.items() if k in abl.LEGACY_DEFAULTS and abl.LEGACY_DEFAULTS[k] != v} == {**routing, **pm}
     args = type("A", (), dict(a_steps=800, a_epochs=8, a_every=None, batch_size=4, lr=1e-4, set=[], height=None,
                               width=None, clip=None, pose_init_tz=None, texture_contrast=1.0, b_steps=200,
                               b_lr=1e-4, prior="dis", cpg_set=[], b_anneal=True))()
@@ -633,18 +636,22 @@ def test_a_changed_default_enters_the_keys_of_the_units_that_take_it(abl, monkey
         return a_cfg, {r: abl.row_config(args, "pcg", r, 0, "k") for r in ("baseline", "full")}
 
     a_cfg, rows = keys()
-    assert "changed_defaults" not in a_cfg and "changed_defaults" not in rows["baseline"]
-    assert rows["full"]["changed_defaults"] == routing
+    assert a_cfg["changed_defaults"] == pm and rows["baseline"]["changed_defaults"] == pm
+    assert rows["full"]["changed_defaults"] == {**pm, **routing}
     args.cpg_set = [f"{k}={json.dumps(v)}" for k, v in routing.items()]  # as the release-routing records
-    assert "changed_defaults" not in keys()[1]["full"]
-    args.cpg_set = []
+    assert keys()[1]["full"]["changed_defaults"] == pm
+    args.set = ["photometric_mean=all"]  # as the records of the photometric-mean lever run
+    a_cfg, rows = keys()
+    assert "changed_defaults" not in a_cfg and all("changed_defaults" not in c for c in rows.values())
+    args.set, args.cpg_set = [], []
     legacy = dict(abl.LEGACY_DEFAULTS, smoothness_weight=1e-4)
     monkeypatch.setattr(abl, "LEGACY_DEFAULTS", legacy)
     a_cfg, rows = keys()
-    assert a_cfg["changed_defaults"] == {"smoothness_weight": 1e-3}  # the PCG stream's; not the routing
-    assert rows["baseline"]["changed_defaults"] == {"smoothness_weight": 1e-3}
-    assert rows["full"]["changed_defaults"] == {"smoothness_weight": 1e-3, **routing}
-    args.set, args.cpg_set = ["smoothness_weight=1e-3"], [f"{k}={json.dumps(v)}" for k, v in routing.items()]
+    assert a_cfg["changed_defaults"] == {"smoothness_weight": 1e-3, **pm}  # the PCG stream's; not the routing
+    assert rows["baseline"]["changed_defaults"] == {"smoothness_weight": 1e-3, **pm}
+    assert rows["full"]["changed_defaults"] == {"smoothness_weight": 1e-3, **pm, **routing}
+    args.set = ["smoothness_weight=1e-3", "photometric_mean=all"]
+    args.cpg_set = [f"{k}={json.dumps(v)}" for k, v in routing.items()]
     a_cfg, rows = keys()
     assert "changed_defaults" not in a_cfg and all("changed_defaults" not in c for c in rows.values())
 

@@ -60,8 +60,9 @@ class LossConfig:
     Args:
         ssim_alpha: weight of SSIM against L1 in the photometric error, eq. (2) (0.85).
         automask: Monodepth2's auto-mask (pixels where the unwarped source fits better are left out).
-        photometric_mean: ``"valid"``: mean over the auto-mask's pixels; ``"all"``: Monodepth2's /
-            the release's mean over every pixel of min(reprojection, identity) errors.
+        photometric_mean: ``"all"`` (default): Monodepth2's mean over every pixel of the per-pixel
+            min(reprojection, identity) errors; ``"valid"``: the mean over the auto-mask's pixels
+            only (our earlier default; ``all`` measured better, docs/fidelity.md, section 5).
         smoothness_weight: edge-aware disparity smoothness, divided by 2^scale (1e-3).
         mask_out_of_bounds: leave out pixels that reproject outside the source (Monodepth2 keeps
             them, border padding).
@@ -89,7 +90,7 @@ class LossConfig:
 
     ssim_alpha: float = 0.85
     automask: bool = True
-    photometric_mean: Literal["valid", "all"] = "valid"  # "all": Monodepth2's / the release's mean
+    photometric_mean: Literal["valid", "all"] = "all"  # Monodepth2's; the measured winner (docs/fidelity.md)
     smoothness_weight: float = 1e-3  # divided by 2^scale
     mask_out_of_bounds: bool = False  # Monodepth2 keeps them (border padding)
     min_depth: float = 0.1

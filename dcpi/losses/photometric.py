@@ -319,7 +319,7 @@ def min_reprojection_loss(
     reprojection: list[Tensor],
     identity: list[Tensor] | None = None,
     identity_bias: float = 1e-5,
-    mean_over: str = "valid",
+    mean_over: str = "all",
     min_identity: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Monodepth2's per-pixel minimum over source frames, with auto-masking.
@@ -335,8 +335,8 @@ def min_reprojection_loss(
 
     Returns (loss, min_error (B,1,H,W), automask (B,1,H,W) bool). ``automask`` is True where a
     reprojection beats every identity error. ``mean_over="valid"``: the loss is the mean of
-    ``min_error`` over those pixels (0 if there are none). ``mean_over="all"`` (Monodepth2 and the
-    release): the mean over every pixel of the minimum over reprojection *and* identity errors,
+    ``min_error`` over those pixels (0 if there are none). ``mean_over="all"`` (the default,
+    Monodepth2's): the mean over every pixel of the minimum over reprojection *and* identity errors,
     so an auto-masked pixel still counts, with its identity error (which has no gradient).
     """
     if mean_over not in ("valid", "all"):
