@@ -120,6 +120,13 @@ class OraclePose(torch.nn.Module):
         T[:, :3, 3] *= self.scale
         return T
 
+    def feed(self, batch: dict, n: int | None = None) -> None:
+        """Take the GT poses of ``batch`` (its first ``n`` samples)."""
+        if "poses_gt" not in batch:
+            raise RuntimeError("--pose gt: the batch has no 'poses_gt' (stride 1 and offsets -1/0/+1 only)")
+        self.poses = batch["poses_gt"][:n]
+        self.frame_ids = [int(i) for i in batch["frame_ids"][0].tolist()]
+
 
 class OracleFeed(L.Callback):
     """Hands each training batch's ``flow_gt`` to an :class:`OracleFlow` and its ``poses_gt`` to an
@@ -130,10 +137,7 @@ class OracleFeed(L.Callback):
         if isinstance(pl_module.flow_net, OracleFlow):
             pl_module.flow_net.flow = batch["flow_gt"]
         if isinstance(pl_module.pose_net, OraclePose):
-            if "poses_gt" not in batch:
-                raise RuntimeError("--pose gt: the training batch has no 'poses_gt' (stride 1 and offsets -1/0/+1 only)")
-            pl_module.pose_net.poses = batch["poses_gt"]
-            pl_module.pose_net.frame_ids = [int(i) for i in batch["frame_ids"][0].tolist()]
+            pl_module.pose_net.feed(batch)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if isinstance(pl_module.flow_net, OracleFlow):
@@ -154,11 +158,11 @@ def posenet_scale(pose_net: PoseNet, dm: SyntheticDataModule, max_batches: int =
             break
         ti, si = pair_indices(batch)
         T = pose_net.pose(batch["frames"][:, ti], batch["frames"][:, si], 1)
-        ratios.append(T[:, :3, 3].norm(dim=-1) / batch["pose_gt"][:, :3, 3].norm(dim=-1).clamp_min(1e-12))
+        ratios += pose_errors(T, batch["pose_gt"])["t_norm_ratio"]
     pose_net.train(was)
     if not ratios:
         raise ValueError("posenet_scale: no validation batch")
-    return float(torch.cat(ratios).median())
+    return float(torch.tensor(ratios).median())
 
 
 def build(switches: dict, seed: int, overrides: dict | None = None, prior: str = "dis",
@@ -714,8 +718,7 @@ def save_row_grid(model: DCPIDepth, dm: SyntheticDataModule, path: Path, n: int 
     if isinstance(flow_net, OracleFlow):  # the oracle rows: these frames' own GT flow
         flow_net.flow = batch["flow_gt"][:n]
     if isinstance(model.pose_net, OraclePose):  # and their own GT pose
-        model.pose_net.poses = batch["poses_gt"][:n]
-        model.pose_net.frame_ids = [int(i) for i in batch["frame_ids"][0].tolist()]
+        model.pose_net.feed(batch, n)
     ti, si = pair_indices(batch)
     depth = model(frames[:, ti])
     T = model.pose_net.pose(frames[:, ti], frames[:, si], 1)

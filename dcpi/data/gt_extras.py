@@ -49,11 +49,11 @@ class GTExtras:
                 msgs = [m for _, m in problems]
                 raise DatasetError(listing(f"{len(msgs)} missing GT extra(s) for {self.root}", msgs), problems[0][0],
                                    problems)
-            broken = {os.path.dirname(os.path.dirname(p)) + "/" + os.path.splitext(os.path.basename(p))[0]
-                      for p, _ in problems}
+            # "<scene>/<frame stem>" of a problem file "<scene>/<kind>/<frame stem>.<ext>"
+            frame = lambda p: f"{os.path.dirname(os.path.dirname(p))}/{os.path.splitext(os.path.basename(p))[0]}"  # noqa: E731
+            broken = {frame(p) for p, _ in problems}
             # a sample needs its target's files, and with poses_gt frame t-1's pose file too
-            broken_pose = {os.path.dirname(os.path.dirname(p)) + "/" + os.path.splitext(os.path.basename(p))[0]
-                           for p, _ in problems if os.path.basename(os.path.dirname(p)) == "pose"}
+            broken_pose = {frame(p) for p, _ in problems if os.path.basename(os.path.dirname(p)) == "pose"}
             stem = lambda smp, j: f"{smp[0]}/{os.path.splitext(smp[1][j])[0]}"  # noqa: E731
             self.samples = [smp for smp in self.samples if stem(smp, 0) not in broken
                             and (prev is None or stem(smp, prev) not in broken_pose)]
