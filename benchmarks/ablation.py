@@ -391,18 +391,6 @@ def diagnosis_table(diag: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def table(results: dict) -> str:
-    head = "| row | region | " + " | ".join(METRICS) + " |\n|---|---|" + "---|" * len(METRICS) + "\n"
-    lines = []
-    for row, res in results.items():
-        for region in ("all", "static", "dynamic"):
-            r = res["regions"].get(region)
-            if r:
-                lines.append(f"| {row} | {region} | " + " | ".join(f"{r[m]:.4f}" for m in METRICS) + " |")
-    return head + "\n".join(lines) + "\n"
-
-
-
 # ============================================================================================
 # The staged protocol: Stage A (PCG only, shared by every row, cached), then Stage B per row
 # ============================================================================================
@@ -1211,10 +1199,10 @@ def main(argv=None) -> int:
     md = (f"Synthetic ablation (Table V style): ResNet18 + PoseNet from scratch, {prior}, "
           f"{per_epoch * args.epochs} steps x batch {args.batch_size}, {args.epochs} epochs "
           f"(CPG off in epoch 0, DPC from epoch {dpc_start_epoch(args.epochs)}), seed {args.seed}"
-          + (f", overrides {overrides}" if overrides else "") + ".\n\n" + table(results))
+          + (f", overrides {overrides}" if overrides else "") + ".\n\n")
     judged = claims(by_row, [args.seed])
-    md += ("\nEach row against the baseline, paired over the test images (95% bootstrap interval of the Abs Rel "
-           "difference), and the paper's three claims judged on them:\n\n" + staged_table("scratch", by_row, [args.seed])
+    md += ("Each row, and its Abs Rel against the baseline paired over the test images (95% bootstrap interval of "
+           "the difference), and the paper's three claims judged on them:\n\n" + staged_table("scratch", by_row, [args.seed])
            + "\n" + claims_lines(judged))
     if args.diagnose:
         diag = diagnose(dm)

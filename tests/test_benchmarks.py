@@ -38,7 +38,8 @@ def test_ablation_script_end_to_end(tiny_set, tmp_path):
     md = out.read_text()
     for row in ("baseline", "full"):
         for region in ("all", "static", "dynamic"):
-            assert f"| {row} | {region} |" in md
+            assert f"| {row} | 0 | {region} |" in md  # each metric once: the table with the intervals
+    assert "| row | region |" not in md
     assert "overrides {'derotation': 'homography'}" in md
     assert {p.name for p in (tmp_path / "abl_rows").iterdir()} == {"baseline-seed0.json", "full-seed0.json"}
     res = json.loads(out.with_suffix(".json").read_text())
