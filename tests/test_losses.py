@@ -81,6 +81,22 @@ def test_min_reprojection_automask():
         min_reprojection_loss(rep, idt, mean_over="median")
 
 
+def test_mean_over_all_is_the_valid_mean_gradient_scaled_by_the_valid_fraction():
+    """The auto-masked pixels add identity errors, which have no gradient: Monodepth2's mean over
+    all pixels has the gradient of the mean over valid pixels times the valid fraction."""
+    g = torch.Generator().manual_seed(3)
+    rep = [torch.rand(2, 1, 8, 12, generator=g, requires_grad=True) for _ in range(2)]
+    idt = [torch.rand(2, 1, 8, 12, generator=g) for _ in range(2)]
+    loss_all, _, mask = min_reprojection_loss(rep, idt, mean_over="all")
+    grads_all = torch.autograd.grad(loss_all, rep)
+    loss_valid, _, mask_v = min_reprojection_loss(rep, idt, mean_over="valid")
+    grads_valid = torch.autograd.grad(loss_valid, rep)
+    frac = mask.float().mean()
+    assert torch.equal(mask, mask_v) and 0.2 < frac < 0.8  # both kinds of pixel are present
+    for ga, gv in zip(grads_all, grads_valid):
+        torch.testing.assert_close(ga, frac * gv)
+
+
 def test_gt_substitution_photometric_floor_and_cpg_zero():
     scene = make_scene()
     disps, flow = gt_inputs(scene)
