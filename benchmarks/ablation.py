@@ -1089,24 +1089,36 @@ def _stage_a_diagnosis(args, dm, fam: dict, family: str, a_seed: int, a_cfg: dic
 def _merge_earlier_families(report: dict, out: Path) -> None:
     """Keep the families of an earlier report at ``out`` that this run did not touch (each with
     the ``args`` of the run that made it), so that families run by separate commands, e.g. with
-    different Stage A budgets, share one report. A family this run touched replaces its old entry."""
+    different Stage A budgets, share one report. A family this run finished replaces its old
+    entry. One the budget stopped does not replace a complete earlier entry (a partial table would
+    hide a finished one): the earlier entry stays in ``families`` and this run's partial one goes
+    to ``in_progress``, until a run finishes it."""
     if not out.exists():
         return
     try:
         old = json.loads(out.read_text())
     except json.JSONDecodeError as e:
         raise SystemExit(f"{out}: not a JSON report ({e}); move it away or give another --out") from e
+    old_families = old.get("families", {})
+    in_progress = {name: fam for name, fam in old.get("in_progress", {}).items() if name not in report["families"]}
+    for name in list(report["families"]):
+        prev = old_families.get(name)
+        if not report["families"][name]["complete"] and prev is not None and prev.get("complete", False):
+            in_progress[name] = report["families"].pop(name)
     kept = []
-    for name, fam in old.get("families", {}).items():
+    for name, fam in old_families.items():
         if name in report["families"]:
             continue
         fam.setdefault("args", old.get("args"))
         fam.setdefault("complete", bool(old.get("complete", False)))
         report["families"][name] = fam
         kept.append(name)
+    if in_progress:
+        report["in_progress"] = in_progress
     if kept:
         report["kept_from_earlier_runs"] = kept
-        report["complete"] = bool(report["complete"]) and all(report["families"][n]["complete"] for n in kept)
+        report["complete"] = (bool(report["complete"]) and not in_progress
+                              and all(report["families"][n]["complete"] for n in kept))
 
 
 def scratch_row_config(args, row: str, overrides: dict, data_fp: str) -> dict:

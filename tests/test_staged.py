@@ -499,7 +499,10 @@ def test_staged_ablation_end_to_end_resumes_and_caches(abl, counted, tiny_synthe
     assert counted == {"a": 2, "row": 5}
     part = json.loads((tmp_path / "staged.json").read_text())
     assert part["stopped_before"] == "pcg / full / seed 1"
-    assert part["families"]["pcg"]["stage_a"] == fam["stage_a"]
+    # the partial table does not hide the finished one: it waits in "in_progress"
+    assert part["families"]["pcg"]["table"] == fam["table"] and part["families"]["pcg"]["complete"] is True
+    assert part["in_progress"]["pcg"]["stage_a"] == fam["stage_a"] and part["in_progress"]["pcg"]["complete"] is False
+    assert "1" not in part["in_progress"]["pcg"]["rows"]["full"] and part["complete"] is False
     monkeypatch.setattr(abl.Budget, "exhausted", lambda self: False)
     row = json.loads((rows / "full-seed0.json").read_text())
     assert len(row["per_image"]["static"]["abs_rel"]) == n_test  # every test image, in order
@@ -514,7 +517,8 @@ def test_staged_ablation_end_to_end_resumes_and_caches(abl, counted, tiny_synthe
     assert rep["families"]["pcg+normal"]["rows"]["baseline"]["0"]["schedule"][0]["normal"] > 0
     # the same --out keeps the family of the earlier command, with that command's arguments
     assert rep["kept_from_earlier_runs"] == ["pcg"] and rep["families"]["pcg"]["args"]["families"] == ["pcg"]
-    assert rep["families"]["pcg"]["stage_a"] == fam["stage_a"] and rep["families"]["pcg"]["complete"] is False
+    assert rep["families"]["pcg"]["stage_a"] == fam["stage_a"] and rep["families"]["pcg"]["complete"] is True
+    assert rep["in_progress"]["pcg"]["complete"] is False  # carried until a run finishes the family
     assert rep["families"]["pcg+normal"]["args"]["families"] == ["pcg+normal"] and rep["complete"] is False
 
 
