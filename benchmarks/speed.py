@@ -31,6 +31,12 @@ from round to round, so no step always runs first. The goal's ratios are also gi
 statistic: the median over rounds of each round's own ratio, with a 95% bootstrap interval over
 the rounds, and a verdict against ``--goal`` (met: the interval lies below it; not met: above it;
 undecided: it contains the goal, so more rounds or a quieter machine are needed).
+
+``--malloc keep`` (the default) runs with glibc keeping the memory a step frees
+(:func:`dcpi.runtime.keep_freed_memory`, which the ``dcpi`` command line applies at start);
+``--malloc default`` with glibc's own thresholds. It is process-wide, so it applies to every
+step of a run alike; compare the two settings in two runs. The minor page faults per step are
+printed with the times.
 """
 from __future__ import annotations
 
@@ -43,10 +49,16 @@ from pathlib import Path
 import torch
 from torch import nn
 
+try:
+    import resource
+except ImportError:  # not on Windows: no fault counts
+    resource = None
+
 from dcpi.losses import _fused_cpu as fused
 from dcpi.models import PoseNet, create_depth_net, create_flow_net, list_depth_nets
 from dcpi.models.compile import compile_losses
 from dcpi.module import DCPIDepth
+from dcpi.runtime import keep_freed_memory
 
 
 class _Cached(nn.Module):
@@ -63,21 +75,32 @@ class _Cached(nn.Module):
 CLOCK = time.perf_counter
 
 
-def _interleaved(fns: dict, iters: int, warmup: int = 2, rounds: dict | None = None) -> dict:
+def _minor_faults() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt if resource is not None else 0
+
+
+def _interleaved(fns: dict, iters: int, warmup: int = 2, rounds: dict | None = None,
+                 faults: dict | None = None) -> dict:
     """Median seconds per call of each function, timed in rounds (one call of each per round, the
-    order rotated by one each round). ``rounds``, if given, receives every round's seconds."""
+    order rotated by one each round). ``rounds``, if given, receives every round's seconds;
+    ``faults`` the median minor page faults per call of each function (0 where not counted)."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     ts = {k: [] for k in fns}
+    pf = {k: [] for k in fns}
     keys = list(fns)
     for r in range(iters):
         for k in keys[r % len(keys):] + keys[:r % len(keys)]:
+            f0 = _minor_faults()
             t = CLOCK()
             fns[k]()
             ts[k].append(CLOCK() - t)
+            pf[k].append(_minor_faults() - f0)
     if rounds is not None:
         rounds.update(ts)
+    if faults is not None:
+        faults.update({k: statistics.median(v) for k, v in pf.items()})
     return {k: statistics.median(v) for k, v in ts.items()}
 
 
@@ -238,10 +261,12 @@ def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: b
 
         fns["pcg_ref"] = run_ref
     rounds: dict = {}
-    t = _interleaved(fns, iters, rounds=rounds)
+    faults: dict = {}
+    t = _interleaved(fns, iters, rounds=rounds, faults=faults)
     for key in ("full", "noflow", "nets_flow"):
         t.setdefault(key, float("nan"))
     t["rounds"] = rounds
+    t["faults"] = faults
     model.flow_net = flow_net
     return t
 
@@ -349,7 +374,13 @@ def main(argv=None) -> int:
     ap.add_argument("--pcg-only", action="store_true",
                     help="time only the goal's steps (PCG and networks-only, with --ref / --compiled): rounds of a "
                          "third of the time, for more --iters on a noisy machine; the full-step columns are n/a")
+    ap.add_argument("--malloc", choices=["keep", "default"], default="keep",
+                    help="keep: glibc keeps freed memory for the next step (dcpi.runtime.keep_freed_memory, what the "
+                         "dcpi command line does); default: glibc's own trimming and mmap thresholds")
     args = ap.parse_args(argv)
+    malloc = "glibc default"
+    if args.malloc == "keep":
+        malloc = "freed memory kept (keep_freed_memory)" if keep_freed_memory() else "glibc default (no mallopt here)"
     if args.compile_losses:
         compile_losses()
     if args.kernel:
@@ -364,6 +395,7 @@ def main(argv=None) -> int:
     head = (f"device cpu, threads {torch.get_num_threads()}, batch {B}, sizes "
             f"{', '.join(f'{h}x{w}' for h, w in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
             f"medians of {args.clock} time, torch {torch.__version__}, photometric kernel: {kernel}"
+            + f", malloc: {malloc}"
             + (", PCG and networks-only steps only" if args.pcg_only else "")
             + (", compiled photometric kernel" if args.compile_losses else ""))
     print(head, flush=True)
@@ -386,7 +418,9 @@ def main(argv=None) -> int:
                   + (f"; PCG with the compiled loss kernel {t['pcg_compiled']*1e3:.0f} ms (/ networks "
                      f"{t['pcg_compiled']/t['nets']:.3f})" if "pcg_compiled" in t else "")
                   + (f"; PCG with the loss code of {args.ref} {t['pcg_ref']*1e3:.0f} ms (/ networks "
-                     f"{t['pcg_ref']/t['nets']:.3f})" if "pcg_ref" in t else ""), flush=True)
+                     f"{t['pcg_ref']/t['nets']:.3f})" if "pcg_ref" in t else "")
+                  + "; minor page faults per step (median): "
+                  + ", ".join(f"{k} {v:.0f}" for k, v in t["faults"].items()), flush=True)
             if not args.no_inference:
                 inf_rows.append((name, f"{H}x{W}", *time_inference(name, H, W, args.iters * 2)))
     lines = ["", "| backbone | size | PCG step ms | networks-only ms | PCG / networks-only | full step ms | "
@@ -407,6 +441,12 @@ def main(argv=None) -> int:
                 med, lo, hi = paired_ratio(t["rounds"][key], t["rounds"]["nets"])
                 lines.append(f"| {name} | {size} | {label} | {med:.3f} | [{lo:.3f}, {hi:.3f}] | "
                              f"{verdict(lo, hi, args.goal)} |")
+    if rows:
+        lines += ["", f"Minor page faults per step (median over the rounds; malloc: {malloc}):", "",
+                  "| page faults | backbone | size | " + " | ".join(rows[0][2]["faults"]) + " |",
+                  "|---|---|---|" + "---|" * len(rows[0][2]["faults"])]
+    for name, size, t in rows:
+        lines.append(f"| faults | {name} | {size} | " + " | ".join(f"{v:.0f}" for v in t["faults"].values()) + " |")
     if args.compiled:
         lines += ["", "PCG step with the opt-in compiled loss kernel (`compile_losses`; the networks eager in both "
                   "PCG columns and in the floor), same interleaved rounds:", "",

@@ -65,6 +65,7 @@ from dcpi.clitools import (  # noqa: F401 - re-exported: the names the tests and
     resolve_run_checkpoint,
 )
 from dcpi.module import DCPIDepth
+from dcpi.runtime import apply_from_env
 
 # ---------------------------------------------------------------------------------- the CLI
 _TEMP_ROOTS: list[str] = []
@@ -420,6 +421,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     debug = os.environ.get("DCPI_DEBUG", "").strip() not in ("", "0") or "--traceback" in argv
     argv = join_negative_numbers([a for a in argv if a != "--traceback"])
     quiet_third_party()
+    apply_from_env()  # glibc keeps freed memory between steps (dcpi.runtime; DCPI_KEEP_FREED_MEMORY=0: off)
     try:
         return _dispatch(argv)
     except TrainingInterrupted as e:

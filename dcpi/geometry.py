@@ -265,14 +265,15 @@ def derotate_flow(flow: Tensor, K: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
 
 
 @_no_autocast
-def warp(image: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
+def warp(image: Tensor, flow: Tensor, with_in_bounds: bool = True) -> tuple[Tensor, Tensor | None]:
     """Sample ``image`` (B,C,H,W) at ``p + flow(p)``: returns (warped, in_bounds (B,1,H,W)).
 
     Bilinear ``grid_sample`` with ``align_corners=True`` (pixel-centre convention, see module
     docstring) and ``padding_mode="border"``; ``in_bounds`` marks pixels whose sample point lies
     inside the source image (``0 <= u <= W-1``, ``0 <= v <= H-1``).  The image and flow may
     have different spatial sizes only if flow is given at the image resolution (it is not
-    rescaled here).
+    rescaled here). ``with_in_bounds=False``: ``in_bounds`` is not computed and is None (a caller
+    that keeps out-of-view pixels saves its seven passes).
     """
     flow = _f32(flow)
     B, _, H, W = flow.shape
@@ -285,6 +286,8 @@ def warp(image: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     else:
         grid = _sample_grid(p)[0]
     out = F.grid_sample(_f32(image), grid, mode="bilinear", padding_mode="border", align_corners=True)
+    if not with_in_bounds:
+        return out, None
     inb = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
     return out, inb.unsqueeze(1)
 

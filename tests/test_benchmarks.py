@@ -81,6 +81,10 @@ def test_speed_script_end_to_end(capsys):
     assert len(cells) == 9 and all(c != "nan" for c in cells[1:]), row
     paired = [line for line in out.splitlines() if line.startswith("| lite-mono-tiny | 64x192 | PCG, eager loss |")]
     assert len(paired) == 1 and paired[0].rstrip(" |").rsplit("| ", 1)[1] in ("met", "not met", "undecided"), paired
+    faults = [line for line in out.splitlines() if line.startswith("| faults | lite-mono-tiny | 64x192 |")]
+    assert len(faults) == 1, out
+    counts = [c.strip() for c in faults[0].strip("|").split("|")][3:]
+    assert len(counts) == 5 and all(c.isdigit() for c in counts), faults  # pcg, nets, full, noflow, nets_flow
 
 
 def test_speed_pcg_only_times_the_goals_steps_only(monkeypatch):

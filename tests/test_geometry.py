@@ -141,6 +141,19 @@ def test_warp_identity_shift_and_mask():
     assert torch.isfinite(out).all() and not inb.any()
 
 
+def test_warp_without_in_bounds_samples_the_same_bits():
+    gen = torch.Generator().manual_seed(3)
+    img = torch.rand(2, 3, 12, 20, generator=gen)
+    flow = (6 * torch.rand(2, 2, 12, 20, generator=gen) - 3).requires_grad_()
+    out, inb = g.warp(img, flow)
+    out2, none = g.warp(img, flow, with_in_bounds=False)
+    assert none is None and inb is not None and not inb.all()  # some samples leave the image
+    assert torch.equal(out, out2)
+    (ga,) = torch.autograd.grad(out.square().sum(), flow)
+    (gb,) = torch.autograd.grad(out2.square().sum(), flow)
+    assert torch.equal(ga, gb) and ga.abs().sum() > 0
+
+
 @pytest.mark.parametrize("method", ["lsq", "paper"])
 def test_triangulate_recovers_depth_exact_flow(gen, method):
     """Random D in 1-80 m, R up to 5 deg, t mostly forward (0.5-2 m) with lateral parts.

@@ -302,7 +302,7 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
         oob = None
         for fid, src in sources.items():
             rflow, rvalid = geo.rigid_flow(depth, K, poses[fid], rays=rays)
-            warped, inb = geo.warp(src, rflow)
+            warped, inb = geo.warp(src, rflow, with_in_bounds=cfg.mask_out_of_bounds)
             err = photometric_error(warped, target, cfg.ssim_alpha, stats)
             if return_maps and s == 0:
                 maps["pcg_warped"][fid], maps["pcg_flow_rigid"][fid] = warped.detach(), rflow.detach()
