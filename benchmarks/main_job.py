@@ -43,6 +43,26 @@ def machine() -> str:
     return f"{cpu}, {cores} cores available, load average before the start {load}"
 
 
+def packages() -> str:
+    """The versions of the packages that decide the job's numbers: the synthetic set's JPEG and
+    resampling come from OpenCV, so two OpenCV releases give two different training sets."""
+    from importlib import metadata
+
+    names = ("torch", "torchvision", "lightning", "numpy", "opencv-python-headless", "kornia", "timm")
+    out = []
+    for n in names:
+        try:
+            out.append(f"{n} {metadata.version(n)}")
+        except metadata.PackageNotFoundError:
+            out.append(f"{n} absent")
+    try:  # the cv2 that the job imports (PYTHONPATH may shadow the installed wheel)
+        out.append("cv2 " + subprocess.run([sys.executable, "-c", "import cv2; print(cv2.__version__)"],
+                                           capture_output=True, text=True, check=True).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        out.append("cv2 not importable")
+    return ", ".join(out)
+
+
 def _pump(src, sinks) -> None:
     for line in src:
         for s in sinks:
@@ -80,6 +100,7 @@ def main(argv=None) -> int:
     cmd = [sys.executable, str(ROOT / "cli.py"), "fit", "--config", str(ROOT / "configs" / "synthetic.yaml"),
            *args.extra]
     print(f"machine: {machine()}")
+    print(f"packages: {packages()}")
     print(f"running: python cli.py fit --config configs/synthetic.yaml {' '.join(args.extra)}".rstrip()
           + f"  (in {work})", flush=True)
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
