@@ -71,7 +71,8 @@ def _pump(src, sinks) -> None:
 
 
 def table_of(stdout: str) -> str:
-    """The test table the job printed: from 'Protocol ...' to the end of the markdown table."""
+    """The test table the job printed: from 'Protocol ...' to the end of the markdown table, and the
+    constant depth's score printed under it."""
     lines = stdout.splitlines()
     start = next((i for i, ln in enumerate(lines) if ln.startswith("Protocol ")), None)
     if start is None:
@@ -83,6 +84,8 @@ def table_of(stdout: str) -> str:
             seen_table = True
         elif seen_table:
             break
+        end += 1
+    if end < len(lines) and lines[end].startswith("A constant depth"):  # the reference under the table
         end += 1
     return "\n".join(lines[start:end])
 

@@ -1,4 +1,4 @@
-# The CPU default: the procedural synthetic driving set (generated on first use), ResNet18
+# The CPU default: the procedural synthetic driving set (64x224, generated on first use), ResNet18
 # without ImageNet weights, OpenCV DIS flow with the trainable refiner (BSCA).
 # `python cli.py fit --config configs/synthetic.yaml` trains and prints the test table at the end
 # (test_after_fit). `python cli.py test --config configs/synthetic.yaml --ckpt_path best` tests the
@@ -8,10 +8,13 @@ seed_everything: 0
 test_after_fit: true
 trainer:
   devices: 1
-  # the budget of the README's main job (<= 10 min on 2 cores, data generation included):
-  # 5 epochs x 50 steps of batch 4; CPG on from epoch 1, DPC in the last epoch
+  # the budget of the README's main job (about 10 min on 2 cores, data generation included):
+  # 5 epochs x 38 steps (the whole training set) of batch 8; CPG on from epoch 1, DPC in the last
+  # epoch; the gradient norm clipped at 1 (from scratch, without it a run can collapse to a
+  # constant depth: docs/results.md, section 3)
   max_epochs: 5
   limit_train_batches: 50
+  gradient_clip_val: 1.0
   limit_val_batches: 5
   log_every_n_steps: 10
   default_root_dir: logs/synthetic
@@ -27,6 +30,10 @@ model:
       class_path: dcpi.models.ResNet18DepthNet
     pose_net:
       class_path: dcpi.models.PoseNet
+      init_args:
+        # a forward-driving start (docs/results.md, section 3): the untrained PoseNet's ~0
+        # translation sets a depth scale whose near range falls below min_depth
+        init_translation: [0.0, 0.0, -0.05]
     flow_net: model/dis-refine.yaml
     # 3e-4 instead of the paper's 1e-4: from scratch (no ImageNet weights) the PCG stream starts to
     # learn after ~200 steps at 3e-4 (docs/results.md, section 3); 1e-3 collapsed to a constant

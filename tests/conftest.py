@@ -29,9 +29,12 @@ def make_tiny_synthetic(out: Path) -> Path:
 
 
 def synthetic_data_args(root: str | Path, batch_size: int = 2) -> list[str]:
-    """``--data.init_args...`` for the synthetic config on ``root``: no workers, small batches."""
+    """``--data.init_args...`` for the synthetic config on ``root``: no workers, small batches, the
+    set's stored size and whatever texture contrast it was made with (the config's main-job set is
+    64x224 at contrast 3; the tests' sets are smaller and of the default contrast)."""
     return ["--data.init_args.data_root", str(root), "--data.init_args.num_workers", "0",
-            "--data.init_args.batch_size", str(batch_size)]
+            "--data.init_args.batch_size", str(batch_size), "--data.init_args.height", "null",
+            "--data.init_args.width", "null", "--data.init_args.texture_contrast", "null"]
 
 
 def synthetic_cli_args(root: str | Path, logdir: str | Path, batch_size: int = 2) -> list[str]:

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from dcpi import cli
+from tests.conftest import synthetic_data_args
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
@@ -24,9 +25,7 @@ def tiny_root(tiny_synthetic):
 def common(root, logdir):
     return [
         "--config", CONFIG,
-        "--data.init_args.data_root", str(root),
-        "--data.init_args.num_workers", "0",
-        "--data.init_args.batch_size", "2",
+        *synthetic_data_args(root),
         "--trainer.default_root_dir", str(logdir),
         "--trainer.logger.init_args.save_dir", str(logdir),
     ]

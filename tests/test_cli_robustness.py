@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from dcpi import cli
+from tests.conftest import synthetic_data_args
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
@@ -25,8 +26,7 @@ def tiny_root(tiny_synthetic):
 
 
 def data_args(root):
-    return ["--data.init_args.data_root", str(root), "--data.init_args.num_workers", "0",
-            "--data.init_args.batch_size", "2"]
+    return synthetic_data_args(root)
 
 
 @pytest.fixture(scope="module")
@@ -251,7 +251,7 @@ def test_negative_numbers_after_a_space(capsys):
 def test_check_reports_every_problem_of_the_data(tiny_root, tmp_path, capsys):
     import shutil
 
-    assert cli.main(["check", "--config", CONFIG, "--data.init_args.data_root", str(tiny_root)]) == 0
+    assert cli.main(["check", "--config", CONFIG, *data_args(tiny_root)]) == 0
     assert "check: no problem found" in capsys.readouterr().out
     bad = tmp_path / "bad"
     shutil.copytree(tiny_root, bad)
@@ -262,7 +262,7 @@ def test_check_reports_every_problem_of_the_data(tiny_root, tmp_path, capsys):
         img.write_bytes(b"not an image")
     gt = sorted((bad / "testing" / "depth").glob("*.npy"))[1]
     gt.unlink()
-    assert cli.main(["check", "--config", CONFIG, "--data.init_args.data_root", str(bad)]) == 1
+    assert cli.main(["check", "--config", CONFIG, *data_args(bad)]) == 1
     cap = capsys.readouterr()
     for path in (*images, gt):
         assert str(path.relative_to(bad)) in cap.out, cap.out

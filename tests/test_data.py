@@ -831,6 +831,38 @@ def test_synthetic_datamodule_batches(synthetic_root, tmp_path, caplog):
     assert dm2.has_val_set is False and dm2.val_has_depth_gt is False
 
 
+def test_synthetic_datamodule_generates_the_asked_contrast_and_refuses_a_set_made_otherwise(tmp_path):
+    """texture_contrast reaches the generator; an existing set whose meta.json disagrees with a
+    generation parameter that the config gives is an error naming that file and field, and the
+    set is left as it was."""
+    import json
+
+    out = tmp_path / "tc"
+    kw = dict(scenes=1, val_scenes=0, test_scenes=0, frames=3, height=16, width=48, num_workers=0)
+    SyntheticDataModule(str(out), generate=True, texture_contrast=3.0, **kw).prepare_data()
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["texture_contrast"] == 3.0 and meta["frames"] == 3
+    # the contrast reached the renderer: the same scene at the default contrast has other pixels
+    # (what the contrast does to the textures is tested in tests/test_synthetic.py)
+    ref = tmp_path / "ref"
+    SyntheticDataModule(str(ref), generate=True, **kw).prepare_data()
+    a = cv2.imread(str(out / "training/train_000/000000.jpg")).astype(np.float32)
+    b = cv2.imread(str(ref / "training/train_000/000000.jpg")).astype(np.float32)
+    assert np.abs(a - b).mean() > 1.0
+    SyntheticDataModule(str(out), texture_contrast=3.0, **kw).prepare_data()  # matches: no error
+    SyntheticDataModule(str(out), num_workers=0).prepare_data()  # nothing asked: nothing checked
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    for bad, field in ((dict(texture_contrast=1.0), "texture_contrast=1.0"), (dict(frames=4), "frames=4"),
+                       (dict(gen_seed=5), "gen_seed=5"), (dict(scenes=2), "scenes=2")):
+        args = {**kw, **bad}
+        with pytest.raises(DatasetError, match=field) as ei:
+            SyntheticDataModule(str(out), generate=True, **args).prepare_data()
+        assert str(out / "meta.json") in str(ei.value) and ei.value.path == str(out / "meta.json")
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before  # nothing regenerated or removed
+    with pytest.raises(ValueError, match="texture_contrast must be > 0"):
+        SyntheticDataModule(str(out), texture_contrast=0.0)
+
+
 def test_make3d_datamodule_batches(tmp_path):
     dm = Make3DDataModule(str(make_make3d(tmp_path / "m")), height=16, width=32, num_workers=0)
     dm.setup("test")

@@ -323,6 +323,41 @@ def test_evaluator_regions_skip_images_without_dynamic_pixels():
     assert list(ev2.compute()["regions"]) == ["all"]
 
 
+def test_a_constant_depths_score_is_reported_beside_the_table():
+    """Under median scaling, the results carry a constant prediction's metrics and the report
+    prints them; by hand: GT 2 on 3/4 of the pixels and 8 on 1/4 -> median 2, so a constant
+    scores Abs Rel (1/4)*|2-8|/8 = 0.1875, δ1 = 3/4 (full image); on the dynamic region (the 8s)
+    Abs Rel 0.75, δ1 0; per_region scaling takes the region's own median (8 there: exact)."""
+    from dcpi.eval.report import format_report
+
+    gt = np.full((8, 8), 2.0, np.float32)
+    gt[:2] = 8.0
+    dyn = np.zeros((8, 8), bool)
+    dyn[:2] = True
+    pred = np.random.default_rng(0).uniform(1, 5, (8, 8))  # the prediction does not enter the reference
+    r = evaluate_sample(pred, gt, "ddad", "depth", dynamic_mask=dyn)
+    assert r.constant["all"]["abs_rel"] == pytest.approx(0.1875) and r.constant["all"]["a1"] == pytest.approx(0.75)
+    assert r.constant["dynamic"]["abs_rel"] == pytest.approx(0.75) and r.constant["dynamic"]["a1"] == 0.0
+    assert r.constant["static"]["abs_rel"] == 0.0
+    per = evaluate_sample(pred, gt, "ddad", "depth", dynamic_mask=dyn, region_scaling="per_region")
+    assert per.constant["dynamic"]["abs_rel"] == 0.0 and per.constant["all"] == r.constant["all"]
+    # a constant prediction scores exactly the reference
+    same = evaluate_sample(np.full((8, 8), 3.0), gt, "ddad", "depth", dynamic_mask=dyn)
+    assert same.metrics == same.constant
+    ev = DepthEvaluator("ddad", pred_kind="depth")
+    ev.update(np.stack([pred[None], pred[None]]), {"depth_gt": np.stack([gt[None], gt[None] * 2]),
+                                                   "dynamic_mask": np.stack([dyn[None], dyn[None]])})
+    res = ev.compute()
+    assert res["reference"]["constant"]["all"]["abs_rel"] == pytest.approx(0.1875)
+    text = format_report(res)
+    assert ("A constant depth (median-scaled; what a network that learned nothing scores): full image Abs Rel "
+            "0.188, δ<1.25 0.750; static Abs Rel 0.000, δ<1.25 1.000; dynamic Abs Rel 0.750, δ<1.25 0.000") in text
+    # without median scaling there is no such reference, and no line
+    fixed = DepthEvaluator("ddad", pred_kind="depth", scaling="none")
+    fixed.update(pred[None, None], {"depth_gt": gt[None, None]})
+    res = fixed.compute()
+    assert "reference" not in res and "constant depth" not in format_report(res)
+
 def test_evaluator_variable_size_gt_and_scaling_stats():
     gts = [np.full((1, 6, 9), 10.0, np.float32), np.full((1, 5, 7), 4.0, np.float32)]
     preds = np.stack([np.full((1, 4, 4), 0.5), np.full((1, 4, 4), 0.25)])  # disparities

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from dcpi import models as M
+from tests.conftest import synthetic_data_args
 
 torch.set_num_threads(2)
 
@@ -455,9 +456,7 @@ def _cli():
 
 def _cli_args(tiny_root: Path, folder: Path, logdir: Path) -> list[str]:
     return ["--config", str(ROOT / "configs" / "synthetic.yaml"),
-            "--data.init_args.data_root", str(tiny_root),
-            "--data.init_args.num_workers", "0",
-            "--data.init_args.batch_size", "2",
+            *synthetic_data_args(tiny_root),
             "--trainer.default_root_dir", str(logdir),
             "--trainer.logger.init_args.save_dir", str(logdir),
             "--model.init_args.depth_net.init_args.weights_path", str(folder)]

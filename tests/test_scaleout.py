@@ -25,6 +25,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from tests.conftest import synthetic_data_args
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
 TIMEOUT = 300
@@ -136,9 +138,11 @@ def base_args(root, logdir, out, batch=2, hang_at_step=0):
     cb = {"class_path": "scaleout_probe.Probe", "init_args": {"out": str(out), "hang_at_step": hang_at_step}}
     return [
         "--config", CONFIG,
-        "--data.init_args.data_root", str(root),
-        "--data.init_args.num_workers", "0",
-        "--data.init_args.batch_size", str(batch),
+        *synthetic_data_args(root, batch),
+        # the untrained PoseNet's ~0 translation, not the main job's forward prior: with the prior,
+        # the 2-step checkpoint's DPC mask is empty on the tiny set (val/dpc 0), and these tests
+        # need every loss non-zero to tell a synced metric from rank 0's own
+        '--model.init_args.pose_net={"class_path": "dcpi.models.PoseNet", "init_args": {"init_translation": null}}',
         "--trainer.default_root_dir", str(logdir),
         "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
         "--trainer.logger.init_args.save_dir", str(logdir),
@@ -329,8 +333,7 @@ def test_ddp_test_command_matches_one_process(probe, tiny_synthetic, tmp_path):
     got = {}
     for tag, extra in (("1", []), ("2", [*DDP, "--trainer.strategy", "ddp"])):
         out = tmp_path / tag
-        args = ["test", "--config", CONFIG, "--data.init_args.data_root", str(root),
-                "--data.init_args.num_workers", "0", "--trainer.default_root_dir", str(out),
+        args = ["test", "--config", CONFIG, *synthetic_data_args(root), "--trainer.default_root_dir", str(out),
                 "--trainer.logger.init_args.save_dir", str(out),
                 "--model.init_args.depth_net.init_args.weights_path", str(weights), *extra]
         if extra:
@@ -444,8 +447,7 @@ def test_last_ckpt_is_the_latest_state_when_the_metric_does_not_improve(tiny_roo
     cli = _load_cli()
     ck = tmp_path / "ck"
     cb = {"class_path": "dcpi.callbacks.DCPICheckpoint", "init_args": {"monitor": "epoch", "dirpath": str(ck)}}
-    assert cli.main(["fit", "--config", CONFIG, "--data.init_args.data_root", str(tiny_root),
-                     "--data.init_args.num_workers", "0", "--data.init_args.batch_size", "2",
+    assert cli.main(["fit", "--config", CONFIG, *synthetic_data_args(tiny_root),
                      "--trainer.default_root_dir", str(tmp_path),
                      "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
                      "--trainer.logger.init_args.save_dir", str(tmp_path),

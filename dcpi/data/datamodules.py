@@ -257,6 +257,12 @@ class SyntheticDataModule(FolderDataModule):
     so that no GT extra is resampled. Train/val samples carry ``depth_gt`` (sky = 150 m, as
     stored), ``flow_gt``, ``pose_gt`` and ``dynamic_mask``; test samples ``eval_mask`` (non-sky)
     and ``dynamic_mask`` (moving vehicles).
+
+    ``texture_contrast`` is the generator's (None: its default, 1). A set that exists already is
+    checked against every generation parameter given here (``scenes``, ``val_scenes``,
+    ``test_scenes``, ``frames``, ``gen_seed``, ``texture_contrast``; None: not checked): a
+    different value in its ``meta.json`` is a DatasetError that names the file and the field, and
+    nothing is regenerated over it.
     """
 
     eval_protocol = "synthetic"
@@ -270,7 +276,8 @@ class SyntheticDataModule(FolderDataModule):
         val_scenes: Optional[int] = None,
         test_scenes: Optional[int] = None,
         frames: Optional[int] = None,
-        gen_seed: int = 0,
+        gen_seed: Optional[int] = None,
+        texture_contrast: Optional[float] = None,
         generate: bool = False,
         load_gt_extras: bool = True,
         **kwargs,
@@ -279,6 +286,9 @@ class SyntheticDataModule(FolderDataModule):
         self.save_hyperparameters(ignore=["eval_protocol"])
         self.scenes, self.val_scenes, self.test_scenes = scenes, val_scenes, test_scenes
         self.frames, self.gen_seed = frames, gen_seed
+        if texture_contrast is not None and not float(texture_contrast) > 0:
+            raise ValueError(f"SyntheticDataModule: texture_contrast must be > 0, got {texture_contrast}")
+        self.texture_contrast = None if texture_contrast is None else float(texture_contrast)
         self.generate = bool(generate)
 
     def _is_default_root(self) -> bool:
@@ -294,6 +304,7 @@ class SyntheticDataModule(FolderDataModule):
         root = Path(self.data_root)
         marker = root / getattr(synthetic, "_INCOMPLETE", ".synthetic_incomplete")
         if root.exists() and (not root.is_dir() or any(root.iterdir())) and not marker.exists():
+            self._check_meta(root)
             return
         if not (self.generate or self._is_default_root() or marker.exists()):
             raise DatasetError(
@@ -311,11 +322,40 @@ class SyntheticDataModule(FolderDataModule):
                 val = getattr(synthetic, f"DEFAULT_{name.upper()}", None)
             if val is not None and name in accepted:
                 kw[name] = int(val)
+        if self.texture_contrast is not None:
+            kw["texture_contrast"] = self.texture_contrast
         if "progress" in accepted:
             kw["progress"] = True  # first use on a fresh machine: show the generator's progress bar
         log.warning("generating the synthetic set in %s (%s)", root, ", ".join(f"{k}={v}" for k, v in kw.items()
                                                                                if k != "progress"))
-        synthetic.generate(out=str(root), seed=int(self.gen_seed), **kw)
+        seed = synthetic.DEFAULT_SEED if self.gen_seed is None else int(self.gen_seed)
+        synthetic.generate(out=str(root), seed=seed, **kw)
+
+    def _check_meta(self, root: Path) -> None:
+        """An existing set of this generator must have been made with the parameters asked for
+        (the class docstring); a folder without our ``meta.json`` (a set made otherwise) is not
+        checked."""
+        import json
+
+        meta_path = root / "meta.json"
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError):
+            return
+        if not isinstance(meta, dict) or meta.get("generator") != "dcpi.data.synthetic":
+            return
+        want = {"scenes": self.scenes, "val_scenes": self.val_scenes, "test_scenes": self.test_scenes,
+                "frames": self.frames, "seed": self.gen_seed, "texture_contrast": self.texture_contrast}
+        have = {k: meta.get(k, 1.0 if k == "texture_contrast" else None) for k in want}
+        bad = [k for k, v in want.items() if v is not None and have[k] is not None and float(have[k]) != float(v)]
+        if bad:
+            field = {"seed": "gen_seed"}
+            raise DatasetError(
+                f"{meta_path}: the synthetic set there was generated with "
+                + ", ".join(f"{k}={have[k]}" for k in bad) + ", but the data config asks for "
+                + ", ".join(f"{field.get(k, k)}={want[k]}" for k in bad)
+                + f"; point data_root at another folder (it is generated there on first use) or "
+                f"remove {root} to regenerate it", meta_path)
 
     def setup(self, stage: Optional[str] = None) -> None:
         self.prepare_data()  # no-op when the set exists

@@ -14,6 +14,12 @@ on each region, so region errors are comparable with the full-image numbers;
 
 Images with no valid GT pixel are skipped (counted in ``num_skipped``); Monodepth2 would produce
 NaNs there.
+
+Under median scaling every image is also scored for a constant prediction (one depth for every
+pixel, median-scaled like the prediction, so the median GT of the image; in each region under
+``per_region``): the score of a network that learned nothing, e.g. one whose disparity collapsed to
+0. The results carry it as ``reference["constant"]`` and the report prints it under the table, so
+that a table shows by itself whether the model learned.
 """
 
 from __future__ import annotations
@@ -45,6 +51,7 @@ class SampleResult:
     skipped: bool = False
     has_dynamic_mask: bool = False
     maps: Optional[Dict[str, np.ndarray]] = None  # for visualisation: pred_depth, gt, valid
+    constant: Dict[str, Dict[str, float]] = field(default_factory=dict)  # a constant prediction's metrics
 
 
 def _as_2d(x: Any, name: str, dtype=np.float64) -> np.ndarray:
@@ -218,6 +225,9 @@ def evaluate_sample(
         else:
             p = scaled[m]
         res.metrics[region] = compute_depth_metrics(gt[m], p)
+        if protocol.scaling == "median":  # the constant prediction, scaled the same way
+            g = gt[m] if region_scaling == "per_region" and region != "all" else gt[valid]
+            res.constant[region] = compute_depth_metrics(gt[m], np.full(gt[m].shape, finish(np.median(g))))
     if keep_maps:
         res.maps = {"pred_depth": scaled.astype(np.float32), "gt": gt.astype(np.float32), "valid": valid}
     return res
@@ -241,6 +251,11 @@ def aggregate(
         counts[region] = len(rows)
         if rows:
             regions[region] = {k: float(np.mean([row[k] for row in rows])) for k in METRIC_NAMES}
+    constant = {}
+    for region in region_names:
+        rows = [r.constant[region] for r in evaluated if region in r.constant]
+        if rows and len(rows) == counts[region]:
+            constant[region] = {k: float(np.mean([row[k] for row in rows])) for k in METRIC_NAMES}
     scaling: Dict[str, Any] = {"mode": protocol.scaling}
     if protocol.scaling == "median":
         ratios = np.array([r.ratio for r in evaluated], dtype=np.float64)
@@ -248,7 +263,7 @@ def aggregate(
         scaling.update(median=med, std=float(np.std(ratios / med)), count=int(ratios.size))
     elif protocol.scaling == "fixed":
         scaling["fixed_scale"] = float(protocol.fixed_scale)
-    return {
+    out = {
         "protocol": protocol.name,
         "protocol_config": protocol.to_dict(),
         "pred_kind": pred_kind,
@@ -259,6 +274,9 @@ def aggregate(
         "num_skipped": len(records) - len(evaluated),
         "scaling": scaling,
     }
+    if constant:
+        out["reference"] = {"constant": constant}
+    return out
 
 
 def validation_evaluator(min_depth: float, max_depth: float) -> "DepthEvaluator":

@@ -70,9 +70,24 @@ def format_report(results: Dict[str, Any], fmt: str = "markdown") -> str:
     n = results.get("num_images", {}).get("all", "?")
     head = f"Protocol {results['protocol']} ({n} images, predictions as {results.get('pred_kind', '?')})"
     parts = [head, format_scaling(results), "", format_table(results, fmt=fmt)]
+    ref = format_constant_reference(results)
+    if ref:
+        parts.append(ref)
     if results.get("num_skipped"):
         parts.append(f"({results['num_skipped']} images skipped: no valid GT pixel)")
     return "\n".join(parts)
+
+
+def format_constant_reference(results: Dict[str, Any], digits: int = 3) -> str:
+    """One line with a constant depth's Abs Rel and δ1 on the same images, e.g. ``A constant depth
+    (median-scaled; what a network that learned nothing scores): full image Abs Rel 0.770, δ1
+    0.203; ...``; empty when the results have no such reference (no median scaling)."""
+    const = results.get("reference", {}).get("constant", {})
+    cells = [f"{REGION_LABELS.get(r, r)} Abs Rel {const[r]['abs_rel']:.{digits}f}, "
+             f"{METRIC_LABELS['a1']} {const[r]['a1']:.{digits}f}" for r in _regions(results) if r in const]
+    if not cells:
+        return ""
+    return "A constant depth (median-scaled; what a network that learned nothing scores): " + "; ".join(cells)
 
 
 def latex_row(values: Sequence[float], digits: int = 3) -> str:
