@@ -286,3 +286,12 @@ def test_depth_bands_script_end_to_end(tiny_set, tmp_path, capsys, monkeypatch):
         bands.main(["--weights", str(weights), "--data-root", str(tiny_set), "--bands", "20", "10"])
     for name in ("ablation", "baseline"):
         sys.modules.pop(name, None)
+
+
+def test_kernel_ab_names_a_revision_it_cannot_read(capsys):
+    """benchmarks/kernel_ab.py: a base revision without the kernel's source is exit status 2 with
+    a line that names the file and the revision (before anything is built)."""
+    bench = _load("kernel_ab")
+    assert bench.main(["--base", "no-such-revision-xyz"]) == 2
+    err = capsys.readouterr().err
+    assert "dcpi/losses/csrc/photometric.cpp" in err and "no-such-revision-xyz" in err

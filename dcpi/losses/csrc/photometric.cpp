@@ -75,15 +75,19 @@ inline void ssim_row(const float* __restrict xr0, const float* __restrict xr1, c
 
 // The backward's per-pixel chain on one row (the scalar operations of _PhotometricError.backward,
 // in its order), writing -2a / 9, dL/dsigma_x / 9 and dL/dmu_x / 9 (the three 3x3 adjoints' inputs).
+// The clamp rule is a template argument and the clamp's mask a branch-free select, so that the loop
+// has no control flow and the compiler vectorises it (a runtime bool and && kept it scalar).
+template <bool kInclusive>
 inline void chain_row(const float* __restrict s0, const float* __restrict gr, const float* __restrict d,
                       const float* __restrict qq, const float* __restrict A, const float* __restrict Bn,
                       const float* __restrict Cd, const float* __restrict Dd, const float* __restrict mux,
-                      const float* __restrict muy, int64_t W, bool clamp_inclusive, float* __restrict F1,
-                      float* __restrict F2, float* __restrict F3) {
+                      const float* __restrict muy, int64_t W, float* __restrict F1, float* __restrict F2,
+                      float* __restrict F3) {
   for (int64_t j = 0; j < W; ++j) {
     const float v = s0[j];
-    const bool pass = clamp_inclusive ? (v >= 0.0f && v <= 1.0f) : (v > 0.0f && v < 1.0f);
-    const float g_r = pass ? gr[j] : 0.0f;
+    const bool pass = kInclusive ? ((v >= 0.0f) & (v <= 1.0f)) : ((v > 0.0f) & (v < 1.0f));
+    const float gj = gr[j];
+    const float g_r = pass ? gj : 0.0f;
     const float u = g_r / d[j];
     const float g_d = (qq[j] / d[j]) * g_r;
     const float a = u * A[j];
@@ -273,7 +277,10 @@ torch::Tensor photometric_backward(torch::Tensor g, torch::Tensor x, torch::Tens
         ssim_row(xr, xr + Wp, xr + 2 * Wp, yr, yr + Wp, yr + 2 * Wp, muy, M2 + o, SG + o, W, k, mux, A, Bn, Cd,
                  Dd, d, qq, s0);
         const int64_t fo = (i + 2) * W4 + 2;
-        chain_row(s0, gr, d, qq, A, Bn, Cd, Dd, mux, muy, W, clamp_inclusive, P1 + fo, P2 + fo, P3 + fo);
+        if (clamp_inclusive)
+          chain_row<true>(s0, gr, d, qq, A, Bn, Cd, Dd, mux, muy, W, P1 + fo, P2 + fo, P3 + fo);
+        else
+          chain_row<false>(s0, gr, d, qq, A, Bn, Cd, Dd, mux, muy, W, P1 + fo, P2 + fo, P3 + fo);
       }
       for (int64_t r = 0; r < H + 2; ++r)
         adjoint_row(P1 + r * W4, P1 + (r + 1) * W4, P1 + (r + 2) * W4, P2 + r * W4, P2 + (r + 1) * W4,
