@@ -44,10 +44,10 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     import torch
-    import torch.nn.functional as F
 
     from dcpi._kernels import CLAMP_GRAD_INCLUSIVE
-    from dcpi.losses.photometric import C1 as SSIM_C1, C2 as SSIM_C2
+    from dcpi.losses.objective import LossConfig
+    from dcpi.losses.photometric import C1, C2, target_stats
 
     torch.set_num_threads(a.threads)
     tmp = Path(tempfile.mkdtemp(prefix="dcpi-kernel-ab-"))
@@ -61,18 +61,14 @@ def main(argv=None) -> int:
     new_src = tmp / "new.cpp"
     new_src.write_text((ROOT / SOURCE).read_text())
     old, new = _build("dcpi_kernel_ab_old", old_src), _build("dcpi_kernel_ab_new", new_src)
-    alpha = 0.85
+    alpha = LossConfig().ssim_alpha
     print(f"base {a.base} vs the working tree; B={a.batch}, {a.threads} threads, {a.rounds} rounds x {a.calls} calls")
     for size in a.sizes:
         H, W = (int(v) for v in size.lower().split("x"))
         g = torch.Generator().manual_seed(0)
         x, y = torch.rand(a.batch, 3, H, W, generator=g), torch.rand(a.batch, 3, H, W, generator=g)
-        yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
-        mu_y = F.avg_pool2d(yp, 3, 1)
-        mu2 = mu_y * mu_y
-        sig = F.avg_pool2d(yp * yp, 3, 1) - mu2
         gr = torch.rand(a.batch, 1, H, W, generator=g)
-        args = (x, y, yp, mu_y, mu2, sig, alpha, SSIM_C1, SSIM_C2)
+        args = (x, *target_stats(y), alpha, C1, C2)  # the target statistics the objective passes
         if not torch.equal(old.forward(*args), new.forward(*args)):
             print(f"{size}: the forward bits differ", file=sys.stderr)
             return 1
