@@ -46,6 +46,7 @@ __all__ = [
     "rotational_flow",
     "derotate_flow",
     "warp",
+    "sample",
     "triangulate_depth",
     "flow_divergence",
     "depth_gradient",
@@ -285,11 +286,17 @@ def warp(image: Tensor, flow: Tensor, with_in_bounds: bool = True) -> tuple[Tens
         grid = _SampleGrid.apply(p)
     else:
         grid = _sample_grid(p)[0]
-    out = F.grid_sample(_f32(image), grid, mode="bilinear", padding_mode="border", align_corners=True)
+    out = sample(image, grid)
     if not with_in_bounds:
         return out, None
     inb = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
     return out, inb.unsqueeze(1)
+
+
+def sample(image: Tensor, grid: Tensor) -> Tensor:
+    """``image`` (B,C,H,W) sampled at ``grid`` (B,H,W,2) of normalised coordinates, as :func:`warp`
+    samples (bilinear, border padding, ``align_corners=True``)."""
+    return F.grid_sample(_f32(image), grid, mode="bilinear", padding_mode="border", align_corners=True)
 
 
 @_no_autocast

@@ -86,7 +86,7 @@ def test_fused_kernel_is_not_a_copy_of_its_input():
         fz.set_kernel("auto")
 
 
-@pytest.mark.parametrize("case", ["full", "full_variants"])
+@pytest.mark.parametrize("case", ["pcg", "full", "full_variants"])
 def test_objective_with_the_fused_kernel_equals_the_torch_formulation(kernel, case):
     """Every loss term, mask and input gradient of ``dcpi_objective`` on the loss-equality batch."""
     from dcpi.losses import LossConfig, dcpi_objective
@@ -112,7 +112,7 @@ def test_objective_with_the_fused_kernel_equals_the_torch_formulation(kernel, ca
         assert torch.equal(a["terms"][name], b["terms"][name]), name
     for name in a["masks"]:
         assert torch.equal(a["masks"][name], b["masks"][name]), name
-    assert len(ga) == len(gb) == 7
+    assert len(ga) == len(gb) == (6 if case == "pcg" else 7)
     for x, y in zip(ga, gb):
         assert torch.equal(x, y)
 
@@ -162,3 +162,99 @@ def test_the_ninja_package_binary_is_put_on_path(monkeypatch):
     assert os.environ["PATH"].split(os.pathsep) == [ninja.BIN_DIR, "/usr/bin"]
     fz._ninja_on_path()
     assert os.environ["PATH"].split(os.pathsep) == [ninja.BIN_DIR, "/usr/bin"]
+
+
+# --------------------------------------------------------------------------- the fused rigid warp
+def _rigid_scene(seed: int, B: int, H: int, W: int):
+    """Depths, poses and intrinsics whose warp has every case: points behind the source camera
+    (z below min_depth), sample points far outside the image (the grid's clamp at +-2, no
+    gradient), a NaN depth, and ordinary pixels."""
+    from dcpi import geometry as geo
+
+    g = torch.Generator().manual_seed(seed)
+    K = torch.zeros(B, 3, 3)
+    K[:, 0, 0], K[:, 1, 1] = 0.6 * W * (1 + 0.1 * torch.rand(B, generator=g)), 1.9 * H
+    K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = (W - 1) / 2, (H - 1) / 2 + torch.rand(B, generator=g), 1.0
+    vec = torch.cat([0.05 * torch.randn(B, 3, generator=g), 0.3 * torch.randn(B, 3, generator=g)], 1)
+    vec[0, 5] = -2.5  # the source camera 2.5 m behind: near points are behind it
+    T = geo.pose_vec2mat(vec)
+    depth = 1.0 + 30.0 * torch.rand(B, 1, H, W, generator=g)
+    depth[0, 0, 0, : max(1, W // 3)] = 0.2  # z < min_depth in the source camera
+    if H * W >= 4:
+        depth[-1, 0, -1, -1] = float("nan")
+    src = torch.rand(B, 3, H, W, generator=g)
+    gout = torch.rand(B, 3, H, W, generator=g) - 0.5
+    return depth, T, K, src, gout
+
+
+def _warp_and_grads(depth0, T0, K, src, gout, fused: bool):
+    from dcpi import geometry as geo
+
+    depth, T = depth0.clone().requires_grad_(True), T0.clone().requires_grad_(True)
+    rays = geo.pixel_rays(K, *depth.shape[-2:])
+    if fused:
+        assert fz.rigid_grid_applies(rays, T, K)
+        warped = geo.sample(src, fz.rigid_grid(depth, rays, T, K))
+    else:
+        warped = geo.warp(src, geo.rigid_flow(depth, K, T, rays=rays)[0], with_in_bounds=False)[0]
+    warped.backward(gout)
+    return warped.detach(), depth.grad, T.grad
+
+
+@pytest.mark.parametrize("seed,B,H,W", [(0, 2, 20, 36), (1, 1, 7, 9), (2, 3, 2, 2), (3, 4, 33, 65)])
+def test_rigid_grid_equals_the_geometry_warp_bit_for_bit(kernel, seed, B, H, W):
+    """The fused warp gives ``geometry.rigid_flow`` + ``geometry.warp``'s warped image and its
+    gradients with respect to depth and pose, the same bits, NaN and clamped pixels included."""
+    kernel("cpp")
+    depth, T, K, src, gout = _rigid_scene(seed, B, H, W)
+    ref = _warp_and_grads(depth, T, K, src, gout, fused=False)
+    got = _warp_and_grads(depth, T, K, src, gout, fused=True)
+    for name, a, b in zip(("warped", "depth grad", "pose grad"), got, ref):
+        assert torch.equal(a.isnan(), b.isnan()), name
+        assert torch.equal(a.nan_to_num(), b.nan_to_num()), (name, float((a - b).abs().nan_to_num().max()))
+    assert ref[1].nan_to_num().abs().sum() > 0 and ref[2].nan_to_num().abs().sum() > 0  # the gradients exist
+    from dcpi import geometry as geo
+
+    if seed == 0:  # the scene has each case
+        flow, valid = geo.rigid_flow(depth, K, T)
+        grid = geo._sample_grid(geo.pixel_grid(B, H, W) + flow)[0]
+        assert (~valid).any() and (grid.abs() == 2).any() and depth.isnan().any()
+    with torch.no_grad():  # the forward-only path
+        grid = fz.rigid_grid(depth, geo.pixel_rays(K, H, W), T, K)
+        assert torch.equal(geo.sample(src, grid).nan_to_num(), ref[0].nan_to_num())
+
+
+def test_rigid_grid_with_the_pose_or_the_depth_fixed(kernel):
+    """Only the inputs that need a gradient get one, and each is the geometry's."""
+    from dcpi import geometry as geo
+
+    kernel("cpp")
+    depth, T, K, src, gout = _rigid_scene(5, 2, 12, 16)
+    rays = geo.pixel_rays(K, 12, 16)
+    for d_grad, t_grad in ((True, False), (False, True)):
+        outs = []
+        for fused in (False, True):
+            d, t = depth.clone().requires_grad_(d_grad), T.clone().requires_grad_(t_grad)
+            grid = fz.rigid_grid(d, rays, t, K) if fused else None
+            w = geo.sample(src, grid) if fused else geo.warp(src, geo.rigid_flow(d, K, t, rays=rays)[0], False)[0]
+            w.backward(gout)
+            outs.append((d.grad, t.grad))
+        (d0, t0), (d1, t1) = outs
+        assert (d1 is None) == (not d_grad) and (t1 is None) == (not t_grad)
+        for a, b in ((d0, d1), (t0, t1)):
+            if a is not None:
+                assert torch.equal(a.nan_to_num(), b.nan_to_num())
+
+
+def test_rigid_grid_applies_only_where_it_computes_the_same(kernel):
+    from dcpi import geometry as geo
+
+    depth, T, K, _, _ = _rigid_scene(0, 2, 8, 10)
+    rays = geo.pixel_rays(K, 8, 10)
+    kernel("cpp")
+    assert fz.rigid_grid_applies(rays, T, K)
+    assert not fz.rigid_grid_applies(rays.double(), T.double(), K.double())
+    assert not fz.rigid_grid_applies(rays, T[:1], K)  # batch sizes differ
+    assert not fz.rigid_grid_applies(rays, T, K.clone().requires_grad_(True))  # K's gradient: none here
+    kernel("torch")
+    assert not fz.rigid_grid_applies(rays, T, K)

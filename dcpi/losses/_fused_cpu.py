@@ -151,3 +151,48 @@ def photometric_error(x: Tensor, y: Tensor, yp: Tensor, mu_y: Tensor, mu2: Tenso
     if x.requires_grad and torch.is_grad_enabled():
         return _FusedPhotometricError.apply(x, y, yp, mu_y, mu2, sigma_y, alpha, c1, c2)
     return _ext.forward(*(_c(t) for t in (x, y, yp, mu_y, mu2, sigma_y)), alpha, c1, c2)
+
+
+class _RigidGrid(torch.autograd.Function):
+    """``grid_sample``'s grid of eq. (1)'s rigid warp (``csrc/photometric.cpp``, ``rigid_grid_*``)."""
+
+    @staticmethod
+    def forward(ctx, depth, rays, T, K, min_depth):
+        R, t = T[:, :3, :3].contiguous(), T[:, :3, 3].contiguous()
+        args = (_c(depth), _c(rays), R, t, _c(K))
+        ctx.save_for_backward(*args)
+        ctx.min_depth = min_depth
+        return _ext.rigid_grid_forward(*args, min_depth).permute(0, 2, 3, 1)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        gX, P, g_depth = _ext.rigid_grid_backward(_c(g), *ctx.saved_tensors, ctx.min_depth, CLAMP_GRAD_INCLUSIVE)
+        g_T = None
+        if ctx.needs_input_grad[2]:
+            # autograd's reductions over the pixels, on the same tensors: bmm for R, sum for t
+            g_T = gX.new_zeros((gX.shape[0], 4, 4))
+            g_T[:, :3, :3] = gX.bmm(P.transpose(1, 2))
+            g_T[:, :3, 3:] = gX.sum(2, keepdim=True)
+        return (g_depth if ctx.needs_input_grad[0] else None), None, g_T, None, None
+
+
+def rigid_grid_applies(rays: Tensor, T: Tensor, K: Tensor) -> bool:
+    """Whether :func:`rigid_grid` computes the warp with these rays, poses and intrinsics: float32
+    CPU tensors of one batch size, the kernel built and chosen, and no gradient wanted for the rays
+    or K (the kernel has none; the depth must be float32 too)."""
+    ts = (rays, T, K)
+    return (all(t.dtype == torch.float32 for t in ts) and len({t.shape[0] for t in ts}) == 1
+            and not ((rays.requires_grad or K.requires_grad) and torch.is_grad_enabled()) and applies(rays))
+
+
+def rigid_grid(depth: Tensor, rays: Tensor, T: Tensor, K: Tensor, min_depth: float = 1e-3) -> Tensor:
+    """``grid_sample``'s grid (B,H,W,2) for warping a source by eq. (1)'s rigid flow of ``depth``
+    (B,1,H,W) with ``rays = pixel_rays(K)``, ``T`` (B,4,4) and ``K`` (B,3,3): the grid that
+    ``geometry.warp(src, geometry.rigid_flow(depth, K, T, min_depth, rays)[0])`` samples at, and its
+    gradient with respect to depth and T, with the same bits, in one pass each (call
+    :func:`rigid_grid_applies` first)."""
+    if torch.is_grad_enabled() and (depth.requires_grad or T.requires_grad):
+        return _RigidGrid.apply(depth, rays, T, K, min_depth)
+    R, t = T[:, :3, :3].contiguous(), T[:, :3, 3].contiguous()
+    return _ext.rigid_grid_forward(_c(depth), _c(rays), R, t, _c(K), min_depth).permute(0, 2, 3, 1)

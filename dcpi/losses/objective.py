@@ -35,6 +35,7 @@ from torch import Tensor
 
 from dcpi import geometry as geo
 from dcpi._checks import check_field_types
+from dcpi.losses import _fused_cpu as _fused
 from dcpi.losses.common import masked_mean, valid_fraction
 from dcpi.losses.cpg import bsca_loss, cgdc_loss, dpc_loss
 from dcpi.losses.normal import normal_loss
@@ -278,12 +279,27 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
     with ``return_maps`` the scale-0 ``pcg_warped``, ``pcg_flow_rigid``, ``pcg_error``.
 
     Shared across scales and sources (same values, less work): the target's SSIM statistics,
-    the identity errors' minimum (auto-mask) and the back-projection rays."""
+    the identity errors' minimum (auto-mask) and the back-projection rays. The source frames
+    of a scale go through eq. (1), the warp and eq. (2) as one batch of ``S*B`` (source-major:
+    rows ``i*B:(i+1)*B`` are source ``i``): every operation there is per sample, so each source's
+    values are those of a call of its own, in half the calls for S = 2 (issue 17)."""
     H, W = target.shape[-2:]
+    B = target.shape[0]
+    fids = list(sources)
+    S = len(fids)
     stats = target_stats(target)
     min_idt = None
     if cfg.automask:
         min_idt = min_identity_error([photometric_error(src, target, cfg.ssim_alpha, stats) for src in sources.values()])
+    # the sources stacked along the batch, with what each of their samples is compared with
+    src_all = torch.cat([sources[f] for f in fids])
+    T_all = torch.cat([poses[f] for f in fids])
+    K_all, rays_all = K.repeat(S, 1, 1), rays.repeat(S, 1, 1)
+    stats_all = type(stats)(*(t.repeat(S, 1, 1, 1) for t in stats))
+    # the fused rigid warp gives only the warped sources: not where the out-of-view mask or the
+    # maps need the flow and its masks
+    fused_warp = (not cfg.mask_out_of_bounds and not return_maps
+                  and _fused.rigid_grid_applies(rays_all, T_all, K_all))
     photo = _zero(target)
     smooth = _zero(target)
     masks: dict[str, Tensor] = {}
@@ -298,20 +314,27 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
         _, depth = geo.disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
         if s == 0:
             depth0 = depth
-        errors = []
+        depth_all = depth.repeat(S, 1, 1, 1)
+        if fused_warp:  # eq. (1) and the warp's grid in one pass (the same bits as the lines below)
+            warped = geo.sample(src_all, _fused.rigid_grid(depth_all, rays_all, T_all, K_all))
+        else:
+            rflow, rvalid = geo.rigid_flow(depth_all, K_all, T_all, rays=rays_all)
+            warped, inb = geo.warp(src_all, rflow, with_in_bounds=cfg.mask_out_of_bounds)
+        err = photometric_error(warped, target, cfg.ssim_alpha, stats_all)
+        if return_maps and s == 0:
+            for i, fid in enumerate(fids):
+                rows = slice(i * B, (i + 1) * B)
+                maps["pcg_warped"][fid], maps["pcg_flow_rigid"][fid] = warped[rows].detach(), rflow[rows].detach()
+                maps["pcg_error"][fid] = err[rows].detach()
         oob = None
-        for fid, src in sources.items():
-            rflow, rvalid = geo.rigid_flow(depth, K, poses[fid], rays=rays)
-            warped, inb = geo.warp(src, rflow, with_in_bounds=cfg.mask_out_of_bounds)
-            err = photometric_error(warped, target, cfg.ssim_alpha, stats)
-            if return_maps and s == 0:
-                maps["pcg_warped"][fid], maps["pcg_flow_rigid"][fid] = warped.detach(), rflow.detach()
-                maps["pcg_error"][fid] = err.detach()
-            if cfg.mask_out_of_bounds:
-                # out-of-view pixels cannot win the minimum
-                err = torch.where(inb & rvalid, err, torch.full_like(err, 1e3))
-                oob = (inb & rvalid) if oob is None else (oob | (inb & rvalid))
-            errors.append(err)
+        if cfg.mask_out_of_bounds:
+            # out-of-view pixels cannot win the minimum
+            seen = inb & rvalid
+            err = torch.where(seen, err, torch.full_like(err, 1e3))
+            oob = seen[:B]
+            for i in range(1, S):
+                oob = oob | seen[i * B:(i + 1) * B]
+        errors = list(err.split(B))
         loss_s, min_rep, automask = min_reprojection_loss(errors, mean_over=cfg.photometric_mean, min_identity=min_idt)
         if oob is not None:
             automask = automask & oob

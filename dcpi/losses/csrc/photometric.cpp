@@ -306,7 +306,198 @@ torch::Tensor photometric_backward(torch::Tensor g, torch::Tensor x, torch::Tens
   return gx;
 }
 
+// ---------------------------------------------------------------------------------------------
+// Eq. (1)'s rigid warp up to grid_sample's grid, and its gradient (issue #17). The forward is the
+// chain of dcpi.geometry.rigid_flow (backproject, transform_points, project: the _Project kernel)
+// and of dcpi.geometry.warp (p = grid + flow, then dcpi._kernels._sample_grid), per pixel in one
+// pass; the backward is autograd's chain through _SampleGrid, _Project, bmm and the back-projection's
+// product, also in one pass, the forward recomputed. Every element goes through the same float32
+// operations in the same order as there: the 3x3 products as torch.bmm computes them for a 3x3
+// left factor, (a0 b0 + a1 b1) + a2 b2 of separately rounded products, and a sum over three
+// channels left to right (tests/test_fused_kernel.py compares the bits). Only the reductions over
+// pixels (the pose's gradient: bmm and sum) stay in torch, on the gX and P this writes.
+namespace {
+
+struct Cam {
+  float R[9], t[3], K[9];
+};
+
+Cam cam_of(const float* R, const float* t, const float* K, int64_t b) {
+  Cam c;
+  for (int q = 0; q < 9; ++q) c.R[q] = R[b * 9 + q], c.K[q] = K[b * 9 + q];
+  for (int q = 0; q < 3; ++q) c.t[q] = t[b * 3 + q];
+  return c;
+}
+
+// The forward's per-pixel quantities: the back-projected point P, the projection's z_safe, valid
+// and pixel, and the sampling coordinate q (before the clamp) with the clamp's gradient masks.
+struct Px {
+  float P0, P1, P2, zs, pu, pv, qu, qv;
+  bool valid;
+};
+
+inline Px rigid_px(float d, float r0, float r1, float r2, const Cam& c, float md, float fj, float fi, float sw,
+                   float sh) {
+  Px o;
+  o.P0 = r0 * d;
+  o.P1 = r1 * d;
+  o.P2 = r2 * d;
+  const float X0 = ((c.R[0] * o.P0 + c.R[1] * o.P1) + c.R[2] * o.P2) + c.t[0];
+  const float X1 = ((c.R[3] * o.P0 + c.R[4] * o.P1) + c.R[5] * o.P2) + c.t[1];
+  const float X2 = ((c.R[6] * o.P0 + c.R[7] * o.P1) + c.R[8] * o.P2) + c.t[2];
+  const float x0 = (c.K[0] * X0 + c.K[1] * X1) + c.K[2] * X2;
+  const float x1 = (c.K[3] * X0 + c.K[4] * X1) + c.K[5] * X2;
+  const float z = (c.K[6] * X0 + c.K[7] * X1) + c.K[8] * X2;
+  o.valid = z > md;
+  o.zs = o.valid ? z : md;
+  o.pu = x0 / o.zs;
+  o.pv = x1 / o.zs;
+  // flow = pix - grid; p = grid + flow; q = p * 2 / (n - 1) - 1
+  o.qu = ((fj + (o.pu - fj)) * 2.0f) / sw - 1.0f;
+  o.qv = ((fi + (o.pv - fi)) * 2.0f) / sh - 1.0f;
+  return o;
+}
+
+inline float clamp2_nan(float q) {
+  // clamp(q, -2, 2) (NaN stays NaN), then nan_to_num(nan=-2)
+  if (std::isnan(q)) return -2.0f;
+  return q < -2.0f ? -2.0f : (q > 2.0f ? 2.0f : q);
+}
+
+// The clamp's gradient mask; the rule a template argument and the test branch-free, so that the
+// backward's loop has no control flow and vectorises (as chain_row).
+template <bool kInclusive>
+inline bool clamp2_pass(float q) {
+  return kInclusive ? ((q >= -2.0f) & (q <= 2.0f)) : ((q > -2.0f) & (q < 2.0f));
+}
+
+// One row of the backward (see rigid_grid_backward).
+template <bool kInclusive>
+inline void rigid_backward_row(const float* __restrict d, const float* __restrict r0, const float* __restrict r1,
+                               const float* __restrict r2, const float* __restrict gr, const Cam& c, float md,
+                               float fi, float sw, float sh, int64_t W, float* __restrict gx0,
+                               float* __restrict gx1, float* __restrict gx2, float* __restrict p0,
+                               float* __restrict p1, float* __restrict p2, float* __restrict gd) {
+  for (int64_t j = 0; j < W; ++j) {
+    const Px o = rigid_px(d[j], r0[j], r1[j], r2[j], c, md, static_cast<float>(j), fi, sw, sh);
+    const float g0 = gr[2 * j], g1 = gr[2 * j + 1];
+    // _SampleGrid's backward: where(mask, g, 0) / (n - 1) * 2
+    const float gu = ((clamp2_pass<kInclusive>(o.qu) ? g0 : 0.0f) / sw) * 2.0f;
+    const float gv = ((clamp2_pass<kInclusive>(o.qv) ? g1 : 0.0f) / sh) * 2.0f;
+    // _Project's backward: g / z; -(sum_c (pix_c / z) g_c) where valid; then K^T
+    const float a0 = gu / o.zs, a1 = gv / o.zs;
+    const float q = (o.pu / o.zs) * gu + (o.pv / o.zs) * gv;
+    const float a2 = o.valid ? -q : 0.0f;
+    const float X0 = (c.K[0] * a0 + c.K[3] * a1) + c.K[6] * a2;
+    const float X1 = (c.K[1] * a0 + c.K[4] * a1) + c.K[7] * a2;
+    const float X2 = (c.K[2] * a0 + c.K[5] * a1) + c.K[8] * a2;
+    // transform_points' backward for the points: R^T dL/dX; the back-projection's: sum_c g_c rays_c
+    const float P0 = (c.R[0] * X0 + c.R[3] * X1) + c.R[6] * X2;
+    const float P1 = (c.R[1] * X0 + c.R[4] * X1) + c.R[7] * X2;
+    const float P2 = (c.R[2] * X0 + c.R[5] * X1) + c.R[8] * X2;
+    gx0[j] = X0;
+    gx1[j] = X1;
+    gx2[j] = X2;
+    p0[j] = o.P0;
+    p1[j] = o.P1;
+    p2[j] = o.P2;
+    gd[j] = (P0 * r0[j] + P1 * r1[j]) + P2 * r2[j];
+  }
+}
+
+struct RigidArgs {
+  int64_t B, H, W;
+};
+
+RigidArgs rigid_args(const torch::Tensor& depth, const torch::Tensor& rays, const torch::Tensor& R,
+                     const torch::Tensor& t, const torch::Tensor& K) {
+  check(depth, "depth");
+  check(rays, "rays");
+  check(R, "R");
+  check(t, "t");
+  check(K, "K");
+  TORCH_CHECK(depth.dim() == 4 && depth.size(1) == 1, "rigid grid: depth must be (B,1,H,W)");
+  const int64_t B = depth.size(0), H = depth.size(2), W = depth.size(3);
+  TORCH_CHECK(rays.dim() == 3 && rays.size(0) == B && rays.size(1) == 3 && rays.size(2) == H * W,
+              "rigid grid: rays must be (B,3,H*W)");
+  TORCH_CHECK(R.dim() == 3 && R.size(0) == B && R.size(1) == 3 && R.size(2) == 3, "rigid grid: R must be (B,3,3)");
+  TORCH_CHECK(K.dim() == 3 && K.size(0) == B && K.size(1) == 3 && K.size(2) == 3, "rigid grid: K must be (B,3,3)");
+  TORCH_CHECK(t.dim() == 2 && t.size(0) == B && t.size(1) == 3, "rigid grid: t must be (B,3)");
+  return RigidArgs{B, H, W};
+}
+
+}  // namespace
+
+// grid_sample's grid, as (B,2,H,W) (the caller permutes it to (B,H,W,2), as _sample_grid does).
+torch::Tensor rigid_grid_forward(torch::Tensor depth, torch::Tensor rays, torch::Tensor R, torch::Tensor t,
+                                 torch::Tensor K, double min_depth) {
+  const RigidArgs a = rigid_args(depth, rays, R, t, K);
+  const int64_t H = a.H, W = a.W, N = H * W;
+  auto grid = torch::empty({a.B, 2, H, W}, depth.options());
+  const float *D = depth.data_ptr<float>(), *RY = rays.data_ptr<float>(), *RR = R.data_ptr<float>(),
+              *TT = t.data_ptr<float>(), *KK = K.data_ptr<float>();
+  float* G = grid.data_ptr<float>();
+  const float md = static_cast<float>(min_depth), sw = static_cast<float>(std::max<int64_t>(W - 1, 1)),
+              sh = static_cast<float>(std::max<int64_t>(H - 1, 1));
+  at::parallel_for(0, a.B * H, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t bi = begin; bi < end; ++bi) {
+      const int64_t b = bi / H, i = bi % H;
+      const Cam c = cam_of(RR, TT, KK, b);
+      const float* d = D + b * N + i * W;
+      const float *r0 = RY + b * 3 * N + i * W, *r1 = r0 + N, *r2 = r1 + N;
+      float *gu = G + b * 2 * N + i * W, *gv = gu + N;
+      const float fi = static_cast<float>(i);
+      for (int64_t j = 0; j < W; ++j) {
+        const Px o = rigid_px(d[j], r0[j], r1[j], r2[j], c, md, static_cast<float>(j), fi, sw, sh);
+        gu[j] = clamp2_nan(o.qu);
+        gv[j] = clamp2_nan(o.qv);
+      }
+    }
+  });
+  return grid;
+}
+
+// From grid_sample's gradient g (B,H,W,2): [dL/dX (B,3,N), P (B,3,N), dL/ddepth (B,1,H,W)]. The
+// pose's gradient is dL/dX P^T (bmm) for R and the sum of dL/dX over pixels for t, as autograd has it.
+std::vector<torch::Tensor> rigid_grid_backward(torch::Tensor g, torch::Tensor depth, torch::Tensor rays,
+                                               torch::Tensor R, torch::Tensor t, torch::Tensor K, double min_depth,
+                                               bool clamp_inclusive) {
+  const RigidArgs a = rigid_args(depth, rays, R, t, K);
+  check(g, "g");
+  const int64_t H = a.H, W = a.W, N = H * W;
+  TORCH_CHECK(g.dim() == 4 && g.size(0) == a.B && g.size(1) == H && g.size(2) == W && g.size(3) == 2,
+              "rigid grid: g must be (B,H,W,2)");
+  auto gX = torch::empty({a.B, 3, N}, depth.options());
+  auto P = torch::empty({a.B, 3, N}, depth.options());
+  auto gD = torch::empty_like(depth);
+  const float *GG = g.data_ptr<float>(), *D = depth.data_ptr<float>(), *RY = rays.data_ptr<float>(),
+              *RR = R.data_ptr<float>(), *TT = t.data_ptr<float>(), *KK = K.data_ptr<float>();
+  float *GX = gX.data_ptr<float>(), *PP = P.data_ptr<float>(), *GD = gD.data_ptr<float>();
+  const float md = static_cast<float>(min_depth), sw = static_cast<float>(std::max<int64_t>(W - 1, 1)),
+              sh = static_cast<float>(std::max<int64_t>(H - 1, 1));
+  at::parallel_for(0, a.B * H, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t bi = begin; bi < end; ++bi) {
+      const int64_t b = bi / H, i = bi % H, o0 = i * W;
+      const Cam c = cam_of(RR, TT, KK, b);
+      const float* d = D + b * N + o0;
+      const float *r0 = RY + b * 3 * N + o0, *r1 = r0 + N, *r2 = r1 + N;
+      const float* gr = GG + (b * N + o0) * 2;
+      float *gx0 = GX + b * 3 * N + o0, *gx1 = gx0 + N, *gx2 = gx1 + N;
+      float *p0 = PP + b * 3 * N + o0, *p1 = p0 + N, *p2 = p1 + N;
+      float* gd = GD + b * N + o0;
+      const float fi = static_cast<float>(i);
+      if (clamp_inclusive)
+        rigid_backward_row<true>(d, r0, r1, r2, gr, c, md, fi, sw, sh, W, gx0, gx1, gx2, p0, p1, p2, gd);
+      else
+        rigid_backward_row<false>(d, r0, r1, r2, gr, c, md, fi, sw, sh, W, gx0, gx1, gx2, p0, p1, p2, gd);
+    }
+  });
+  return {gX, P, gD};
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &photometric_forward, "eq. (2) per-pair error (CPU, fused)");
   m.def("backward", &photometric_backward, "its gradient with respect to x (CPU, fused)");
+  m.def("rigid_grid_forward", &rigid_grid_forward, "eq. (1)'s rigid warp: grid_sample's grid (CPU, fused)");
+  m.def("rigid_grid_backward", &rigid_grid_backward, "its gradient (CPU, fused)");
 }
