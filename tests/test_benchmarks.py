@@ -3,6 +3,8 @@ and the ablation's CPG-input diagnostic is checked against the synthetic set's e
 Timings are not asserted: speed is measured by the scripts, not by tests."""
 import importlib.util
 import json
+import re
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -295,3 +297,31 @@ def test_kernel_ab_names_a_revision_it_cannot_read(capsys):
     assert bench.main(["--base", "no-such-revision-xyz"]) == 2
     err = capsys.readouterr().err
     assert "dcpi/losses/csrc/photometric.cpp" in err and "no-such-revision-xyz" in err
+
+
+def test_loss_ab_names_a_revision_it_cannot_read(capsys):
+    """benchmarks/loss_ab.py: a base revision it cannot read is exit status 2 with a line that names
+    the file and the revision."""
+    bench = _load("loss_ab")
+    assert bench.main(["--base", "no-such-revision-xyz"]) == 2
+    err = capsys.readouterr().err
+    assert "dcpi/losses/objective.py" in err and "no-such-revision-xyz" in err
+
+
+def test_loss_ab_times_both_sides_and_checks_their_bits(capsys):
+    """A tiny run against HEAD's objective.py prints the bits check and both timings; the bits check
+    itself tells equal from unequal results."""
+    import torch
+
+    bench = _load("loss_ab")
+    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True).returncode != 0:
+        pytest.skip("no git history")
+    assert bench.main(["--base", "HEAD", "--sizes", "16x24", "--rounds", "2", "--profile", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "profile of the new side, 1 steps" in out and "| `" in out
+    assert re.search(r"16x24: bits (equal|differ).*old [\d.]+ ms, new [\d.]+ ms, new / old [\d.]+ \[", out), out
+    terms = {"a": torch.tensor(1.0)}
+    g = [torch.tensor([1.0, 2.0])]
+    assert bench._same_bits(({"terms": terms}, g), ({"terms": terms}, [x.clone() for x in g]))[0]
+    equal, rel = bench._same_bits(({"terms": terms}, g), ({"terms": terms}, [torch.tensor([1.0, 2.5])]))
+    assert not equal and rel == pytest.approx(0.2)

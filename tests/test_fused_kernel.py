@@ -247,7 +247,12 @@ def test_rigid_grid_with_the_pose_or_the_depth_fixed(kernel):
 
 
 def test_rigid_grid_applies_only_where_it_computes_the_same(kernel):
+    import inspect
+
     from dcpi import geometry as geo
+
+    md = {f: inspect.signature(f).parameters["min_depth"].default for f in (fz.rigid_grid, geo.rigid_flow)}
+    assert len(set(md.values())) == 1, md  # the objective relies on the same default
 
     depth, T, K, _, _ = _rigid_scene(0, 2, 8, 10)
     rays = geo.pixel_rays(K, 8, 10)

@@ -1,9 +1,12 @@
-"""The fused CPU kernel of the per-pair photometric error (``csrc/photometric.cpp``, issue #17).
+"""The fused CPU kernels of the PCG stream (``csrc/photometric.cpp``, issue #17).
 
-It computes eq. (2)'s SSIM + L1 error and its gradient with the same float32 operations, in the
-same order, as the torch formulation in :mod:`dcpi.losses.photometric` (the same bits, tested in
-``tests/test_fused_kernel.py``), in one pass for the forward and three for the backward instead of
-some ninety memory-bound torch passes.
+* The per-pair photometric error: eq. (2)'s SSIM + L1 error and its gradient with the same float32
+  operations, in the same order, as the torch formulation in :mod:`dcpi.losses.photometric`, in one
+  pass for the forward and three for the backward instead of some ninety memory-bound torch passes.
+* The rigid warp's grid (:func:`rigid_grid`): eq. (1) and ``grid_sample``'s sampling grid, as
+  ``geometry.rigid_flow`` + ``geometry.warp`` compute them, and their gradient, in one pass each.
+
+Both give the same bits as the torch code they replace (``tests/test_fused_kernel.py``).
 
 It is built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ``ninja`` are
 needed; about a minute, then cached under ``TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``).

@@ -1,4 +1,5 @@
-// Fused CPU kernel of eq. (2)'s per-pair error: alpha * mean_c clamp((1 - SSIM) / 2, 0, 1)
+// Fused CPU kernels of the PCG stream: eq. (1)'s rigid warp grid (at the end of this file) and
+// eq. (2)'s per-pair error: alpha * mean_c clamp((1 - SSIM) / 2, 0, 1)
 // + (1 - alpha) * mean_c |x - y|, with Monodepth2's SSIM (3x3 mean over a reflection-padded
 // image, C1 = 0.01^2, C2 = 0.03^2), and its gradient with respect to x (issue #17).
 //
