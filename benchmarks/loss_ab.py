@@ -50,6 +50,16 @@ def _base_module(rev: str, tmp: Path):
     return mod
 
 
+def _inputs(tle, H: int, W: int) -> dict:
+    """``tle.make_inputs()`` at (H, W): it reads the module's H and W, which are put back after."""
+    saved = tle.H, tle.W
+    tle.H, tle.W = H, W
+    try:
+        return tle.make_inputs()
+    finally:
+        tle.H, tle.W = saved
+
+
 def _runner(mod, inp: dict, cpg: bool):
     from dcpi.losses import LossConfig
 
@@ -126,8 +136,7 @@ def main(argv=None) -> int:
         print(f"objective.py at {args.base} (old) against the working tree's (new); {what}, "
               f"B={tle.B}, {args.threads} threads, {args.rounds} interleaved rounds, forward + backward")
         for size in args.sizes:
-            tle.H, tle.W = _size(size)  # make_inputs builds its batch at the module's size
-            inp = tle.make_inputs()
+            inp = _inputs(tle, *_size(size))
             fns = {"old": _runner(base, inp, args.cpg), "new": _runner(new, inp, args.cpg)}
             equal, rel = _same_bits(fns["old"](), fns["new"]())
             for _ in range(2):

@@ -316,7 +316,11 @@ def test_loss_ab_times_both_sides_and_checks_their_bits(capsys):
     bench = _load("loss_ab")
     if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True).returncode != 0:
         pytest.skip("no git history")
+    import tests.test_loss_equality as tle
+
+    size = (tle.H, tle.W)
     assert bench.main(["--base", "HEAD", "--sizes", "16x24", "--rounds", "2", "--profile", "1"]) == 0
+    assert (tle.H, tle.W) == size  # the loss-equality batch's size is put back for the tests after
     out = capsys.readouterr().out
     assert "profile of the new side, 1 steps" in out and "| `" in out
     assert re.search(r"16x24: bits (equal|differ).*old [\d.]+ ms, new [\d.]+ ms, new / old [\d.]+ \[", out), out

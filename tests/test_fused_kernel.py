@@ -263,3 +263,20 @@ def test_rigid_grid_applies_only_where_it_computes_the_same(kernel):
     assert not fz.rigid_grid_applies(rays, T, K.clone().requires_grad_(True))  # K's gradient: none here
     kernel("torch")
     assert not fz.rigid_grid_applies(rays, T, K)
+
+
+def test_rigid_grid_takes_the_poses_of_stacked_sources_separately(kernel):
+    """A list of poses (the objective's sources stacked along the batch) gives the grid of their
+    concatenation, and each pose the gradient of its own rows."""
+    from dcpi import geometry as geo
+
+    kernel("cpp")
+    depth, T, K, src, gout = _rigid_scene(7, 4, 10, 14)
+    rays = geo.pixel_rays(K, 10, 14)
+    parts = [T[:1].clone().requires_grad_(True), T[1:].clone().requires_grad_(True)]
+    assert fz.rigid_grid_applies(rays, parts, K) and not fz.rigid_grid_applies(rays, parts[1:], K)
+    geo.sample(src, fz.rigid_grid(depth, rays, parts, K)).backward(gout)
+    _, _, ref = _warp_and_grads(depth, T, K, src, gout, fused=False)
+    assert torch.equal(torch.cat([p.grad for p in parts]).nan_to_num(), ref.nan_to_num())
+    with torch.no_grad():
+        assert torch.equal(fz.rigid_grid(depth, rays, parts, K), fz.rigid_grid(depth, rays, T, K))

@@ -157,45 +157,61 @@ def photometric_error(x: Tensor, y: Tensor, yp: Tensor, mu_y: Tensor, mu2: Tenso
 
 
 class _RigidGrid(torch.autograd.Function):
-    """``grid_sample``'s grid of eq. (1)'s rigid warp (``csrc/photometric.cpp``, ``rigid_grid_*``)."""
+    """``grid_sample``'s grid of eq. (1)'s rigid warp (``csrc/photometric.cpp``, ``rigid_grid_*``).
+
+    The poses come as separate inputs (stacked along the batch inside), so that each gets its
+    gradient from this node directly, as from autograd's own graph of ``rigid_flow``: the order in
+    which a pose's gradients from the scales and the CPG losses are summed stays the same, and with it
+    the bits (``tests/test_fused_kernel.py``)."""
 
     @staticmethod
-    def forward(ctx, depth, rays, T, K, min_depth):
+    def forward(ctx, depth, rays, K, min_depth, *Ts):
+        T = Ts[0] if len(Ts) == 1 else torch.cat(Ts)
         R, t = T[:, :3, :3].contiguous(), T[:, :3, 3].contiguous()
         args = (_c(depth), _c(rays), R, t, _c(K))
         ctx.save_for_backward(*args)
-        ctx.min_depth = min_depth
+        ctx.min_depth, ctx.sizes = min_depth, [x.shape[0] for x in Ts]
         return _ext.rigid_grid_forward(*args, min_depth).permute(0, 2, 3, 1)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, g):
         gX, P, g_depth = _ext.rigid_grid_backward(_c(g), *ctx.saved_tensors, ctx.min_depth, CLAMP_GRAD_INCLUSIVE)
-        g_T = None
-        if ctx.needs_input_grad[2]:
+        g_Ts = [None] * len(ctx.sizes)
+        if any(ctx.needs_input_grad[4:]):
             # autograd's reductions over the pixels, on the same tensors: bmm for R, sum for t
             g_T = gX.new_zeros((gX.shape[0], 4, 4))
             g_T[:, :3, :3] = gX.bmm(P.transpose(1, 2))
             g_T[:, :3, 3:] = gX.sum(2, keepdim=True)
-        return (g_depth if ctx.needs_input_grad[0] else None), None, g_T, None, None
+            g_Ts = [gt if need else None for gt, need in zip(g_T.split(ctx.sizes), ctx.needs_input_grad[4:])]
+        return (g_depth if ctx.needs_input_grad[0] else None), None, None, None, *g_Ts
 
 
-def rigid_grid_applies(rays: Tensor, T: Tensor, K: Tensor) -> bool:
+def _poses(T: Tensor | list[Tensor] | tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+    return (T,) if isinstance(T, Tensor) else tuple(T)
+
+
+def rigid_grid_applies(rays: Tensor, T: Tensor | list[Tensor], K: Tensor) -> bool:
     """Whether :func:`rigid_grid` computes the warp with these rays, poses and intrinsics: float32
     CPU tensors of one batch size, the kernel built and chosen, and no gradient wanted for the rays
     or K (the kernel has none; the depth must be float32 too)."""
-    ts = (rays, T, K)
-    return (all(t.dtype == torch.float32 for t in ts) and len({t.shape[0] for t in ts}) == 1
+    Ts = _poses(T)
+    ts = (rays, K, *Ts)
+    return (all(t.dtype == torch.float32 for t in ts) and rays.shape[0] == K.shape[0] == sum(x.shape[0] for x in Ts)
             and not ((rays.requires_grad or K.requires_grad) and torch.is_grad_enabled()) and applies(rays))
 
 
-def rigid_grid(depth: Tensor, rays: Tensor, T: Tensor, K: Tensor, min_depth: float = 1e-3) -> Tensor:
+def rigid_grid(depth: Tensor, rays: Tensor, T: Tensor | list[Tensor], K: Tensor, min_depth: float = 1e-3) -> Tensor:
     """``grid_sample``'s grid (B,H,W,2) for warping a source by eq. (1)'s rigid flow of ``depth``
     (B,1,H,W) with ``rays = pixel_rays(K)``, ``T`` (B,4,4) and ``K`` (B,3,3): the grid that
     ``geometry.warp(src, geometry.rigid_flow(depth, K, T, min_depth, rays)[0])`` samples at, and its
     gradient with respect to depth and T, with the same bits, in one pass each (call
-    :func:`rigid_grid_applies` first)."""
-    if torch.is_grad_enabled() and (depth.requires_grad or T.requires_grad):
-        return _RigidGrid.apply(depth, rays, T, K, min_depth)
+    :func:`rigid_grid_applies` first). ``T`` may be a list of poses whose batches stack to B (the
+    objective's sources): each then gets its own gradient, as ``rigid_flow`` of ``torch.cat(T)`` would
+    not give it (the cat's single contribution sums the gradients in another order)."""
+    Ts = _poses(T)
+    if torch.is_grad_enabled() and (depth.requires_grad or any(x.requires_grad for x in Ts)):
+        return _RigidGrid.apply(depth, rays, K, min_depth, *Ts)
+    T = Ts[0] if len(Ts) == 1 else torch.cat(Ts)
     R, t = T[:, :3, :3].contiguous(), T[:, :3, 3].contiguous()
     return _ext.rigid_grid_forward(_c(depth), _c(rays), R, t, _c(K), min_depth).permute(0, 2, 3, 1)
