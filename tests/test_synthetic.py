@@ -345,3 +345,16 @@ def test_texture_contrast_changes_only_the_textures(tmp_path):
     assert json.loads((out / "meta.json").read_text())["texture_contrast"] == 3.0
     with pytest.raises(ValueError, match="texture_contrast"):
         S.generate(tmp_path / "bad", scenes=1, frames=2, height=24, width=64, progress=False, texture_contrast=0.0)
+
+
+def test_meta_mismatches_names_each_differing_field():
+    """The one comparison of a meta.json with generation parameters (is_generated and the data
+    module's check): each differing field with (recorded, wanted); a missing texture_contrast is 1.0,
+    any other missing field differs from every wanted value."""
+    from dcpi.data.synthetic.write import meta_mismatches
+
+    meta = {"scenes": 8, "frames": 3, "seed": 0}
+    assert meta_mismatches(meta, scenes=8, frames=3, seed=0, texture_contrast=1.0) == {}
+    assert meta_mismatches(meta, scenes=9, texture_contrast=3.0) == {"scenes": (8, 9), "texture_contrast": (1.0, 3.0)}
+    assert meta_mismatches(meta, height=48) == {"height": (None, 48)}
+    assert meta_mismatches({**meta, "texture_contrast": 3.0}, texture_contrast=3) == {}

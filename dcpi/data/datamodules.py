@@ -344,16 +344,19 @@ class SyntheticDataModule(FolderDataModule):
             return
         if not isinstance(meta, dict) or meta.get("generator") != "dcpi.data.synthetic":
             return
+        from dcpi.data.synthetic.write import meta_mismatches
+
         want = {"scenes": self.scenes, "val_scenes": self.val_scenes, "test_scenes": self.test_scenes,
                 "frames": self.frames, "seed": self.gen_seed, "texture_contrast": self.texture_contrast}
-        have = {k: meta.get(k, 1.0 if k == "texture_contrast" else None) for k in want}
-        bad = [k for k, v in want.items() if v is not None and have[k] is not None and float(have[k]) != float(v)]
+        # only what the config gives, and only what the meta.json records (or defaults)
+        bad = {k: hw for k, hw in meta_mismatches(meta, **{k: v for k, v in want.items() if v is not None}).items()
+               if hw[0] is not None}
         if bad:
             field = {"seed": "gen_seed"}
             raise DatasetError(
                 f"{meta_path}: the synthetic set there was generated with "
-                + ", ".join(f"{k}={have[k]}" for k in bad) + ", but the data config asks for "
-                + ", ".join(f"{field.get(k, k)}={want[k]}" for k in bad)
+                + ", ".join(f"{k}={h}" for k, (h, _) in bad.items()) + ", but the data config asks for "
+                + ", ".join(f"{field.get(k, k)}={w}" for k, (_, w) in bad.items())
                 + f"; point data_root at another folder (it is generated there on first use) or "
                 f"remove {root} to regenerate it", meta_path)
 

@@ -115,7 +115,20 @@ def is_generated(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFA
     except (OSError, ValueError):
         return False
     want = _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes)
-    return all(meta.get(k) == v for k, v in want.items()) and meta.get("texture_contrast", 1.0) == texture_contrast
+    return isinstance(meta, dict) and not meta_mismatches(meta, **want, texture_contrast=texture_contrast)
+
+
+#: what a ``meta.json`` that lacks a field records for it (sets made before the field existed)
+META_DEFAULTS = {"texture_contrast": 1.0}
+
+
+def meta_mismatches(meta: dict, **wanted) -> dict[str, tuple[object, object]]:
+    """``{field: (recorded, wanted)}`` for every field of ``wanted`` that the ``meta.json`` dict
+    ``meta`` records otherwise. A field it lacks counts as :data:`META_DEFAULTS`' value, else as
+    None (so it differs from any wanted value). Shared by :func:`is_generated` (every parameter) and
+    ``SyntheticDataModule`` (the parameters its config gives)."""
+    have = {k: meta.get(k, META_DEFAULTS.get(k)) for k in wanted}
+    return {k: (have[k], v) for k, v in wanted.items() if have[k] != v}
 
 
 def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_FRAMES,
