@@ -187,10 +187,10 @@ def _rigid_scene(seed: int, B: int, H: int, W: int):
     return depth, T, K, src, gout
 
 
-def _warp_and_grads(depth0, T0, K, src, gout, fused: bool):
+def _warp_and_grads(depth0, T0, K, src, gout, fused: bool, depth_grad: bool = True, pose_grad: bool = True):
     from dcpi import geometry as geo
 
-    depth, T = depth0.clone().requires_grad_(True), T0.clone().requires_grad_(True)
+    depth, T = depth0.clone().requires_grad_(depth_grad), T0.clone().requires_grad_(pose_grad)
     rays = geo.pixel_rays(K, *depth.shape[-2:])
     if fused:
         assert fz.rigid_grid_applies(rays, T, K)
@@ -226,20 +226,11 @@ def test_rigid_grid_equals_the_geometry_warp_bit_for_bit(kernel, seed, B, H, W):
 
 def test_rigid_grid_with_the_pose_or_the_depth_fixed(kernel):
     """Only the inputs that need a gradient get one, and each is the geometry's."""
-    from dcpi import geometry as geo
-
     kernel("cpp")
     depth, T, K, src, gout = _rigid_scene(5, 2, 12, 16)
-    rays = geo.pixel_rays(K, 12, 16)
     for d_grad, t_grad in ((True, False), (False, True)):
-        outs = []
-        for fused in (False, True):
-            d, t = depth.clone().requires_grad_(d_grad), T.clone().requires_grad_(t_grad)
-            grid = fz.rigid_grid(d, rays, t, K) if fused else None
-            w = geo.sample(src, grid) if fused else geo.warp(src, geo.rigid_flow(d, K, t, rays=rays)[0], False)[0]
-            w.backward(gout)
-            outs.append((d.grad, t.grad))
-        (d0, t0), (d1, t1) = outs
+        (_, d0, t0), (_, d1, t1) = (_warp_and_grads(depth, T, K, src, gout, fused, d_grad, t_grad)
+                                    for fused in (False, True))
         assert (d1 is None) == (not d_grad) and (t1 is None) == (not t_grad)
         for a, b in ((d0, d1), (t0, t1)):
             if a is not None:

@@ -166,9 +166,7 @@ class _RigidGrid(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, depth, rays, K, min_depth, *Ts):
-        T = Ts[0] if len(Ts) == 1 else torch.cat(Ts)
-        R, t = T[:, :3, :3].contiguous(), T[:, :3, 3].contiguous()
-        args = (_c(depth), _c(rays), R, t, _c(K))
+        args = _rigid_args(depth, rays, K, Ts)
         ctx.save_for_backward(*args)
         ctx.min_depth, ctx.sizes = min_depth, [x.shape[0] for x in Ts]
         return _ext.rigid_grid_forward(*args, min_depth).permute(0, 2, 3, 1)
@@ -189,6 +187,12 @@ class _RigidGrid(torch.autograd.Function):
 
 def _poses(T: Tensor | list[Tensor] | tuple[Tensor, ...]) -> tuple[Tensor, ...]:
     return (T,) if isinstance(T, Tensor) else tuple(T)
+
+
+def _rigid_args(depth: Tensor, rays: Tensor, K: Tensor, Ts: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+    """The kernel's (depth, rays, R, t, K), contiguous, with the poses stacked along the batch."""
+    T = Ts[0] if len(Ts) == 1 else torch.cat(Ts)
+    return _c(depth), _c(rays), T[:, :3, :3].contiguous(), T[:, :3, 3].contiguous(), _c(K)
 
 
 def rigid_grid_applies(rays: Tensor, T: Tensor | list[Tensor], K: Tensor) -> bool:
@@ -212,6 +216,4 @@ def rigid_grid(depth: Tensor, rays: Tensor, T: Tensor | list[Tensor], K: Tensor,
     Ts = _poses(T)
     if torch.is_grad_enabled() and (depth.requires_grad or any(x.requires_grad for x in Ts)):
         return _RigidGrid.apply(depth, rays, K, min_depth, *Ts)
-    T = Ts[0] if len(Ts) == 1 else torch.cat(Ts)
-    R, t = T[:, :3, :3].contiguous(), T[:, :3, 3].contiguous()
-    return _ext.rigid_grid_forward(_c(depth), _c(rays), R, t, _c(K), min_depth).permute(0, 2, 3, 1)
+    return _ext.rigid_grid_forward(*_rigid_args(depth, rays, K, Ts), min_depth).permute(0, 2, 3, 1)

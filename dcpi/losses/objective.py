@@ -326,19 +326,17 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
             warped, inb = geo.warp(src_all, rflow, with_in_bounds=cfg.mask_out_of_bounds)
         err = photometric_error(warped, target, cfg.ssim_alpha, stats_all)
         if return_maps and s == 0:
-            for fid in sources:
-                rows = slice(stacked.index(fid) * B, (stacked.index(fid) + 1) * B)
-                maps["pcg_warped"][fid], maps["pcg_flow_rigid"][fid] = warped[rows].detach(), rflow[rows].detach()
-                maps["pcg_error"][fid] = err[rows].detach()
+            for name, t in (("pcg_warped", warped), ("pcg_flow_rigid", rflow), ("pcg_error", err)):
+                by_src = _rows(t.detach(), stacked, B)
+                maps[name].update((fid, by_src[fid]) for fid in sources)
         oob = None
         if cfg.mask_out_of_bounds:
             # out-of-view pixels cannot win the minimum
             seen = inb & rvalid
             err = torch.where(seen, err, torch.full_like(err, 1e3))
-            oob = seen[:B]
-            for i in range(1, S):
-                oob = oob | seen[i * B:(i + 1) * B]
-        errors = list(err.split(B))[::-1]  # in the sources' order: the minimum's ties go to the first
+            oob = seen.unflatten(0, (S, B)).any(0)
+        by_src = _rows(err, stacked, B)
+        errors = [by_src[fid] for fid in sources]  # in the sources' order: the minimum's ties go to the first
         loss_s, min_rep, automask = min_reprojection_loss(errors, mean_over=cfg.photometric_mean, min_identity=min_idt)
         if oob is not None:
             automask = automask & oob
@@ -350,6 +348,11 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
         smooth = smooth + cfg.smoothness_weight / (2**s) * edge_aware_smoothness(disp, img_s)
     n = len(disps)
     return {"photometric": photo / n, "smoothness": smooth / n}, masks, {"depth": depth0, **maps}
+
+
+def _rows(t: Tensor, stacked: list[int], B: int) -> dict[int, Tensor]:
+    """{frame id: its B rows} of a tensor whose batch holds the sources ``stacked``."""
+    return dict(zip(stacked, t.split(B)))
 
 
 def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps, return_maps=False):

@@ -331,7 +331,7 @@ Cam cam_of(const float* R, const float* t, const float* K, int64_t b) {
 }
 
 // The forward's per-pixel quantities: the back-projected point P, the projection's z_safe, valid
-// and pixel, and the sampling coordinate q (before the clamp) with the clamp's gradient masks.
+// and pixel, and the sampling coordinate q before the clamp (clamp2_nan, clamp2_pass).
 struct Px {
   float P0, P1, P2, zs, pu, pv, qu, qv;
   bool valid;
