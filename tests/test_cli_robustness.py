@@ -215,16 +215,16 @@ def test_output_paths_that_are_files_name_the_file(tmp_path, capsys):
 def test_a_full_disk_while_writing_a_checkpoint_is_one_clear_line(tiny_root, tmp_path, capsys, monkeypatch):
     """The write fails half way (a truncated file, then ENOSPC): one line naming the file, no
     truncated checkpoint left, and the previous last.ckpt of the run unchanged."""
-    import lightning.fabric.plugins.io.torch_io as torch_io
+    from lightning.pytorch.plugins import TorchCheckpointIO  # public API (its private helpers move between releases)
 
-    def full(checkpoint, path):
+    def full(self, checkpoint, path, storage_options=None):
         Path(path).write_bytes(b"truncated")
         raise OSError(errno.ENOSPC, "No space left on device")
 
     ck = tmp_path / "synthetic" / "version_0" / "checkpoints"
     ck.mkdir(parents=True)
     (ck / "last.ckpt").write_bytes(b"the previous state")
-    monkeypatch.setattr(torch_io, "_atomic_save", full)
+    monkeypatch.setattr(TorchCheckpointIO, "save_checkpoint", full)
     assert cli.main(["fit", "--config", CONFIG, *data_args(tiny_root), "--trainer.max_steps", "1",
                      "--trainer.limit_val_batches", "1", "--trainer.logger.init_args.save_dir", str(tmp_path),
                      "--trainer.logger.init_args.version", "0", "--test_after_fit", "false"]) == 2
