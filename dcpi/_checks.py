@@ -40,3 +40,34 @@ def check_field_types(obj) -> None:
             want = " or ".join("None" if a is type(None) else a.__name__ for a in alts)
             raise ValueError(f"{type(obj).__name__}.{f.name}: expected {want}, got {value!r} "
                              f"({type(value).__name__})")
+
+
+#: A field's allowed range: ``(low, high, low_inclusive, high_inclusive)``; ``None`` = unbounded.
+Range = tuple[typing.Optional[float], typing.Optional[float], bool, bool]
+
+#: weights and ``>= 0`` quantities; thresholds and strictly positive quantities; fractions in [0, 1]
+NON_NEGATIVE: Range = (0.0, None, True, False)
+POSITIVE: Range = (0.0, None, False, False)
+UNIT: Range = (0.0, 1.0, True, True)
+
+
+def check_ranges(obj, ranges: dict[str, Range]) -> None:
+    """Raise ``ValueError`` naming the field when a numeric field of ``obj`` lies outside its range
+    (``None`` values and NaN are checked too: NaN is outside every range; ``None`` is skipped where
+    the field admits it, which :func:`check_field_types` has already checked)."""
+    name = type(obj).__name__
+    for field, (low, high, low_in, high_in) in ranges.items():
+        value = getattr(obj, field)
+        if value is None:
+            continue
+        v = float(value)
+        ok = v == v  # NaN fails
+        if ok and low is not None:
+            ok = v >= low if low_in else v > low
+        if ok and high is not None:
+            ok = v <= high if high_in else v < high
+        if not ok:
+            lo = "-inf" if low is None else f"{low:g}"
+            hi = "inf" if high is None else f"{high:g}"
+            interval = f"{'[' if low_in else '('}{lo}, {hi}{']' if high_in else ')'}"
+            raise ValueError(f"{name}.{field} must be in {interval}, got {value!r}")

@@ -217,6 +217,47 @@ class GracefulInterrupt(Callback):
         self._restore()
 
 
+#: what a run folder holds before its first training step: the saved config and the logger's
+#: opening records (TensorBoard's event file with the hyper-parameters, the CSV logger's files)
+_OPENING_FILES = ("config.yaml", "hparams.yaml", "metrics.csv")
+
+
+class DiscardEmptyRun(Callback):
+    """A ``fit`` that fails before its first training step leaves no run folder behind.
+
+    The loggers make ``<save_dir>/<name>/version_N/`` as the run sets up, before the data are
+    read; a failure there (missing data, a bad config value found in ``setup``) used to leave an
+    empty ``version_N`` that the next run numbered around and ``--ckpt_path best`` found first.
+    ``run_dir`` and the folders above it that did not exist when the fit began (``new``) are
+    removed on an exception, but only while no training step has run and the folder holds only
+    the files a run writes as it opens (:data:`_OPENING_FILES`, TensorBoard event files): a
+    failure after training began keeps every file (its curves, its checkpoints)."""
+
+    def __init__(self, run_dir: str | os.PathLike, new: list[str]) -> None:
+        super().__init__()
+        self.run_dir, self.new = Path(run_dir), [Path(p) for p in new]
+
+    @staticmethod
+    def only_opening_files(folder: Path) -> bool:
+        for p in folder.rglob("*"):
+            if p.is_file() and not (p.name in _OPENING_FILES or p.name.startswith("events.out.tfevents.")):
+                return False
+        return True
+
+    def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
+        import shutil
+
+        if trainer.global_step > 0 or not trainer.is_global_zero or self.run_dir not in self.new:
+            return
+        if self.run_dir.is_dir() and not self.only_opening_files(self.run_dir):
+            return
+        shutil.rmtree(self.run_dir, ignore_errors=True)
+        for folder in sorted(self.new, key=lambda p: len(p.parts), reverse=True):
+            if folder != self.run_dir and folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+        log.info("the failed fit made no training step: its run folder %s is removed", self.run_dir)
+
+
 class DepthTestEvaluation(Callback):
     """Scores ``test`` with :class:`dcpi.eval.DepthEvaluator`: the model's ``test_step`` returns
     the scaled disparity of a batch (docs/batch.md, test samples), this callback accumulates the

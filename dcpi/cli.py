@@ -42,11 +42,12 @@ from lightning.pytorch.callbacks import LearningRateMonitor, RichProgressBar
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from dcpi.callbacks import DCPICheckpoint, GracefulInterrupt, TrainingInterrupted
+from dcpi.callbacks import DCPICheckpoint, DiscardEmptyRun, GracefulInterrupt, TrainingInterrupted
 from dcpi.clitools import (  # noqa: F401 - re-exported: the names the tests and benchmarks use
     CheckpointError,
     CLIError,
     HelpParser,
+    check_config_files,
     _check_not_file,
     _check_output_file,
     _GuardedCheckpointIO,
@@ -60,10 +61,12 @@ from dcpi.clitools import (  # noqa: F401 - re-exported: the names the tests and
     check_fits,
     join_negative_numbers,
     load_weights,
+    original_error,
     quiet_third_party,
     read_checkpoint,
     resolve_run_checkpoint,
 )
+from dcpi.data.paths import data_path_problems
 from dcpi.module import DCPIDepth
 from dcpi.runtime import apply_from_env
 
@@ -284,7 +287,20 @@ class DCPICLI(LightningCLI):
                            "'flow' in bsca_grad), using strategy ddp_find_unused_parameters_true")
 
     def instantiate_classes(self) -> None:
-        super().instantiate_classes()
+        sub = self.subcommand
+        cfg = self.config.get(sub) if sub else self.config
+        # the data paths first, before any network is built (or downloaded); a run that lacks both
+        # the data and the weights says both at once
+        problems = data_path_problems(cfg.get("data")) if sub else []
+        try:
+            super().instantiate_classes()
+        except Exception as e:  # noqa: BLE001 - reported as one line, the cause kept for --traceback
+            cause = original_error(e)
+            why = str(cause) if isinstance(cause, _known_errors()) else f"{type(cause).__name__}: {cause}"
+            problems.append(f"cannot build the model and data: {why}")
+            raise CLIError("; ".join(problems)) from e
+        if problems:
+            raise CLIError("; ".join(problems))
         if isinstance(self.model, DCPIDepth):
             # the networks' configs (class_path/init_args) are the model's hyper-parameters of a
             # CLI run: test/predict rebuild the networks from a checkpoint (DCPIDepth leaves them out)
@@ -310,6 +326,15 @@ class DCPICLI(LightningCLI):
             raise CheckpointError(f"{self._ckpt_path()} holds the weights only (the best checkpoint): it cannot "
                                   "resume training; resume from last.ckpt (--ckpt_path last), or load the weights "
                                   "into a new run through the networks' weights_path")
+        log_dir = self.trainer.log_dir if self.trainer.logger is not None else None
+        if log_dir and not self.trainer.fast_dev_run:
+            # the folders this run will make: removed again if it fails before its first step
+            run, new = Path(log_dir).absolute(), []
+            for folder in (run, *run.parents):
+                if folder.exists():
+                    break
+                new.append(str(folder))
+            self.trainer.callbacks.append(DiscardEmptyRun(run, new))
 
     def before_predict(self) -> None:
         path = self.stack
@@ -331,7 +356,14 @@ class DCPICLI(LightningCLI):
             raise exc
         if self.config.fit.get("test_after_fit") and not self.trainer.fast_dev_run:
             ckpt = "best" if getattr(self.trainer.checkpoint_callback, "best_model_path", "") else None
-            self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=ckpt)
+            # verbose=False: the evaluation callback prints the project's table; Lightning's own
+            # "Test metric" table would repeat its 27 numbers under it
+            self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=ckpt, verbose=False)
+
+    def before_test(self) -> None:
+        # the same for `test`, unless --verbose was typed
+        if not any(a == "--verbose" or a.startswith("--verbose=") for a in self.argv):
+            self.config_init[self.subcommand]["verbose"] = False
 
 
 
@@ -349,6 +381,7 @@ def make_cli(args: Optional[Sequence[str]] = None, run: bool = True, build_as: s
     cls = DCPICLI if run else _BuildCLI
     argv = list(args) if args is not None else list(sys.argv[1:])
     cls.argv, cls.build_as = argv, build_as
+    check_config_files(argv)
     try:
         return cls(
             model_class=DCPIDepth,

@@ -36,6 +36,25 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     return (CLIError, DatasetError, MediaError, EvalInputError, MissingDependency)
 
 
+def original_error(exc: BaseException) -> BaseException:
+    """The exception that started ``exc``: the first one in its chain of causes that was raised
+    outside jsonargparse. jsonargparse wraps an error of a constructor (a download that failed, a
+    value out of range) in a ValueError per nesting level, the outer one a "Does not validate
+    against any of the Union subtypes" dump of the whole config; the user needs the inner one."""
+    seen: set[int] = set()
+    e: Optional[BaseException] = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        tb, last = e.__traceback__, None
+        while tb is not None:
+            last, tb = tb, tb.tb_next
+        where = Path(last.tb_frame.f_code.co_filename).parts if last is not None else ()
+        if "jsonargparse" not in where:
+            return e
+        e = e.__cause__ or e.__context__
+    return exc
+
+
 def _one_line(exc: BaseException) -> str:
     """The message of ``exc`` without a DataLoader worker's embedded traceback."""
     msg = str(exc).strip()
@@ -335,3 +354,67 @@ def _check_output_file(path: str, what: str) -> Path:
     _check_not_file(str(p.parent), f"the folder of {what}")
     return p
 
+
+
+# ----------------------------------------------------------------------------- config files
+def _config_args(argv: Sequence[str]) -> list[str]:
+    out, it = [], iter(argv)
+    for a in it:
+        if a == "--config":
+            v = next(it, None)
+            if v is not None:
+                out.append(v)
+        elif a.startswith("--config="):
+            out.append(a.split("=", 1)[1])
+    return out
+
+
+def _yaml_problem(path: Path, seen: set[Path]) -> Optional[str]:
+    """A syntax error in the YAML file ``path`` or in a config file it names (jsonargparse reads
+    those relative to the naming file's folder), as a sentence naming the file and the line."""
+    import yaml
+
+    path = path.resolve()
+    if path in seen:
+        return None
+    seen.add(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return None  # jsonargparse reports a missing or unreadable file with its name
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f", line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        what = getattr(e, "problem", None) or str(e).splitlines()[0]
+        return f"config file {path}{where}: not valid YAML ({what})"
+
+    def nested(value: Any):
+        if isinstance(value, dict):
+            for v in value.values():
+                yield from nested(v)
+        elif isinstance(value, list):
+            for v in value:
+                yield from nested(v)
+        elif isinstance(value, str) and value.endswith((".yaml", ".yml")):
+            yield value
+
+    for ref in nested(data):
+        child = path.parent / ref
+        if child.is_file():
+            problem = _yaml_problem(child, seen)
+            if problem:
+                return problem
+    return None
+
+
+def check_config_files(argv: Sequence[str]) -> None:
+    """Raise :class:`CLIError` naming the file and line when a ``--config`` file (or a config file
+    it includes) is not valid YAML; jsonargparse's own message names neither when several files
+    are given ("in '<unicode string>', line 3")."""
+    seen: set[Path] = set()
+    for name in _config_args(argv):
+        problem = _yaml_problem(Path(name), seen)
+        if problem:
+            raise CLIError(problem)

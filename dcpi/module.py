@@ -253,9 +253,20 @@ class DCPIDepth(L.LightningModule):
         from dcpi.callbacks import DepthTestEvaluation
         from dcpi.vis import Diagnostics
 
+        # `fit` then `test` on one trainer (the CLI's test after fit) asks again: the callbacks of
+        # the first call are still attached, and new ones would replace them with Lightning's
+        # warning that "callbacks returned in configure_callbacks will override existing callbacks"
+        try:
+            attached = {id(cb) for cb in self.trainer.callbacks}
+        except RuntimeError:  # not attached to a trainer
+            attached = set()
+        own = getattr(self, "_own_callbacks", None)
+        if own and all(id(cb) in attached for cb in own):
+            return []
         hp = self.hparams
-        return [DepthTestEvaluation(hp.eval_protocol, hp.num_vis),
-                Diagnostics(hp.diagnostics_samples, hp.log_images_every_n_steps)]
+        self._own_callbacks = [DepthTestEvaluation(hp.eval_protocol, hp.num_vis),
+                               Diagnostics(hp.diagnostics_samples, hp.log_images_every_n_steps)]
+        return list(self._own_callbacks)
 
     def predict_step(self, batch: Any, batch_idx: int) -> Tensor:
         image = batch["image"] if isinstance(batch, dict) else batch

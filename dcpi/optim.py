@@ -18,7 +18,7 @@ from typing import Any, Optional, Sequence
 
 import torch
 
-from dcpi._checks import check_field_types
+from dcpi._checks import NON_NEGATIVE, POSITIVE, UNIT, check_field_types, check_ranges
 
 
 def cosine_restarts_lr(epoch: int, lr_max: float, lr_min: float, cycle_epochs: int, cycle_decay: float) -> float:
@@ -73,6 +73,9 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self)
+        check_ranges(self, {"lr": POSITIVE, "pose_lr": POSITIVE, "flow_lr": POSITIVE, "weight_decay": NON_NEGATIVE,
+                            "lr_min": NON_NEGATIVE, "pose_lr_min": NON_NEGATIVE, "lr_cycle_epochs": POSITIVE,
+                            "lr_cycle_decay": (0.0, 1.0, False, True)})
 
     def configure(self, params: dict[str, list[torch.nn.Parameter]]) -> dict[str, Any]:
         """Lightning's ``configure_optimizers`` result for the parameter groups ``params``
@@ -106,6 +109,8 @@ class CPGSchedule:
 
     def __post_init__(self) -> None:
         check_field_types(self)
+        check_ranges(self, {"cpg_warmup_epochs": NON_NEGATIVE, "dpc_start_fraction": UNIT,
+                            "dpc_start_epoch": NON_NEGATIVE})
 
     def __call__(self, epoch: int, max_epochs: Optional[int]) -> tuple[bool, bool]:
         """(cpg_on, dpc_on) at a 0-based ``epoch`` of a run of ``max_epochs``."""

@@ -91,6 +91,18 @@ def test_progress_lines_reach_a_redirected_stdout(job):
     assert not re.search(r"^Epoch \d+/\d+ .*━", job["out"], re.M)  # no rich bar in a log
 
 
+def test_the_main_job_log_reads_cleanly(job):
+    """Issue 39: redirected, the generator's progress is lines (no carriage returns), the test
+    table is printed once (ours, not followed by Lightning's "Test metric" table), and Lightning
+    does not warn that configure_callbacks overrides the trainer's callbacks (test after fit)."""
+    out, err = job["out"], job["err"]
+    assert "\r" not in out and "\r" not in err
+    assert re.search(r"^synthetic: \d+/\d+ frames \(100%\)$", err, re.M), err[-2000:]
+    assert out.count("Protocol synthetic") == 1
+    assert "Test metric" not in out and "DataLoader 0" not in out
+    assert "configure_callbacks" not in out + err
+
+
 def test_a_terminal_keeps_the_rich_progress_bar(monkeypatch):
     from lightning.pytorch.callbacks import RichProgressBar
 

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from dcpi import geometry as geo
-from dcpi._checks import check_field_types
+from dcpi._checks import NON_NEGATIVE, POSITIVE, UNIT, check_field_types, check_ranges
 from dcpi.losses import _fused_cpu as _fused
 from dcpi.losses.common import masked_mean, valid_fraction
 from dcpi.losses.cpg import bsca_loss, cgdc_loss, dpc_loss
@@ -116,6 +116,15 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self)
+        # a negative weight would train *against* its loss without a word (issue 39)
+        check_ranges(self, {
+            "ssim_alpha": UNIT, "smoothness_weight": NON_NEGATIVE, "min_depth": POSITIVE, "max_depth": POSITIVE,
+            "cpg_weight": NON_NEGATIVE, "dpc_weight": NON_NEGATIVE, "bsca_weight": NON_NEGATIVE,
+            "cgdc_outlier": POSITIVE, "dpc_outlier": POSITIVE, "bsca_outlier": POSITIVE,
+            "min_parallax": NON_NEGATIVE, "normal_weight": NON_NEGATIVE,
+        })
+        if self.max_depth <= self.min_depth:
+            raise ValueError(f"LossConfig.max_depth ({self.max_depth}) must be larger than min_depth ({self.min_depth})")
         for name in ("cgdc_grad", "dpc_grad", "bsca_grad"):
             targets = set(getattr(self, name))
             bad = targets - set(_GRAD_TARGETS)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import cv2
@@ -183,9 +184,7 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
     total = len(jobs) * frames
     bar = None
     if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, desc="synthetic", unit="frame", leave=False)
+        bar = progress_counter(total)
     summaries: list = []
     if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
@@ -242,6 +241,39 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
     os.replace(tmp, meta_path)
     marker.unlink()
     return out
+
+
+class LineCounter:
+    """Progress for a log file: one line per tenth of the work (``synthetic: 304/1520 frames
+    (20%)``) instead of a bar's hundreds of ``\\r`` updates on one line. It has the part of
+    tqdm's interface the generator uses (``update``, ``n``, ``close``)."""
+
+    def __init__(self, total: int, stream=None, desc: str = "synthetic", parts: int = 10) -> None:
+        self.total, self.n, self.desc, self.parts = int(total), 0, desc, parts
+        self._stream, self._shown = stream, 0
+
+    def update(self, k: int = 1) -> None:
+        self.n = min(self.total, self.n + int(k))
+        part = self.n * self.parts // max(self.total, 1)
+        if part > self._shown:
+            self._shown = part
+            stream = self._stream or sys.stderr
+            print(f"{self.desc}: {self.n}/{self.total} frames ({100 * self.n // max(self.total, 1)}%)",
+                  file=stream, flush=True)
+
+    def close(self) -> None:
+        pass
+
+
+def progress_counter(total: int, stream=None):
+    """tqdm's bar on a terminal, :class:`LineCounter` lines when the output is redirected."""
+    stream = stream or sys.stderr
+    isatty = getattr(stream, "isatty", None)
+    if isatty is not None and isatty():
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc="synthetic", unit="frame", leave=False, file=stream)
+    return LineCounter(total, stream)
 
 
 def _write_scene_bar(job: list, bar) -> list[dict]:

@@ -1,0 +1,62 @@
+"""The data paths of a config, checked before anything is built.
+
+A run whose data are not there should say so before it builds (and possibly downloads) any
+network, and a run that lacks both the data and the weights should say both at once (the CLI
+joins this check's problems with an error of the model's construction). This reads only the
+resolved ``data.init_args`` of a config: it opens nothing, it only asks whether each path a
+DataModule would read exists, and whether a folder is a folder.
+
+What a DataModule reads when it is set up (every frame, split line and calibration file) is the
+data check's job (``dcpi check``, :mod:`dcpi.data.check`); this is the cheap part of it that can
+run first.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+from typing import Any, Mapping, Optional
+
+__all__ = ["data_path_problems", "FOLDER_FIELDS", "FILE_OR_FOLDER_FIELDS"]
+
+#: init arguments that name a folder
+FOLDER_FIELDS = ("data_root", "split_dir", "test_split_dir")
+#: init arguments that name a file (a split list, exported GT); a folder is refused too
+FILE_OR_FOLDER_FIELDS = ("train_split", "val_split", "test_split", "split_file", "gt_depths_path")
+
+
+def _generates_its_root(class_path: str) -> bool:
+    """Whether the DataModule makes a missing ``data_root`` itself (the synthetic set)."""
+    from .datamodules import SyntheticDataModule
+
+    mod, _, name = class_path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(mod), name)
+    except (ImportError, AttributeError, ValueError):
+        return False  # jsonargparse reports the class itself
+    return isinstance(cls, type) and issubclass(cls, SyntheticDataModule)
+
+
+def data_path_problems(data_cfg: Optional[Mapping[str, Any]], key: str = "data") -> list[str]:
+    """One sentence per path of ``data_cfg`` (``{"class_path": ..., "init_args": {...}}``) that a
+    run could not read: missing, or a file where a folder is wanted (and the reverse)."""
+    if not data_cfg or not hasattr(data_cfg, "get"):
+        return []
+    class_path = str(data_cfg.get("class_path") or "")
+    args = data_cfg.get("init_args") or {}
+    problems: list[str] = []
+    for field in (*FOLDER_FIELDS, *FILE_OR_FOLDER_FIELDS):
+        value = args.get(field) if hasattr(args, "get") else None
+        if not isinstance(value, (str, os.PathLike)) or not str(value):
+            continue
+        path = os.fspath(value)
+        name = f"{key}.init_args.{field}"
+        want_folder = field in FOLDER_FIELDS
+        if os.path.isdir(path):
+            if not want_folder:
+                problems.append(f"{name} {path} is a folder, not a file")
+        elif os.path.exists(path):
+            if want_folder:
+                problems.append(f"{name} {path} is a file, not a folder")
+        elif not (field == "data_root" and _generates_its_root(class_path)):
+            problems.append(f"{name} {path} does not exist ({os.path.abspath(path)})")
+    return problems
