@@ -7,10 +7,32 @@ loaded uint8 frames and source-resolution K into the sample of ``docs/batch.md``
 Images are produced at scale 0 only; ``K_scales`` carries K for every scale (the LightningModule
 upsamples its multi-scale disparities to full resolution, Monodepth2-style, so it never needs
 the downscaled images).
+
+Intrinsics that do not fit their images. K is in pixels of the stored images, so a scene stored
+at another size than its ``cam.txt`` was written for (resized, K not rescaled) trains with the
+wrong geometry and nothing fails. :func:`intrinsics_problem` is the rule the datasets check each
+loaded sample's K against (``W x H`` the stored image size, ``cx, cy, fx, fy`` from K):
+
+1. the principal point must lie in the image: ``0 <= cx <= W`` and ``0 <= cy <= H``;
+2. it must not sit where an image of another size would have it on both axes:
+   ``sx = cx / (W/2)`` and ``sy = cy / (H/2)`` (1 = the centre) must not be both above 1.4 or
+   both below 1/1.4. A K written for an image s times the size has ``sx ~ sy ~ s``; a crop on
+   one side moves the principal point along one axis only and passes;
+3. the focal lengths must be plausible for the size: ``0.1 <= fx/W <= 10`` and
+   ``0.1 <= fy/H <= 10`` (a field of view between about 6 and 157 degrees; a K normalised by the
+   image size, ``fx ~ 0.6``, fails here).
+
+The intrinsics of KITTI (all dates), DDAD, nuScenes, Waymo, Cityscapes and NYU pass at their
+native size and at any size they are resized to with K scaled along; the same K on an image 2x
+or 0.5x the size fails rule 2 (``tests/test_data_issue39.py``). A sample whose K fails is used
+as it is (K scaled to the network size as always), with a :class:`~dcpi.data.io.DataWarning`
+that names the K's file, the image and its size, once per (K file, image size) and process; the
+data check reports it for every such scene.
 """
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass, field
 from typing import ContextManager, Optional, Sequence
 
@@ -20,7 +42,7 @@ from torch.utils.data import Dataset
 
 from dcpi.geometry import flip_intrinsics
 
-from .io import DatasetError, ThreadCollector, listing
+from .io import DatasetError, ThreadCollector, data_warning, listing
 from .transforms import (
     K_pyramid,
     apply_jitter,
@@ -36,7 +58,7 @@ from .transforms import (
 log = logging.getLogger(__name__)
 
 __all__ = ["SequenceDataset", "TrainItem", "TestItem", "check_frame_ids", "check_missing", "SPLITS",
-           "lenient_index", "index_problems"]
+           "lenient_index", "index_problems", "intrinsics_problem"]
 
 SPLITS = ("train", "val", "test")
 
@@ -101,6 +123,38 @@ def check_missing(source, missing: list, missing_nb: list, allow_missing_neighbo
         )
 
 
+#: rule 2 of the module docstring: the principal point's offset factor on both axes
+PP_SCALE_LIMIT = 1.4
+#: rule 3: the plausible range of fx/W and fy/H
+FOCAL_RANGE = (0.1, 10.0)
+
+
+def intrinsics_problem(K: np.ndarray, hw: Sequence[int]) -> Optional[str]:
+    """Why the (3,3) ``K`` (pixels) cannot be the intrinsics of an image of size ``hw`` = (H, W),
+    or None. The rule is the module docstring's; it is a heuristic, so callers warn."""
+    H, W = int(hw[0]), int(hw[1])
+    fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    sx, sy = cx / (W / 2), cy / (H / 2)
+    pp = f"principal point (cx, cy) = ({cx:.6g}, {cy:.6g})"
+    lo, hi = FOCAL_RANGE
+    focal_ok = lo <= fx / W <= hi and lo <= fy / H <= hi
+    if not focal_ok and max(abs(fx), abs(fy), abs(cx), abs(cy)) <= 4:
+        return (f"K = {np.round(np.asarray(K, np.float64), 6).tolist()} looks normalised by the image size; "
+                "it must be in pixels of the stored image (fx ~ 0.6 W, cx ~ W/2)")
+    if sx > 0 and sy > 0 and (min(sx, sy) > PP_SCALE_LIMIT or max(sx, sy) < 1 / PP_SCALE_LIMIT):
+        s = (sx * sy) ** 0.5
+        outside = "lies outside the image and " if not (cx <= W and cy <= H) else ""
+        return (f"{pp} {outside}sits where an image about {s:.2g}x this size ({round(H * s)}x{round(W * s)}) has "
+                f"its centre, at ({sx / 2:.2f} W, {sy / 2:.2f} H) of this one (was the image resized without "
+                "rescaling K?)")
+    if not (0 <= cx <= W and 0 <= cy <= H):
+        return f"{pp} lies outside the image"
+    if not focal_ok:
+        return (f"focal lengths (fx, fy) = ({fx:.6g}, {fy:.6g}) are {fx / W:.3g} W and {fy / H:.3g} H, outside "
+                f"[{lo:g}, {hi:g}] (a field of view between about 6 and 157 degrees)")
+    return None
+
+
 def read_pseudo_depth(path) -> np.ndarray:
     """A pseudo-depth PNG (the release's ``leres_depth/<stem>.png``, 16-bit, one channel used) as
     float32 (h,w); a missing or unreadable file is a DatasetError naming it."""
@@ -125,6 +179,7 @@ class TrainItem:
     pose_gt: Optional[np.ndarray] = None  # (4,4)
     poses_gt: Optional[np.ndarray] = None  # (F,4,4): T target -> each frame, frame_ids order
     dynamic_mask: Optional[np.ndarray] = None  # (h',w') bool
+    K_path: Optional[str] = None  # the file K was read from (cam.txt), for messages
 
 
 @dataclass
@@ -135,6 +190,7 @@ class TestItem:
     eval_mask: Optional[np.ndarray] = None  # (Hg,Wg) bool
     dynamic_mask: Optional[np.ndarray] = None  # (Hg,Wg) bool
     path: str = ""
+    K_path: Optional[str] = None  # the file K was read from (cam file), for messages
 
 
 class SequenceDataset(Dataset):
@@ -217,10 +273,37 @@ class SequenceDataset(Dataset):
                     f"{item.paths[0] if item.paths else ''} {src_hw[0]}x{src_hw[1]}", p or None,
                 )
 
+    def check_intrinsics(self, item: "TrainItem | TestItem", once: bool = True) -> Optional[str]:
+        """A :class:`~dcpi.data.io.DataWarning` (returned too) when the item's K does not fit its
+        image (:func:`intrinsics_problem`): it names the K's file, the image and its size, and says
+        that K is used as it is. ``once``: at most once per (K file, image size) in this process
+        (the loaders); the data check passes False."""
+        image, path = (item.images[0], item.paths[0] if item.paths else "") if isinstance(item, TrainItem) else (
+            item.image, item.path)
+        hw = tuple(image.shape[:2])
+        why = intrinsics_problem(item.K, hw)
+        if why is None:
+            return None
+        folder = os.path.dirname(path) if path else "this dataset"
+        key = (item.K_path or folder, hw)
+        if once:
+            warned = self.__dict__.setdefault("_K_warned", set())
+            if key in warned:
+                return None
+            warned.add(key)
+        # one message per (K file, folder, size): the data check reports it once per scene
+        head = f"intrinsics {item.K_path}" if item.K_path else "the intrinsics (K)"
+        msg = (f"{head} do not fit the {hw[0]}x{hw[1]} (HxW) images in {folder}: {why}; K is used as it is "
+               "(scaled to the network input size like any K), so this scene's geometry is wrong if the file "
+               "was written for another image size")
+        data_warning(msg, item.K_path or folder)
+        return msg
+
     def _build_train(self, item: TrainItem, index: int) -> dict:
         H, W = self.height, self.width
         src_hw = item.images[0].shape[:2]
         self.check_frame_sizes(item)
+        self.check_intrinsics(item)
         frames = images_to_tensor([resize_image(im, H, W) for im in item.images])
         K = scale_K(item.K, src_hw, (H, W))
         aug = sample_aug(self.flip_p, self.jitter_p) if self.augment else None
@@ -271,6 +354,7 @@ class SequenceDataset(Dataset):
     def _build_test(self, item: TestItem, index: int) -> dict:
         H, W = self.height, self.width
         src_hw = item.image.shape[:2]
+        self.check_intrinsics(item)
         image = images_to_tensor([resize_image(item.image, H, W)])[0]
         sample = {
             "image": image,

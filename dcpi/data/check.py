@@ -8,6 +8,14 @@ file reads release the GIL). Nothing stops at the first problem: each sample tha
 :class:`DataProblem`, and so does each data warning (NaN GT, nominal intrinsics). Problems are
 de-duplicated (a bad frame belongs to several snippets) and returned in dataset order.
 
+Warnings of the index (the run goes on; see :mod:`dcpi.data.folder`): duplicate lines of a split
+file or scene list (the file and both line numbers; the duplicate is dropped), scenes with fewer
+frames than a snippet spans (left out). Warnings of the samples: intrinsics that do not fit their
+images (:func:`dcpi.data.base.intrinsics_problem`: a scene stored at another size than its
+``cam.txt`` was written for), once per K file and image size. Errors of the index: split-file or
+scene-list entries outside the dataset's folder (``../elsewhere``, absolute paths), a
+``data_root`` that is missing or a file.
+
 ``python cli.py check --config CFG`` prints them; a DataModule built with ``check=True`` runs the
 check in ``setup`` and raises one :class:`~dcpi.data.io.DatasetError` listing every error.
 """
@@ -64,6 +72,8 @@ def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], Optional[tupl
             else:
                 item = ds._load_train(index)
                 ds.check_frame_sizes(item)
+            if hasattr(ds, "check_intrinsics"):
+                ds.check_intrinsics(item, once=False)  # a data warning (collected below) if K does not fit
         except DatasetError as e:
             out += _from_error(e, where, ds.split)
         except Exception as e:  # noqa: BLE001 - anything a loader raises is a problem of this sample

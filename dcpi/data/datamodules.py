@@ -39,7 +39,7 @@ from typing import Literal, Optional
 from torch.utils.data import Dataset
 
 from .folder import FolderDataset, FolderTestDataset
-from .io import DatasetError
+from .io import DatasetError, check_dir
 from .kitti import KittiRawDataset, KittiTestDataset
 from .loaders import GTSizeCollate, _DataModuleBase  # noqa: F401 - GTSizeCollate re-exported
 from .make3d import MAKE3D_GT_SIZE, Make3DDataset
@@ -128,6 +128,7 @@ class KittiDataModule(_DataModuleBase):
         self.gt_depths_path = gt_depths_path
 
     def _make(self, split: str) -> Optional[Dataset]:
+        check_dir(self.data_root, "KITTI raw root (data_root)")
         if split == "train":
             return KittiRawDataset(self.data_root, str(self.split_dir / "train_files.txt"), "train", **self.ds_kwargs)
         if split == "val":
@@ -222,7 +223,7 @@ class FolderDataModule(_DataModuleBase):
         return int(self.height), int(self.width)
 
     def _make(self, split: str) -> Optional[Dataset]:
-        root = Path(self.data_root)
+        root = check_dir(self.data_root, "dataset root (data_root)")
         split_file = {"train": self.train_split, "val": self.val_split, "test": self.test_split}[split]
         if split == "val" and split_file is None:
             lists = [p for p in (root / "val.txt", root / "training" / "val.txt") if p.is_file()]
@@ -302,6 +303,8 @@ class SyntheticDataModule(FolderDataModule):
         from dcpi.data import synthetic  # lazy: the generator is only needed once
 
         root = Path(self.data_root)
+        if root.exists() and not root.is_dir():
+            check_dir(root, "synthetic set root (data_root)")  # says what it is instead
         marker = root / getattr(synthetic, "_INCOMPLETE", ".synthetic_incomplete")
         if root.exists() and (not root.is_dir() or any(root.iterdir())) and not marker.exists():
             self._check_meta(root)
@@ -369,11 +372,14 @@ class SyntheticDataModule(FolderDataModule):
             return int(self.height), int(self.width)
         from .folder import _images_in, find_scene_list
         from .io import read_image
-        from .splits import read_scene_list
+        from .splits import entry_outside, read_scene_list
 
         root = Path(self.data_root)
-        scene = read_scene_list(find_scene_list(root, "train.txt"))[0]
-        d = root / "training" / scene
+        lst = find_scene_list(root, "train.txt")
+        inside = [s for s in read_scene_list(lst) if entry_outside(root / "training", s) is None]
+        if not inside:  # (the dataset reports each entry outside, with its line)
+            raise DatasetError(f"no scene of scene list {lst} is a folder inside {root / 'training'}", lst)
+        d = root / "training" / inside[0]
         names = _images_in(d)
         if not names:
             raise DatasetError(f"no images in {d}")
@@ -411,6 +417,7 @@ class Make3DDataModule(_DataModuleBase):
     def _make(self, split: str) -> Optional[Dataset]:
         if split != "test":
             return None
+        check_dir(self.data_root, "Make3D root (data_root)")
         return Make3DDataset(self.data_root, self.split_file, self.height, self.width, self.crop, MAKE3D_GT_SIZE)
 
     def train_dataloader(self):

@@ -32,6 +32,24 @@ identity for the target, ``pose/<t>.txt`` for +1 and the inverse of ``pose/<t-1>
 -> t) for -1. If the stored resolution differs
 from the requested one, depth and masks are resized with centre-aligned nearest neighbour and
 flow is resampled the same way with its vectors scaled by the resize factors.
+
+Bad input that does not stop a run (each is a :class:`~dcpi.data.io.DataWarning` naming the
+file; the data check, ``python cli.py check``, reports each as a warning):
+
+* a line of a split file or scene list that repeats an earlier one is dropped, the first kept
+  (:func:`~dcpi.data.splits.drop_duplicate_lines`; the side column is not compared, as this
+  format reads the same frame for either side);
+* a scene with fewer frames than a snippet spans (``(max(frame_ids) - min(frame_ids)) * stride
+  + 1``) gives no snippet: the warning names the scene, its frame count and that length;
+* a ``cam.txt`` that does not fit its scene's images (a scene resized without rescaling K, see
+  :func:`~dcpi.data.base.intrinsics_problem`) is used as it is, with a warning naming the file
+  and the image size.
+
+An entry of a split file or scene list that does not name a folder inside ``training/`` (test
+split: ``testing/``), such as ``../../elsewhere/scene`` or an absolute path, is an error naming
+the file and the line (:func:`~dcpi.data.splits.entry_outside`: lexical, so scene folders that
+are symbolic links elsewhere still work). A ``data_root`` that is not a folder is an error that
+says what it is (missing, or a file).
 """
 from __future__ import annotations
 
@@ -47,6 +65,7 @@ from .gt_extras import GTExtras
 from .io import (
     IMAGE_EXTS,
     DatasetError,
+    check_dir,
     check_test_gt,
     data_warning,
     list_dir,
@@ -60,7 +79,14 @@ from .io import (
     read_sparse_npz,
     read_text_file,
 )
-from .splits import numbering_problems, read_scene_list, read_split_file
+from .splits import (
+    SplitLine,
+    drop_duplicate_lines,
+    entry_outside,
+    numbering_problems,
+    read_scene_list_lines,
+    read_split_file,
+)
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +106,23 @@ def find_scene_list(root: Path, name: str) -> Path:
 
 def _images_in(d: Path) -> list[str]:
     return sorted(n for n in list_dir(d) if os.path.splitext(n)[1].lower() in IMAGE_EXTS)
+
+
+def _inside(lines: Sequence[SplitLine], base: Path, source: Path, what: str) -> list[SplitLine]:
+    """The ``lines`` whose folder is inside ``base`` (:func:`~dcpi.data.splits.entry_outside`).
+    The others are one :class:`DatasetError` naming ``source`` and each line; inside a lenient
+    index (the data check) they are recorded and left out."""
+    keep, bad = [], []
+    for ln in lines:
+        why = entry_outside(base, ln.folder)
+        if why is None:
+            keep.append(ln)
+        else:
+            bad.append(f"{what} {source}, line {ln.lineno}: {why}")
+    if bad and not index_problems([(str(source), m) for m in bad]):
+        msg = bad[0] if len(bad) == 1 else listing(f"{len(bad)} entries of {what} {source} outside {base}", bad)
+        raise DatasetError(msg, source, [(str(source), m) for m in bad])
+    return keep
 
 
 def _stem_index(names: Sequence[str], where: Path) -> dict[int, str]:
@@ -159,9 +202,7 @@ class _FolderData(SequenceDataset):
             raise ValueError("gt_format='points' needs gt_size=(H, W) of the full-resolution image")
         if test_intrinsics is not None and len(test_intrinsics) != 4:
             raise ValueError(f"test_intrinsics must be [fx/W, fy/H, cx/W, cy/H], got {test_intrinsics}")
-        self.root = Path(data_root)
-        if not self.root.is_dir():
-            raise DatasetError(f"missing dataset root {self.root}")
+        self.root = check_dir(data_root, "dataset root (data_root)")
         self.split_file = Path(split_file) if split_file else None
         self.gt_format = gt_format
         self.gt_size = gt_size
@@ -222,7 +263,8 @@ class FolderDataset(GTExtras, _FolderData):
             self.scene_list = list_path
             problems: list[tuple[str, str]] = []  # (path, message), reported together
             bridged: list[str] = []
-            for name in read_scene_list(list_path):
+            entries = _inside(read_scene_list_lines(list_path), self.root / "training", list_path, "scene list")
+            for name in [ln.folder for ln in drop_duplicate_lines(entries, list_path, "scene list")]:
                 try:
                     samples += self._scene_snippets(name, cache, bridged)
                 except DatasetError as e:
@@ -238,7 +280,8 @@ class FolderDataset(GTExtras, _FolderData):
                 raise DatasetError(f"no training snippets from scene list {list_path} (empty scenes or too few frames)",
                                    list_path)
         else:
-            lines = read_split_file(self.split_file)
+            lines = _inside(read_split_file(self.split_file), self.root / "training", self.split_file, "split file")
+            lines = drop_duplicate_lines(lines, self.split_file, ignore_side=True)
             stems: dict = {}
             for ln in lines:
                 if ln.frame is None:
@@ -311,7 +354,9 @@ class FolderDataset(GTExtras, _FolderData):
         lo, hi = min(self.offsets), max(self.offsets)
         n = len(names)
         if n < hi - lo + 1:
-            log.info("scene %s has %d frames, fewer than a snippet needs; skipped", sc["dir"], n)
+            counted = f" listed in {fi}" if use_fi else ""
+            data_warning(f"scene {sc['dir']} has {n} frame(s){counted}, fewer than the {hi - lo + 1} a snippet spans "
+                         f"(frame_ids {self.frame_ids}, stride {self.stride}); the scene is left out", sc["dir"])
             return []
         out = []
         step = (min(b - a for a, b in zip(nums, nums[1:])) if nums is not None and len(nums) > 1 else None)
@@ -325,7 +370,8 @@ class FolderDataset(GTExtras, _FolderData):
     def _load_train(self, index: int) -> TrainItem:
         d, names, K = self.samples[index]
         paths = [d / n for n in names]
-        item = TrainItem(images=[read_image(p) for p in paths], K=K, paths=[str(p) for p in paths])
+        item = TrainItem(images=[read_image(p) for p in paths], K=K, paths=[str(p) for p in paths],
+                         K_path=str(d / "cam.txt"))
         stem = os.path.splitext(names[0])[0]
         if self.pseudo_depth:
             item.pseudo_depth = read_pseudo_depth(d / self.pseudo_depth / f"{stem}.png")
@@ -357,7 +403,8 @@ class FolderTestDataset(_FolderData):
             if not entries:
                 raise DatasetError(f"empty test set: no images in {color}")
         else:
-            lines = read_split_file(self.split_file)
+            lines = _inside(read_split_file(self.split_file), test, self.split_file, "split file")
+            lines = drop_duplicate_lines(lines, self.split_file, ignore_side=True)
             entries, missing, idx_cache = [], [], {}
             for ln in lines:
                 d = test / ln.folder
@@ -395,11 +442,14 @@ class FolderTestDataset(_FolderData):
         self.samples = samples
         self._test_cam = test / "cam.txt" if (test / "cam.txt").is_file() else None
 
+    def _test_K_path(self, rec: dict) -> Optional[Path]:
+        """The file the test image's K is read from (None: test_intrinsics or a nominal K)."""
+        return rec.get("cam", self._test_cam)
+
     def _test_K(self, rec: dict, hw: tuple) -> np.ndarray:
-        if "cam" in rec:
-            return read_intrinsics_txt(rec["cam"])
-        if self._test_cam is not None:
-            return read_intrinsics_txt(self._test_cam)
+        src = self._test_K_path(rec)
+        if src is not None:
+            return read_intrinsics_txt(src)
         h, w = hw
         if self.test_intrinsics is not None:
             fx, fy, cx, cy = self.test_intrinsics
@@ -423,7 +473,9 @@ class FolderTestDataset(_FolderData):
         else:
             depth = rasterize_points(read_points_npy(rec["depth"]), *self.gt_size)
         check_test_gt(depth, rec["depth"])
-        item = TestItem(image=image, K=self._test_K(rec, hw), depth_gt=depth, path=str(rec["image"]))
+        src = self._test_K_path(rec)
+        item = TestItem(image=image, K=self._test_K(rec, hw), depth_gt=depth, path=str(rec["image"]),
+                        K_path=str(src) if src is not None else None)
         if "mask" in rec:
             item.dynamic_mask = read_mask(rec["mask"])
         if "sky" in rec:

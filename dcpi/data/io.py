@@ -2,11 +2,12 @@
 
 Images are read into memory and decoded with OpenCV (``cv2.imdecode``, EXIF orientation ignored
 so the pixels are the ones stored, as PIL sees them) and kept as uint8 until they have been
-resized, see :mod:`dcpi.data.transforms`. A JPEG or PNG that is cut short is an error: libjpeg
-would decode the missing part as grey with a warning that names no file. The check is the
-format's end marker (JPEG ``FF D9``, PNG ``IEND``) in the bytes already read, so it costs
-nothing; a JPEG with bytes after its end marker (some cameras append data) is decoded by PIL
-as well, which reports a truncated file.
+resized, see :mod:`dcpi.data.transforms`. ``read_image(..., exif_orientation=True)`` (what
+``predict`` reads user photos with) applies the EXIF Orientation tag instead, as photo viewers do.
+A JPEG or PNG that is cut short is an error: libjpeg would decode the missing part as grey with
+a warning that names no file. The check is the format's end marker (JPEG ``FF D9``, PNG
+``IEND``) in the bytes already read, so it costs nothing; a JPEG with bytes after its end marker
+(some cameras append data) is decoded by PIL as well, which reports a truncated file.
 
 Text files (split files, scene lists, ``cam.txt``, calibration) are UTF-8; a UTF-8 or UTF-16
 byte-order mark is honoured, anything else that is not UTF-8 is an error naming the file.
@@ -50,6 +51,7 @@ __all__ = [
     "read_points_npy",
     "rasterize_points",
     "list_dir",
+    "check_dir",
     "listing",
 ]
 
@@ -85,6 +87,22 @@ def list_dir(path: PathLike) -> list[str]:
         raise DatasetError(f"missing directory {path}", path) from None
     except NotADirectoryError:
         raise DatasetError(f"expected a directory, found a file: {path}", path) from None
+
+
+def check_dir(path: PathLike, what: str) -> Path:
+    """``path`` as a Path if it is a folder; otherwise a :class:`DatasetError` that says what it
+    is instead: missing, a file (or another non-folder), or a symbolic link to nothing. ``what``
+    names it in the message (e.g. ``"dataset root (data_root)"``)."""
+    p = Path(path)
+    if p.is_dir():
+        return p
+    if p.is_file():
+        raise DatasetError(f"{what} {p} is a file, not a folder", p)
+    if p.exists():
+        raise DatasetError(f"{what} {p} is not a folder (a device, socket or pipe)", p)
+    if p.is_symlink():
+        raise DatasetError(f"{what} {p} is a symbolic link to {os.readlink(p)}, which does not exist", p)
+    raise DatasetError(f"missing {what} {p} (no such folder: {os.path.abspath(p)})", p)
 
 
 def listing(head: str, items: Sequence[str], limit: int = 10) -> str:
@@ -156,13 +174,18 @@ def _decode(path: PathLike, flags: int, what: str) -> np.ndarray:
     return img
 
 
-def read_image(path: PathLike, bgr: bool = False) -> np.ndarray:
+def read_image(path: PathLike, bgr: bool = False, exif_orientation: bool = False) -> np.ndarray:
     """(H,W,3) uint8 image, RGB order (BGR with ``bgr=True``, which saves one conversion).
+
+    ``exif_orientation``: rotate / mirror the pixels as the file's EXIF Orientation tag says, so
+    that the image is the one a photo viewer displays (a portrait phone photo stored landscape
+    comes back portrait). Off by default: the datasets read the pixels as stored (their
+    intrinsics and GT refer to them); ``predict`` on user photos turns it on.
 
     A missing, empty, truncated (see :func:`image_truncation`) or undecodable file is a
     :class:`DatasetError` naming the path.
     """
-    img = _decode(path, _IMREAD_FLAGS, "image")
+    img = _decode(path, cv2.IMREAD_COLOR if exif_orientation else _IMREAD_FLAGS, "image")
     if not bgr:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img

@@ -15,6 +15,20 @@ tolerated; anything else is a :class:`~dcpi.data.io.DatasetError` naming the fil
 
 :func:`numbering_problems` checks the frame numbering of a scene's sorted image names (gaps,
 duplicates, names that do not sort numerically).
+
+What the datasets of the folder format do with the lines (the readers themselves return every
+line as written):
+
+* :func:`drop_duplicate_lines`: a line that names the same frame as an earlier line (the same
+  folder after ``os.path.normpath``, the same frame number, zero padding aside, and the same
+  side unless the format ignores it) is dropped, with one :class:`~dcpi.data.io.DataWarning`
+  per file that names the file and both line numbers of each duplicate. Kept, it would count
+  that frame (or that whole scene, in a scene list) twice per epoch. The first line is kept, so
+  the order of the rest is unchanged.
+* :func:`entry_outside`: every entry must name a folder inside the folder it is relative to
+  (``training/`` or ``testing/``). The test is lexical (``os.path.normpath``, no symbolic link is
+  followed), so ``../elsewhere/scene`` and absolute paths are refused while scene folders that
+  are symbolic links to another disk still work.
 """
 from __future__ import annotations
 
@@ -23,9 +37,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
-from .io import DatasetError, read_text_file
+from .io import DatasetError, data_warning, listing, read_text_file
 
-__all__ = ["SplitLine", "read_split_file", "read_scene_list", "numbering_problems", "SIDE_TO_CAM"]
+__all__ = ["SplitLine", "read_split_file", "read_scene_list", "read_scene_list_lines", "drop_duplicate_lines",
+           "entry_outside", "numbering_problems", "SIDE_TO_CAM"]
 
 #: Monodepth2's side map: left = image_02, right = image_03.
 SIDE_TO_CAM = {"l": 2, "r": 3, "2": 2, "3": 3}
@@ -92,14 +107,66 @@ def read_split_file(path: Union[str, os.PathLike], columns: Optional[int] = None
     return out
 
 
-def read_scene_list(path: Union[str, os.PathLike]) -> list[str]:
-    """SC-Depth ``train.txt`` / ``val.txt``: one scene folder name per line (blank lines skipped)."""
+def read_scene_list_lines(path: Union[str, os.PathLike]) -> list[SplitLine]:
+    """SC-Depth ``train.txt`` / ``val.txt`` as :class:`SplitLine` records (``folder`` and
+    ``lineno``; blank lines skipped), for messages that name the line."""
     p = Path(path)
     text = read_text_file(p, "scene list")
-    scenes = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    scenes = [SplitLine(ln.strip(), lineno=k) for k, ln in enumerate(text.splitlines(), 1) if ln.strip()]
     if not scenes:
         raise DatasetError(f"empty scene list {p}: no scenes")
     return scenes
+
+
+def read_scene_list(path: Union[str, os.PathLike]) -> list[str]:
+    """SC-Depth ``train.txt`` / ``val.txt``: one scene folder name per line (blank lines skipped)."""
+    return [ln.folder for ln in read_scene_list_lines(path)]
+
+
+def _line_text(ln: SplitLine) -> str:
+    return " ".join(t for t in (ln.folder, ln.frame_str, ln.side) if t is not None)
+
+
+def drop_duplicate_lines(lines: Sequence[SplitLine], path: Union[str, os.PathLike], what: str = "split file",
+                         ignore_side: bool = False) -> list[SplitLine]:
+    """``lines`` without the lines that repeat an earlier one (see the module docstring), with a
+    :class:`~dcpi.data.io.DataWarning` naming ``path`` and both line numbers of each duplicate.
+
+    Two lines are the same when their folders are equal after ``os.path.normpath``, their frame
+    numbers are equal as integers and their sides name one camera (``l`` = ``2``); with
+    ``ignore_side`` (a format that reads the same frame for either side) the side is not compared.
+    """
+    first: dict = {}
+    out: list[SplitLine] = []
+    dups: list[str] = []
+    for ln in lines:
+        side = None if ignore_side or ln.side is None else SIDE_TO_CAM[ln.side]
+        key = (os.path.normpath(ln.folder), ln.frame, side)
+        if key in first:
+            k = first[key]
+            dups.append(f"line {ln.lineno} ({_line_text(ln)!r}) repeats line {k.lineno} ({_line_text(k)!r})")
+            continue
+        first[key] = ln
+        out.append(ln)
+    if dups:
+        data_warning(listing(f"{what} {path}: {len(dups)} duplicate line(s) dropped (each frame is used once, "
+                             "at its first line)", dups), path)
+    return out
+
+
+def entry_outside(base: Union[str, os.PathLike], entry: str) -> Optional[str]:
+    """Why the split-file / scene-list ``entry`` (a folder relative to ``base``) does not name a
+    folder inside ``base``, or None when it does. Lexical (``os.path.normpath``): symbolic links
+    are not followed, so a scene folder that links elsewhere is inside."""
+    b = os.path.normpath(os.path.abspath(base))
+    if os.path.isabs(entry):
+        return f"{entry!r} is an absolute path; entries must be folders relative to {b}"
+    p = os.path.normpath(os.path.join(b, entry))
+    if p == b:
+        return f"{entry!r} names {b} itself, not a folder inside it"
+    if os.path.commonpath([b, p]) != b:
+        return f"{entry!r} resolves to {p}, outside {b}; entries must be folders inside it"
+    return None
 
 
 def numbering_problems(names: Sequence[str], where: Path) -> tuple[Optional[list[int]], list[str]]:
