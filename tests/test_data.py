@@ -284,15 +284,19 @@ def test_velodyne_projection_is_the_eigen_protocol(kitti_root):
 def test_export_gt_depths_eigen_and_benchmark(kitti_root, tmp_path):
     split = write_lines(tmp_path / "eigen" / "test_files.txt", [f"{FOLDER} 0000000002 l", f"{FOLDER} 2 l"])
     out = export_gt_depths(kitti_root, split, tmp_path / "gt.npz", split="eigen")
-    data = np.load(out, allow_pickle=True)["data"]
-    assert data.dtype == object and len(data) == 2 and data[0].dtype == np.float32
+    from dcpi.gt_file import read_gt_file
+
+    with np.load(out, allow_pickle=False) as z:  # pickle-free: one size here, so an (N,H,W) 'data'
+        assert str(z["layout"]) == "stacked" and z["data"].shape == (2, KH, KW)
+    data = read_gt_file(out)
+    assert len(data) == 2 and data[0].dtype == np.float32
     velo = kitti_root / FOLDER / "velodyne_points/data/0000000002.bin"
     np.testing.assert_array_equal(data[0], generate_depth_map(kitti_root / DATE, velo))
     from dcpi.data.kitti import main
 
     assert main(["export-gt", "--data-root", str(kitti_root), "--split-file", str(split),
                  "--out", str(tmp_path / "b.npz"), "--split", "eigen_benchmark"]) == 0
-    b = np.load(tmp_path / "b.npz", allow_pickle=True)["data"]
+    b = read_gt_file(tmp_path / "b.npz")
     assert b[1][10, 20] == 12.25 and np.count_nonzero(b[1]) == 1
     # the exported file drives the test set (gt='npz')
     ds = KittiTestDataset(str(kitti_root), str(split), 20, 60, gt_depths_path=str(out))

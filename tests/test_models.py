@@ -237,29 +237,56 @@ def _boom(*args, **kwargs):
 
 
 @pytest.fixture
-def offline(monkeypatch):
-    import timm.models._builder as tb
-    import torchvision.models._api as tva
+def offline(monkeypatch) -> list[str]:
+    """Every download fails as offline; returns the list of what each attempted download was for.
 
-    monkeypatch.setattr(tva.WeightsEnum, "get_state_dict", _boom)
-    for fn in ("load_state_dict_from_hf", "load_state_dict_from_url", "download_cached_file"):
-        monkeypatch.setattr(tb, fn, _boom)
+    It patches our own seam, :func:`dcpi.models.weights.fetch_pretrained` (the single place a
+    download happens), not timm's or torchvision's internals. The seam is not called: a network
+    whose pretrained path bypassed it would download for real (and the test checks it was used).
+    """
+    import dcpi.models.weights as W
+
+    calls: list[str] = []
+
+    def fetch(fn, what):
+        calls.append(what)
+        _boom()
+
+    monkeypatch.setattr(W, "fetch_pretrained", fetch)
+    return calls
 
 
-@pytest.mark.parametrize("factory", [
-    lambda: M.create_depth_net("resnet18", pretrained=True),
-    lambda: M.create_depth_net("resnet50", pretrained=True),
-    lambda: M.create_depth_net("diffnet", pretrained=True),
-    lambda: M.create_depth_net("lite-mono", pretrained=True),
-    lambda: M.PoseNet(pretrained=True),
-    lambda: M.create_flow_net("raft_small", weights="C_T_V2"),
+@pytest.mark.parametrize("factory, downloads", [
+    (lambda: M.create_depth_net("resnet18", pretrained=True), ["torchvision resnet18"]),
+    (lambda: M.create_depth_net("resnet50", pretrained=True), ["torchvision resnet50"]),
+    (lambda: M.create_depth_net("diffnet", pretrained=True), ["timm hrnet_w18.ms_in1k"]),
+    (lambda: M.create_depth_net("lite-mono", pretrained=True), []),  # no download exists: said at once
+    (lambda: M.PoseNet(pretrained=True), ["torchvision resnet18"]),
+    (lambda: M.create_flow_net("raft_small", weights="C_T_V2"), ["torchvision raft_small C_T_V2"]),
 ], ids=["resnet18", "resnet50", "diffnet", "lite-mono", "posenet", "raft_small"])
-def test_offline_pretrained_gives_clear_error(offline, factory):
+def test_offline_pretrained_gives_clear_error(offline, factory, downloads):
     with pytest.raises(RuntimeError) as e:
         factory()
     msg = str(e.value)
     assert "weights_path" in msg
     assert "download" in msg
+    # every download went through the seam (one that bypassed it would not be seen here)
+    assert len(offline) == len(downloads)
+    assert all(what.startswith(want) for what, want in zip(offline, downloads)), offline
+    if downloads:
+        assert "simulated offline" in msg and offline[0] in msg
+
+
+def test_unknown_lite_mono_variant_is_one_clear_value_error():
+    for make in (lambda: M.LiteMono(variant="bogus"), lambda: M.LiteMono(variant="bogus", pretrained=True)):
+        with pytest.raises(ValueError) as e:
+            make()
+        msg = str(e.value)
+        assert "'bogus'" in msg and all(v in msg for v in M.LITE_MONO_VARIANTS)
+        assert e.value.__cause__ is None and e.value.__context__ is None
+    with pytest.raises(ValueError) as e:
+        M.create_depth_net("bogus")
+    assert "'bogus'" in str(e.value) and all(n in str(e.value) for n in M.list_depth_nets())
 
 
 # ----------------------------------------------------------------------------- pose net

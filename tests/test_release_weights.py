@@ -463,7 +463,7 @@ def _cli_args(tiny_root: Path, folder: Path, logdir: Path) -> list[str]:
 
 
 def test_cli_builds_predicts_and_exports_a_released_model_without_a_lightning_checkpoint(
-        tiny_root, resnet_release, tmp_path):
+        tiny_root, resnet_release, tmp_path, capsys):
     net, folder = resnet_release
     cli = _cli()
     args = _cli_args(tiny_root, folder, tmp_path)
@@ -476,15 +476,19 @@ def test_cli_builds_predicts_and_exports_a_released_model_without_a_lightning_ch
     onnx_path = tmp_path / "released.onnx"
     assert cli.main(["export", *args, "--output", str(onnx_path)]) == 0
     assert onnx_path.stat().st_size > 1_000_000
-    # a broken release fails loudly through the CLI too (jsonargparse wraps the StrictLoadError)
+    # a broken release fails loudly through the CLI too: one error line with the StrictLoadError's
+    # keys (jsonargparse wraps it; the CLI reports the original)
     broken = tmp_path / "broken"
     broken.mkdir()
     os.link(folder / "encoder.pth", broken / "encoder.pth")
     dec = torch.load(folder / "depth.pth", weights_only=True)
     del dec["decoder.0.conv.conv.weight"]
     torch.save(dec, broken / "depth.pth")
-    with pytest.raises((ValueError, RuntimeError), match="decoder.upconv0.4.conv.conv.weight"):
-        cli.main(["export", *_cli_args(tiny_root, broken, tmp_path), "--output", str(tmp_path / "x.onnx")])
+    capsys.readouterr()
+    assert cli.main(["export", *_cli_args(tiny_root, broken, tmp_path), "--output", str(tmp_path / "x.onnx")]) == 2
+    errors = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "StrictLoadError" in errors[0] and "decoder.upconv0.4.conv.conv.weight" in errors[0]
+    assert not (tmp_path / "x.onnx").exists()
 
 
 def test_cli_test_evaluates_a_released_model_without_a_lightning_checkpoint(tiny_root, resnet_release, tmp_path):

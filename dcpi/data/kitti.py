@@ -26,6 +26,7 @@ from typing import Literal, Optional, Sequence
 
 import numpy as np
 
+from ..gt_file import GTFileError, read_gt_file, write_gt_file
 from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_problems, read_pseudo_depth
 from .io import (
     DatasetError,
@@ -251,11 +252,13 @@ class _KittiData(SequenceDataset):
                 raise ValueError("gt='npz' needs gt_depths_path")
             self.gt_depths_path = Path(gt_depths_path)
             try:
-                self._gt_maps = np.load(self.gt_depths_path, allow_pickle=True)["data"]
+                self._gt_maps = read_gt_file(self.gt_depths_path)  # never runs a pickle
             except FileNotFoundError:
                 raise DatasetError(f"missing GT file {self.gt_depths_path}") from None
+            except GTFileError as e:
+                raise DatasetError(str(e), self.gt_depths_path) from None
             except (KeyError, ValueError, OSError) as e:
-                raise DatasetError(f"cannot read GT file {self.gt_depths_path} (expected key 'data'): {e}") from None
+                raise DatasetError(f"cannot read GT file {self.gt_depths_path}: {e}", self.gt_depths_path) from None
             if len(self._gt_maps) != len(self.lines):
                 raise DatasetError(
                     f"GT file {self.gt_depths_path} holds {len(self._gt_maps)} maps, split file {self.split_file} "
@@ -371,7 +374,8 @@ class KittiTestDataset(_KittiData):
         elif self.gt_source == "npz":
             k = self._map_of_line[ln.lineno]  # == index unless a lenient index left samples out
             src = f"{self.gt_depths_path} (map {k}, split line {ln.lineno})"
-            raw = np.asarray(self._gt_maps[k])
+            raw = self._gt_maps[k]
+            raw = np.asarray(raw["depth_gt"] if isinstance(raw, dict) and "depth_gt" in raw else raw)
             if not np.issubdtype(raw.dtype, np.number):
                 raise DatasetError(f"GT {src} has dtype {raw.dtype}, expected a depth map", self.gt_depths_path)
             depth = warn_nonfinite(raw.astype(np.float32), src, "GT")
@@ -402,7 +406,9 @@ def export_gt_depths(
     out_path: str | os.PathLike,
     split: str = "eigen",
 ) -> Path:
-    """Write ``gt_depths.npz`` (key ``"data"``: object array of (H,W) float32 maps, split order).
+    """Write ``gt_depths.npz``: one (H,W) float32 map per split line, in split order, in the
+    pickle-free format of :mod:`dcpi.gt_file` (``layout`` "per_sample" when the images differ in
+    size, as in the Eigen split, else "stacked" with an (N,H,W) ``data``).
 
     ``split="eigen"``: projected raw velodyne scans (:func:`generate_depth_map` with the
     velodyne-x depth, as Monodepth2's ``export_gt_depth.py``); ``"eigen_benchmark"``: the
@@ -428,12 +434,7 @@ def export_gt_depths(
         else:
             png = root / ln.folder / "proj_depth" / "groundtruth" / f"image_0{cam}" / _frame_name(ln.frame, ".png")
             maps.append(check_test_gt(read_depth_png(png), png))
-    data = np.empty(len(maps), dtype=object)
-    for i, m in enumerate(maps):
-        data[i] = m.astype(np.float32)
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out, data=data)
+    out = write_gt_file(out_path, maps)
     log.info("wrote %d GT maps to %s", len(maps), out)
     return out
 

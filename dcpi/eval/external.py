@@ -8,6 +8,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional
 
 import numpy as np
 
+from ..gt_file import GTFileError, read_gt_file
 from .evaluate import PRED_KINDS, DepthEvaluator, check_prediction_shape, check_prediction_values
 from .gt import gt_problem, is_point_list, nonfinite_fraction
 from .protocols import EvalProtocol, get_protocol
@@ -84,32 +85,25 @@ def _gt_entry(item: Any, i: int, source: str, protocol: EvalProtocol) -> Dict[st
 def load_gt_source(gt_source: Any, protocol: "str | EvalProtocol") -> List[Dict[str, Any]]:
     """GT samples (dicts with ``depth_gt`` and optional masks) from
 
-    * a ``.npz`` path with key ``'data'`` (Monodepth2's ``gt_depths.npz``: an object array of
-      (H,W) maps, or an (N,H,W) array; entries may be (M,3) point lists for nuScenes/Waymo),
+    * a ``.npz`` path in the layout ``export-gt`` writes, or with key ``'data'`` (Monodepth2's
+      ``gt_depths.npz``: an object array of (H,W) maps, or an (N,H,W) array; entries may be (M,3)
+      point lists for nuScenes/Waymo) -- read by :func:`dcpi.gt_file.read_gt_file`, which never
+      runs a pickle (a legacy object array is rebuilt only if it holds nothing but numpy arrays),
     * a ``.npy`` path holding the same array,
     * an iterable of dicts (``depth_gt`` + optional ``eval_mask``, ``dynamic_mask``) or arrays.
     """
     protocol = get_protocol(protocol)
+    items: Iterable[Any]
     if isinstance(gt_source, (str, os.PathLike)):
         path = os.fspath(gt_source)
         if not os.path.isfile(path):
             raise EvalInputError(f"GT file not found: {path}")
         try:
-            loaded = np.load(path, allow_pickle=True, fix_imports=True, encoding="latin1")
-        except Exception as e:  # noqa: BLE001
+            items = read_gt_file(path)
+        except GTFileError as e:
+            raise EvalInputError(str(e)) from e
+        except Exception as e:  # noqa: BLE001 - any reader failure: name the file
             raise EvalInputError(f"cannot read GT file {path}: {e}") from e
-        if isinstance(loaded, np.lib.npyio.NpzFile):
-            with loaded:
-                if "data" not in loaded.files:
-                    raise EvalInputError(f"GT file {path} has no key 'data' (keys: {list(loaded.files)}); "
-                                         "expected Monodepth2's gt_depths.npz layout")
-                data = loaded["data"]
-        else:
-            data = loaded
-        data = np.asarray(data) if not isinstance(data, np.ndarray) else data
-        if data.ndim == 0:
-            raise EvalInputError(f"GT file {path}: 'data' is a scalar, expected a sequence of depth maps")
-        items: Iterable[Any] = list(data)
         source = path
     elif isinstance(gt_source, np.ndarray):
         items, source = list(gt_source), "GT array"

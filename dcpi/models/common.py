@@ -190,12 +190,15 @@ class DepthNet(nn.Module):
     def _on_release_size(self, height: int, width: int) -> None:
         """Hook: the weights came with a stored input size."""
 
-    def load_weights(self, path: WeightsPath, strict: Optional[bool] = None) -> LoadReport:
+    def load_weights(self, path: WeightsPath, strict: Optional[bool] = None,
+                     trust_pickled_weights: bool = False) -> LoadReport:
         """Load a checkpoint file (whole net, encoder only, or bare backbone), or a release folder
-        (``encoder.pth`` + ``depth.pth``) / a list of its files; see :mod:`dcpi.models.weights`."""
+        (``encoder.pth`` + ``depth.pth``) / a list of its files; see :mod:`dcpi.models.weights`
+        (``trust_pickled_weights``: read a file that weights_only=True refuses as a full pickle)."""
         report = load_weights(
             self, path, strict=strict, release_files=self.release_files, convert=self._convert_release,
             is_release_layout=self._is_release_layout, prefixes=("", "encoder."), what=type(self).__name__,
+            trust_pickled_weights=trust_pickled_weights,
         )
         self.load_report = report
         h, w = report.info.get("height"), report.info.get("width")

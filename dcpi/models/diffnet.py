@@ -159,6 +159,10 @@ class DIFFNet(DepthNet):
             False: accept a partial load.
         fuse_upsample: upsampling inside HRNet's fuse layers: "bilinear" (DIFFNet) or "nearest"
             (timm / original HRNet).
+        trust_pickled_weights: read a ``weights_path`` file that ``torch.load(weights_only=True)``
+            refuses (e.g. an old Lightning checkpoint with pickled hyper-parameters) as a full
+            pickle. Unpickling can run code from the file: set it only for files you trust. False
+            (default): such a file is an error naming it.
     """
 
     num_scales = 4
@@ -168,12 +172,13 @@ class DIFFNet(DepthNet):
                       "dispConvScale0", "dispConvScale1", "dispConvScale2", "dispConvScale3")
 
     def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
-                 strict_load: Optional[bool] = None, fuse_upsample: str = "bilinear") -> None:
+                 strict_load: Optional[bool] = None, fuse_upsample: str = "bilinear",
+                 trust_pickled_weights: bool = False) -> None:
         super().__init__()
         self.encoder = build_hrnet18(pretrained, fuse_upsample)
         self.decoder = HRDepthDecoder()
         if weights_path is not None:
-            self.load_weights(weights_path, strict=strict_load)
+            self.load_weights(weights_path, strict=strict_load, trust_pickled_weights=trust_pickled_weights)
 
     def _release_decoder_order(self) -> list[str]:
         return list(self._RELEASE_ORDER)

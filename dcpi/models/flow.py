@@ -203,11 +203,16 @@ class RAFTFlowNet(FlowNet):
         strict_load: True: any missing / unexpected / mismatched key is an error; None (default):
             strict for a princeton-vl file, a warning for a partial load of a torchvision file;
             False: accept a partial load.
+        trust_pickled_weights: read a ``weights_path`` file that ``torch.load(weights_only=True)``
+            refuses (e.g. an old Lightning checkpoint with pickled hyper-parameters) as a full
+            pickle. Unpickling can run code from the file: set it only for files you trust. False
+            (default): such a file is an error naming it.
     """
 
     def __init__(self, variant: str = "raft_large", weights: Optional[str] = "default",
                  weights_path: Optional[str] = None, num_flow_updates: int = 24, trainable: bool = False,
-                 freeze_bn: bool = True, strict_load: Optional[bool] = None) -> None:
+                 freeze_bn: bool = True, strict_load: Optional[bool] = None,
+                 trust_pickled_weights: bool = False) -> None:
         super().__init__(trainable)
         from torchvision.models import optical_flow as of
 
@@ -237,6 +242,7 @@ class RAFTFlowNet(FlowNet):
             self.load_report = load_weights(
                 self.model, weights_path, strict=strict_load, convert=self._convert, is_release_layout=is_princeton_raft,
                 layout_is_release_form=True, prefixes=("",), what=f"RAFTFlowNet({variant})",
+                trust_pickled_weights=trust_pickled_weights,
             )
         self._apply_trainable()
 
@@ -304,10 +310,14 @@ class DISFlowNet(FlowNet):
         weights_path: a local checkpoint for the refiner.
         strict_load: True: any missing / unexpected / mismatched key is an error; None (default): a
             warning for a partial load; False: accept a partial load.
+        trust_pickled_weights: read a ``weights_path`` file that ``torch.load(weights_only=True)``
+            refuses (e.g. an old Lightning checkpoint with pickled hyper-parameters) as a full
+            pickle. Unpickling can run code from the file: set it only for files you trust. False
+            (default): such a file is an error naming it.
     """
 
     def __init__(self, preset: str = "medium", refine: bool = False, weights_path: Optional[str] = None,
-                 strict_load: Optional[bool] = None) -> None:
+                 strict_load: Optional[bool] = None, trust_pickled_weights: bool = False) -> None:
         super().__init__(trainable=refine)
         if preset not in DIS_PRESETS:
             raise ValueError(f"unknown DIS preset {preset!r}; valid: {list(DIS_PRESETS)}")
@@ -317,7 +327,7 @@ class DISFlowNet(FlowNet):
             if self.refiner is None:
                 raise ValueError("weights_path is only meaningful with refine=True (DIS itself has no weights)")
             self.load_report = load_weights(self, weights_path, strict=strict_load, prefixes=("", "refiner."),
-                                            what="DISFlowNet")
+                                            what="DISFlowNet", trust_pickled_weights=trust_pickled_weights)
         self._apply_trainable()
 
     @staticmethod

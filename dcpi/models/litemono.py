@@ -107,6 +107,11 @@ _SMALL_TABLE = {
 _DILATION_TABLES = ("auto", "192x640", "320x1024")
 
 
+def _check_variant(variant: str) -> None:
+    if variant not in LITE_MONO_VARIANTS:
+        raise ValueError(f"unknown Lite-Mono variant {variant!r}; valid variants: {', '.join(LITE_MONO_VARIANTS)}")
+
+
 def _large(table: list[list[int]]) -> list[list[int]]:
     return [[{3: 5, 6: 10}.get(d, d) for d in stage] for stage in table]
 
@@ -266,8 +271,7 @@ class LiteMonoEncoder(nn.Module):
     def __init__(self, variant: str = "lite-mono", drop_path_rate: float = 0.2, dilations: str = "auto",
                  layer_scale_init: float = 1e-6, expansion: int = 6, num_heads: int = 8) -> None:
         super().__init__()
-        if variant not in LITE_MONO_VARIANTS:
-            raise ValueError(f"unknown Lite-Mono variant {variant!r}; valid: {sorted(LITE_MONO_VARIANTS)}")
+        _check_variant(variant)
         if dilations not in _DILATION_TABLES:
             raise ValueError(f"dilations must be one of {list(_DILATION_TABLES)}, got {dilations!r}")
         self.variant = variant
@@ -401,14 +405,20 @@ class LiteMono(DepthNet):
             False: accept a partial load.
         drop_path_rate: stochastic depth, linearly increasing to this value (release: 0.2).
         dilations: "auto" (rule in the module docstring), "192x640" or "320x1024".
+        trust_pickled_weights: read a ``weights_path`` file that ``torch.load(weights_only=True)``
+            refuses (e.g. an old Lightning checkpoint with pickled hyper-parameters) as a full
+            pickle. Unpickling can run code from the file: set it only for files you trust. False
+            (default): such a file is an error naming it.
     """
 
     num_scales = 3
 
     def __init__(self, variant: str = "lite-mono", pretrained: bool = False,
                  weights_path: Optional[Union[str, list[str]]] = None, strict_load: Optional[bool] = None,
-                 drop_path_rate: float = 0.2, dilations: str = "auto") -> None:
+                 drop_path_rate: float = 0.2, dilations: str = "auto",
+                 trust_pickled_weights: bool = False) -> None:
         super().__init__()
+        _check_variant(variant)
         if pretrained and weights_path is None:
             raise RuntimeError(
                 f"ImageNet weights for {variant} cannot be downloaded through timm or torchvision: the "
@@ -419,7 +429,7 @@ class LiteMono(DepthNet):
         self.encoder = LiteMonoEncoder(variant, drop_path_rate=drop_path_rate, dilations=dilations)
         self.decoder = LiteMonoDecoder(self.encoder.num_ch_enc)
         if weights_path is not None:
-            self.load_weights(weights_path, strict=strict_load)
+            self.load_weights(weights_path, strict=strict_load, trust_pickled_weights=trust_pickled_weights)
 
     def _forward(self, x: Tensor) -> dict[int, Tensor]:
         return self.decoder(self.encoder(x))

@@ -93,13 +93,17 @@ class PoseNet(nn.Module):
             ``[0, 0, -0.05]`` (the camera moves along +z, so points come 0.05 closer per frame)
             starts the depth scale where near objects fit in ``[min_depth, max_depth]``; see
             docs/results.md, section 3. Loaded weights replace it.
+        trust_pickled_weights: read a ``weights_path`` file that ``torch.load(weights_only=True)``
+            refuses (e.g. an old Lightning checkpoint with pickled hyper-parameters) as a full
+            pickle. Unpickling can run code from the file: set it only for files you trust. False
+            (default): such a file is an error naming it.
     """
 
     release_files: tuple[str, ...] = ("pose_encoder.pth", "pose.pth")
 
     def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
                  strict_load: Optional[bool] = None, num_layers: int = 18,
-                 init_translation: Optional[list[float]] = None) -> None:
+                 init_translation: Optional[list[float]] = None, trust_pickled_weights: bool = False) -> None:
         super().__init__()
         self.load_report: Optional[LoadReport] = None
         resnet, channels = build_resnet(num_layers, pretrained=pretrained)
@@ -116,7 +120,7 @@ class PoseNet(nn.Module):
             with torch.no_grad():  # the decoder's output is 0.01 * conv: undo the scale
                 self.decoder.pose2.bias[3:] = torch.as_tensor(init_translation, dtype=torch.float32) / 0.01
         if weights_path is not None:
-            self.load_weights(weights_path, strict=strict_load)
+            self.load_weights(weights_path, strict=strict_load, trust_pickled_weights=trust_pickled_weights)
 
     @staticmethod
     def _is_release_layout(sd: dict[str, Tensor]) -> bool:
@@ -146,13 +150,15 @@ class PoseNet(nn.Module):
             out[name] = v
         return Conversion(out, ignored, adapted)
 
-    def load_weights(self, path: WeightsPath, strict: Optional[bool] = None) -> LoadReport:
+    def load_weights(self, path: WeightsPath, strict: Optional[bool] = None,
+                     trust_pickled_weights: bool = False) -> LoadReport:
         """Load a checkpoint file, or a release folder (``pose_encoder.pth`` + ``pose.pth``) / a list
-        of its files; see :mod:`dcpi.models.weights`."""
+        of its files; see :mod:`dcpi.models.weights` (``trust_pickled_weights``: read a file that
+        weights_only=True refuses as a full pickle)."""
         self.load_report = load_weights(
             self, path, strict=strict, release_files=self.release_files, convert=self._convert_release,
             is_release_layout=self._is_release_layout, prefixes=("", "encoder."), adapt=_adapt_conv1,
-            what="PoseNet",
+            what="PoseNet", trust_pickled_weights=trust_pickled_weights,
         )
         return self.load_report
 

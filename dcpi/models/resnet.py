@@ -130,19 +130,24 @@ class ResNetDepthNet(DepthNet):
             False: accept a partial load.
         upsample_mode: the decoder's x2 upsampling, "bilinear" (the DCPI-Depth release) or
             "nearest" (Monodepth2's own released models).
+        trust_pickled_weights: read a ``weights_path`` file that ``torch.load(weights_only=True)``
+            refuses (e.g. an old Lightning checkpoint with pickled hyper-parameters) as a full
+            pickle. Unpickling can run code from the file: set it only for files you trust. False
+            (default): such a file is an error naming it.
     """
 
     num_scales = 4
 
     def __init__(self, num_layers: int = 18, pretrained: bool = False,
                  weights_path: Optional[Union[str, list[str]]] = None, strict_load: Optional[bool] = None,
-                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear") -> None:
+                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear",
+                 trust_pickled_weights: bool = False) -> None:
         super().__init__()
         self.num_layers = num_layers
         self.encoder, self.num_ch_enc = build_resnet(num_layers, pretrained)
         self.decoder = MonodepthDecoder(self.num_ch_enc, upsample_mode=upsample_mode)
         if weights_path is not None:
-            self.load_weights(weights_path, strict=strict_load)
+            self.load_weights(weights_path, strict=strict_load, trust_pickled_weights=trust_pickled_weights)
 
     def _release_decoder_order(self) -> list[str]:
         order = []
@@ -160,20 +165,32 @@ class ResNetDepthNet(DepthNet):
 
 
 class ResNet18DepthNet(ResNetDepthNet):
-    """``resnet18``: Monodepth2 with a ResNet-18 encoder (14.3 M parameters)."""
+    """``resnet18``: Monodepth2 with a ResNet-18 encoder (14.3 M parameters).
+
+    Args: as :class:`ResNetDepthNet` (``trust_pickled_weights``: read a ``weights_path`` file that
+    ``torch.load(weights_only=True)`` refuses as a full pickle, which can run code from it: only
+    for files you trust).
+    """
 
     def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
                  strict_load: Optional[bool] = None,
-                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear") -> None:
+                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear",
+                 trust_pickled_weights: bool = False) -> None:
         super().__init__(num_layers=18, pretrained=pretrained, weights_path=weights_path, strict_load=strict_load,
-                         upsample_mode=upsample_mode)
+                         upsample_mode=upsample_mode, trust_pickled_weights=trust_pickled_weights)
 
 
 class ResNet50DepthNet(ResNetDepthNet):
-    """``resnet50``: Monodepth2 with a ResNet-50 encoder."""
+    """``resnet50``: Monodepth2 with a ResNet-50 encoder.
+
+    Args: as :class:`ResNetDepthNet` (``trust_pickled_weights``: read a ``weights_path`` file that
+    ``torch.load(weights_only=True)`` refuses as a full pickle, which can run code from it: only
+    for files you trust).
+    """
 
     def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
                  strict_load: Optional[bool] = None,
-                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear") -> None:
+                 upsample_mode: Literal["bilinear", "nearest"] = "bilinear",
+                 trust_pickled_weights: bool = False) -> None:
         super().__init__(num_layers=50, pretrained=pretrained, weights_path=weights_path, strict_load=strict_load,
-                         upsample_mode=upsample_mode)
+                         upsample_mode=upsample_mode, trust_pickled_weights=trust_pickled_weights)

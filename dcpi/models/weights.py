@@ -33,6 +33,19 @@ Strictness (``strict_load`` of every network)
     CDC-block LayerNorm, DIFFNet's duplicate ``convs.*`` names of its decoder, RAFT's ``norm3``
     aliases) are listed in ``LoadReport.ignored`` with the reason, not as unexpected.
 
+Pickles (``trust_pickled_weights`` of every network)
+    Every checkpoint is read with ``torch.load(weights_only=True)``, which rebuilds tensors and
+    plain containers and refuses any other pickled object, so nothing in a weights file is
+    executed.  A file that it refuses (e.g. an old Lightning ``.ckpt`` whose hyper-parameters are
+    pickled objects) is an :class:`UntrustedPickleError` naming the file, the refused global and
+    the setting ``trust_pickled_weights``.  Only with ``trust_pickled_weights=True`` -- for a file
+    you trust, since unpickling it can run arbitrary code -- is it read as a full pickle
+    (``weights_only=False``); this is the only full-pickle load in the project.
+
+Downloads
+    :func:`fetch_pretrained` is the single place a download happens (every ``pretrained=True``
+    path runs through :func:`download_or_explain`, which calls it); tests patch it.
+
 The :class:`LoadReport` of every load is logged (``logging``, logger ``dcpi.models``), returned,
 and stored by the networks as ``net.load_report``.
 """
@@ -40,6 +53,8 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
+import re
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
@@ -50,7 +65,7 @@ from torch import Tensor, nn
 
 __all__ = ["LoadReport", "StrictLoadError", "Conversion", "WeightsPath", "read_state_dict", "read_checkpoint",
            "resolve_weight_files", "load_state_dict_into", "load_checkpoint", "load_weights",
-           "download_or_explain"]
+           "download_or_explain", "fetch_pretrained", "UntrustedPickleError"]
 
 log = logging.getLogger("dcpi.models")
 
@@ -154,23 +169,54 @@ class Conversion:
     adapted: list[str] = field(default_factory=list)
 
 
-def read_checkpoint(path: str) -> tuple[dict[str, Tensor], dict[str, Any]]:
+class UntrustedPickleError(ValueError):
+    """A checkpoint that ``torch.load(weights_only=True)`` refuses, read without
+    ``trust_pickled_weights``."""
+
+
+def _refusal_reason(e: BaseException) -> str:
+    """The line of torch's weights_only error that names what was refused (ANSI codes removed)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(e))
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    reason = lines[-1] if lines else type(e).__name__
+    for ln in lines:
+        if ln.startswith("WeightsUnpickler error:"):
+            reason = ln[len("WeightsUnpickler error:"):].strip()
+            break
+    return reason.split(". Please use")[0].rstrip(".")  # torch's advice to allowlist it is not ours
+
+
+def read_checkpoint(path: str, *, trust_pickled_weights: bool = False) -> tuple[dict[str, Tensor], dict[str, Any]]:
     """Read a checkpoint file: ``({name: tensor}, {name: other entry})``.
 
     The second dict holds the top-level entries that are not tensors (e.g. ``height``, ``width``,
-    ``use_stereo`` in a release's encoder.pth).  ``module.`` prefixes are removed.
+    ``use_stereo`` in a release's encoder.pth).  ``module.`` prefixes are removed.  The file is
+    read with ``weights_only=True``; a file that this refuses raises :class:`UntrustedPickleError`
+    unless ``trust_pickled_weights`` (then it is unpickled in full, which can run code from it).
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"weights_path {path!r} does not exist or is not a file")
     try:
         obj: Any = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # e.g. a Lightning checkpoint with pickled hyper-parameters
-        log.warning("%s cannot be read with weights_only=True; loading it as a full pickle", path)
+    except pickle.UnpicklingError as e:  # weights_only refused it (e.g. pickled hyper-parameters)
+        reason = _refusal_reason(e)
+        if not trust_pickled_weights:
+            raise UntrustedPickleError(
+                f"{path!r} was refused by torch.load(weights_only=True): {reason}. It holds pickled objects "
+                "besides tensors (e.g. an old Lightning checkpoint's hyper-parameters), and unpickling them "
+                "can run arbitrary code, so it is not loaded. If you trust the file, set "
+                "trust_pickled_weights=true on the network (--model.init_args.<net>.init_args."
+                "trust_pickled_weights true), or save its state dict alone (torch.save(sd, 'weights.pth'))."
+            ) from e
+        log.warning("%s was refused by weights_only=True (%s); trust_pickled_weights is set: loading it as a "
+                    "full pickle", path, reason)
         try:
-            obj = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as e:
-            raise ValueError(f"{path!r} cannot be read as a PyTorch checkpoint ({type(e).__name__}: {e})") from e
+            obj = torch.load(path, map_location="cpu", weights_only=False)  # the documented opt-in
+        except Exception as e2:
+            raise ValueError(f"{path!r} cannot be read as a PyTorch checkpoint ({type(e2).__name__}: {e2})") from e2
+    except Exception as e:  # noqa: BLE001 - not a torch file, truncated, ...
+        raise ValueError(f"{path!r} cannot be read as a PyTorch checkpoint ({type(e).__name__}: {e})") from e
     for key in ("state_dict", "model", "model_state_dict", "net"):
         if isinstance(obj, Mapping) and key in obj and isinstance(obj[key], Mapping):
             obj = obj[key]
@@ -193,9 +239,9 @@ def read_checkpoint(path: str) -> tuple[dict[str, Tensor], dict[str, Any]]:
     return out, extras
 
 
-def read_state_dict(path: str) -> dict[str, Tensor]:
-    """Read a checkpoint file and return a flat ``{name: tensor}`` state dict."""
-    return read_checkpoint(path)[0]
+def read_state_dict(path: str, *, trust_pickled_weights: bool = False) -> dict[str, Tensor]:
+    """Read a checkpoint file and return a flat ``{name: tensor}`` state dict (see :func:`read_checkpoint`)."""
+    return read_checkpoint(path, trust_pickled_weights=trust_pickled_weights)[0]
 
 
 def resolve_weight_files(weights_path: WeightsPath, release_files: Sequence[str] = ()) -> tuple[list[str], str]:
@@ -322,9 +368,10 @@ def load_checkpoint(
     *,
     prefixes: Sequence[str] = ("", "encoder."),
     adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
+    trust_pickled_weights: bool = False,
 ) -> LoadReport:
     """Non-strict load of the local checkpoint file ``path`` into ``module``."""
-    sd = read_state_dict(path)
+    sd = read_state_dict(path, trust_pickled_weights=trust_pickled_weights)
     return load_state_dict_into(module, sd, source=path, prefixes=prefixes, adapt=adapt)
 
 
@@ -340,6 +387,7 @@ def load_weights(
     prefixes: Sequence[str] = ("", "encoder."),
     adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
     what: Optional[str] = None,
+    trust_pickled_weights: bool = False,
 ) -> LoadReport:
     """Load a file, a release folder or a list of files into ``module`` (see the module docstring).
 
@@ -352,6 +400,9 @@ def load_weights(
             (strict by default): used for RAFT, whose release is one file.
         prefixes, adapt: as in :func:`load_state_dict_into`.
         what: the network's name in messages.
+        trust_pickled_weights: read a file that ``torch.load(weights_only=True)`` refuses as a
+            full pickle (which can run code from the file); otherwise it is an
+            :class:`UntrustedPickleError`.
     """
     what = what or type(module).__name__
     files, form = resolve_weight_files(weights_path, release_files)
@@ -359,7 +410,7 @@ def load_weights(
     origin: dict[str, str] = {}
     info: dict[str, Any] = {}
     for f in files:
-        sd, extras = read_checkpoint(f)
+        sd, extras = read_checkpoint(f, trust_pickled_weights=trust_pickled_weights)
         for k, v in sd.items():
             if k in merged:
                 raise ValueError(f"key {k!r} is in both {origin[k]!r} and {f!r}; the files of one model "
@@ -409,10 +460,17 @@ def load_weights(
     return report
 
 
+def fetch_pretrained(fn: Callable[[], T], what: str) -> T:
+    """The single place a download happens: runs ``fn`` (a timm / torchvision call that fetches
+    the weights of ``what``) and returns its result.  Tests patch it to simulate being offline."""
+    return fn()
+
+
 def download_or_explain(fn: Callable[[], T], what: str) -> T:
-    """Run a download ``fn``; on any failure raise a RuntimeError that explains the way out."""
+    """Run a download ``fn`` through :func:`fetch_pretrained`; on any failure raise a RuntimeError
+    that explains the way out."""
     try:
-        return fn()
+        return fetch_pretrained(fn, what)
     except Exception as e:  # network, DNS, proxy, hub cache ... all mean "could not download"
         raise RuntimeError(
             f"The pretrained weights for {what} could not be downloaded "
