@@ -42,12 +42,28 @@ def cmd_predict_media(argv: list[str]) -> int:
                      help="output folder (default: the checkpoint's run folder, predict/<input name>)")
     own.add_argument("--batch_size", type=int, default=8)
     own.add_argument("--no_video", action="store_true", help="do not write an mp4 for a video input")
+    own.add_argument("--overwrite", action="store_true",
+                     help="replace the files of the output folder that predict writes (.npy, .png, _depth.mp4); "
+                          "without it, a run that would replace any file stops before the model is built and lists them")
+    own.add_argument("--max_output_side", type=int, default=None,
+                     help="cap on the longer side of the written depth maps, in pixels (default 4096; aspect ratio "
+                          "kept); 0: always the input's own size")
     own.add_argument("--backend", choices=("eager", "onnx"), default="eager",
                      help="eager: Lightning's predict loop; onnx: the DepthNet exported to ONNX, run by ONNX Runtime "
                           "(optional packages onnx, onnxruntime)")
     ns, rest = own.parse_known_args(argv)
     _positive(ns.batch_size, "--batch_size")
-    from dcpi.predict import DepthWriter, MediaDataModule, plan_outputs, predict_onnx, require_onnx_backend, resolve_input
+    if ns.max_output_side is not None and ns.max_output_side < 0:
+        raise CLIError(f"--max_output_side must be >= 0 (0: no cap), got {ns.max_output_side}")
+    from dcpi.predict import (
+        MAX_OUTPUT_SIDE,
+        DepthWriter,
+        MediaDataModule,
+        plan_outputs,
+        predict_onnx,
+        require_onnx_backend,
+        resolve_input,
+    )
 
     if ns.backend == "onnx":
         require_onnx_backend()  # a missing package is named before anything is built
@@ -61,11 +77,13 @@ def cmd_predict_media(argv: list[str]) -> int:
                            "<save_dir>/<name>/version_N/checkpoints/, to write into its predict/ folder)")
         resolve_input(ns.input)
         output = str(run / "predict" / Path(ns.input).stem)
-    # everything about the input and the output is checked before the model is built
-    plan_outputs(ns.input, output, video=not ns.no_video)
+    # everything about the input and the output (writable, nothing replaced without --overwrite)
+    # is checked before the model is built
+    plan_outputs(ns.input, output, video=not ns.no_video, overwrite=ns.overwrite)
     cli = _build(rest, "predict")
     height, width = _input_size(cli.datamodule)
-    dm = MediaDataModule(ns.input, height=height, width=width, batch_size=ns.batch_size)
+    max_side = MAX_OUTPUT_SIDE if ns.max_output_side is None else ns.max_output_side
+    dm = MediaDataModule(ns.input, height=height, width=width, batch_size=ns.batch_size, max_output_side=max_side)
     load_weights(cli.model, cli.config.get("ckpt_path"))
     writer = DepthWriter(output, video=not ns.no_video)
     if ns.backend == "onnx":
@@ -73,7 +91,8 @@ def cmd_predict_media(argv: list[str]) -> int:
     else:
         cli.trainer.callbacks.append(writer)
         cli.trainer.predict(cli.model, datamodule=dm, return_predictions=False)
-    print(f"wrote {writer.count} depth maps to {output}")
+    frames = f" ({dm.dataset.frames_summary()})" if dm.is_video else ""
+    print(f"wrote {writer.count} depth maps to {output}{frames}")
     return 0
 
 
@@ -162,8 +181,8 @@ def cmd_check(argv: list[str]) -> int:
 
 def cmd_export_gt_config(argv: list[str]) -> int:
     """``export-gt --config CFG --out gt.npz``: the test set's GT (with its evaluation and dynamic
-    masks) in the layout ``score`` reads (key ``data``: one dict per sample)."""
-    import numpy as np
+    masks) in the pickle-free layout of :mod:`dcpi.gt_file`, which ``score`` reads."""
+    from dcpi.gt_file import write_gt_file
 
     own = argparse.ArgumentParser(prog="dcpi export-gt", add_help=False)
     own.add_argument("--out", required=True)
@@ -176,16 +195,12 @@ def cmd_export_gt_config(argv: list[str]) -> int:
     ds = getattr(dm, "test_set", None)
     if ds is None:
         raise CLIError(f"{type(dm).__name__} has no test set")
-    data = np.empty(len(ds), dtype=object)
+    items = []
     for i in range(len(ds)):
         s = ds[i]
-        item = {}
-        for key in ("depth_gt", "eval_mask", "dynamic_mask"):
-            if key in s:
-                v = s[key].numpy() if hasattr(s[key], "numpy") else np.asarray(s[key])
-                item[key] = v[0] if v.ndim == 3 and v.shape[0] == 1 else v
-        data[i] = item
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out, data=data)
+        items.append({key: s[key] for key in ("depth_gt", "eval_mask", "dynamic_mask") if key in s})
+    if not items:
+        raise CLIError(f"the test set of {type(dm).__name__} is empty: no GT to export")
+    out = write_gt_file(out, items)
     print(f"wrote {out}: {len(ds)} test GT maps (with their masks), in test-set order")
     return 0
