@@ -309,3 +309,43 @@ def test_cli_check_prints_each_of_these_problems(tiny_synthetic, tmp_path, capsy
     # val.txt has no scene left that gives a snippet: what a run would stop at
     assert f"no training snippets from scene list {val}" in cap.out
     assert "check: 2 error(s), 3 warning(s)" in cap.err, cap.out
+
+
+# ---------------------------------------------------------------------------------------------
+# KITTI raw: the same rules for its split files and root
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def kitti(tmp_path_factory):
+    return make_kitti(tmp_path_factory.mktemp("kitti39"))
+
+
+def test_kitti_duplicate_split_lines_are_dropped_with_a_warning(kitti, tmp_path):
+    from dcpi.data.kitti import KittiRawDataset
+
+    split = write_lines(tmp_path / "train_files.txt", [f"{FOLDER} 2 l", f"{FOLDER} 3 l", f"{FOLDER} 0000000002 l"])
+    with pytest.warns(DataWarning, match=r"(?s)train_files\.txt.*line 3 .* repeats line 1"):
+        ds = KittiRawDataset(str(kitti), str(split), "train", 16, 48, augment=False)
+    assert len(ds) == 2
+    other_side = write_lines(tmp_path / "sides.txt", [f"{FOLDER} 2 l", f"{FOLDER} 2 r"])  # two cameras: kept
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataWarning)
+        assert len(KittiRawDataset(str(kitti), str(other_side), "train", 16, 48, augment=False)) == 2
+
+
+@pytest.mark.parametrize("entry", ["../elsewhere/2011_09_26_drive_0001_sync", "/abs/2011_09_26_drive_0001_sync"])
+def test_kitti_split_entries_outside_the_root_are_errors_naming_the_line(kitti, tmp_path, entry):
+    from dcpi.data.kitti import KittiRawDataset
+
+    split = write_lines(tmp_path / "train_files.txt", [f"{FOLDER} 2 l", f"{entry} 2 l"])
+    with pytest.raises(DatasetError, match=r"(?s)train_files\.txt: 1 entr.* outside .*line 2: "):
+        KittiRawDataset(str(kitti), str(split), "train", 16, 48, augment=False)
+
+
+def test_a_kitti_root_that_is_a_file_says_so(tmp_path):
+    from dcpi.data.kitti import KittiRawDataset
+
+    f = tmp_path / "kitti_raw"
+    f.write_text("not a folder")
+    split = write_lines(tmp_path / "train_files.txt", [f"{FOLDER} 2 l"])
+    with pytest.raises(DatasetError, match=r"kitti_raw is a file, not a folder"):
+        KittiRawDataset(str(f), str(split), "train", 16, 48, augment=False)

@@ -31,14 +31,16 @@ from .base import SequenceDataset, TestItem, TrainItem, check_missing, index_pro
 from .io import (
     DatasetError,
     calib_array,
+    check_dir,
     check_test_gt,
+    listing,
     read_depth_png,
     read_image,
     read_kitti_calib,
     read_velodyne,
     warn_nonfinite,
 )
-from .splits import SplitLine, read_split_file
+from .splits import SplitLine, drop_duplicate_lines, entry_outside, read_split_file
 
 log = logging.getLogger(__name__)
 
@@ -234,7 +236,7 @@ class _KittiData(SequenceDataset):
         pseudo_depth: Optional[str] = None,
     ):
         super().__init__(split, height, width, frame_ids, stride, num_scales, augment, flip_p, jitter_p)
-        self.root = Path(data_root)
+        self.root = check_dir(data_root, "KITTI raw root (data_root)")
         self.pseudo_depth = pseudo_depth
         self.split_file = Path(split_file)
         if img_ext not in ("auto", ".jpg", ".png", "jpg", "png"):
@@ -242,6 +244,12 @@ class _KittiData(SequenceDataset):
         self.exts = (".jpg", ".png") if img_ext == "auto" else ("." + img_ext.lstrip("."),)
         self.allow_missing_neighbors = allow_missing_neighbors
         self.lines = read_split_file(self.split_file, columns=3)
+        outside = [f"line {ln.lineno}: {why}" for ln in self.lines if (why := entry_outside(self.root, ln.folder))]
+        if outside:
+            raise DatasetError(listing(f"split file {self.split_file}: {len(outside)} entr(y/ies) outside the KITTI "
+                                       f"root {self.root}", outside), self.split_file)
+        if split != "test":  # a test split stays line for line with its gt_depths.npz
+            self.lines = drop_duplicate_lines(self.lines, self.split_file)
         self._map_of_line = {ln.lineno: k for k, ln in enumerate(self.lines)}
         self.gt_source = _gt_source_for(self.split_file, gt, gt_depths_path) if split == "test" else "none"
         self._calib: dict[str, KittiCalib] = {}
