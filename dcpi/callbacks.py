@@ -52,7 +52,7 @@ class DCPICheckpoint(ModelCheckpoint):
         if save_last:
             self.last = ModelCheckpoint(
                 dirpath=dirpath, filename="last" if not every_n_train_steps else "last-steps", monitor=None,
-                save_top_k=1, save_weights_only=False, every_n_train_steps=every_n_train_steps,
+                save_top_k=1, every_n_train_steps=every_n_train_steps,
                 enable_version_counter=False)
 
     @property
@@ -202,7 +202,7 @@ class GracefulInterrupt(Callback):
         path = None
         if not trainer.fast_dev_run and trainer.global_step > 0:
             path = self.checkpoint_path(trainer)
-            trainer.save_checkpoint(str(path), weights_only=False)
+            trainer.save_checkpoint(str(path))  # complete (optimizer state too): resumable
             self.checkpoint = str(path)
         raise TrainingInterrupted(self.signum or signal.SIGTERM, self.checkpoint, trainer.global_step,
                                   trainer.current_epoch)
