@@ -350,7 +350,8 @@ class SyntheticDataModule(FolderDataModule):
         from dcpi.data.synthetic.write import meta_mismatches
 
         want = {"scenes": self.scenes, "val_scenes": self.val_scenes, "test_scenes": self.test_scenes,
-                "frames": self.frames, "seed": self.gen_seed, "texture_contrast": self.texture_contrast}
+                "frames": self.frames, "seed": self.gen_seed, "texture_contrast": self.texture_contrast,
+                "purpose": "depth"}  # a set generated for flow pretraining (dcpi.flow) is not a depth set
         # only what the config gives, and only what the meta.json records (or defaults)
         bad = {k: hw for k, hw in meta_mismatches(meta, **{k: v for k, v in want.items() if v is not None}).items()
                if hw[0] is not None}

@@ -65,8 +65,9 @@ flow ``i -> i+1`` with ``p_{i+1} = p_i + F(p_i)``, channel 0 = ``u`` (column).
 Python API
 ----------
 ``generate(out, scenes=8, frames=40, height=96, width=320, seed=0, ext="jpg", test_scenes=2,
-val_scenes=2, progress=True, workers=1) -> Path`` (defaults: the ``DEFAULT_*`` constants;
-``scenes`` counts training scenes only), ``ensure_generated(out, **same)``,
+val_scenes=2, progress=True, workers=1, texture_contrast=1.0, purpose="depth") -> Path`` (defaults:
+the ``DEFAULT_*`` constants; ``scenes`` counts training scenes only; ``purpose="flow"`` marks a set
+for supervised flow pretraining in its ``meta.json``, see :mod:`dcpi.flow`), ``ensure_generated(out, **same)``,
 ``is_generated(out, **same)``, and for in-memory use ``make_scene(seed, split, index, frames)``,
 ``render_frame(scene, i, height, width)`` / ``render_scene(seed, split, index, frames, height,
 width)`` (float images before quantisation plus the exact GT of each frame).

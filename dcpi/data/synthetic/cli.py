@@ -34,10 +34,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--workers", type=int, default=DEFAULT_WORKERS, help="processes (one scene each)")
     p.add_argument("--texture-contrast", type=float, default=1.0,
                    help="multiply the amplitude of every textured surface (uniform ones stay uniform)")
+    p.add_argument("--purpose", choices=("depth", "flow"), default="depth",
+                   help="what the set is for, recorded in meta.json (flow: supervised flow pretraining, dcpi.flow)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     out = generate(a.out, a.scenes, a.frames, a.height, a.width, a.seed, a.ext, a.test_scenes, a.val_scenes,
                    progress=not a.no_progress, workers=a.workers,
-                   texture_contrast=a.texture_contrast)
+                   texture_contrast=a.texture_contrast, purpose=a.purpose)
     print(out)
     return 0

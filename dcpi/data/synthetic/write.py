@@ -97,30 +97,40 @@ def _write_scene(job: tuple) -> list[dict]:
     return summaries
 
 
-def _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes, texture_contrast=1.0) -> dict:
+#: what a set is generated for (``meta.json``'s ``purpose``): training and testing depth (the
+#: default), or supervised flow pretraining (``dcpi.flow``), which must not share scenes with the
+#: depth set its prior serves
+PURPOSES = ("depth", "flow")
+
+
+def _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes, texture_contrast=1.0,
+            purpose="depth") -> dict:
     p = {"generator": "dcpi.data.synthetic", "version": GENERATOR_VERSION, "seed": int(seed),
          "scenes": int(scenes), "val_scenes": int(val_scenes), "test_scenes": int(test_scenes),
          "frames": int(frames), "height": int(height), "width": int(width), "ext": ext}
     if texture_contrast != 1.0:  # sets of the default contrast keep their meta.json as before
         p["texture_contrast"] = float(texture_contrast)
+    if purpose != "depth":  # so do depth sets (the default purpose)
+        p["purpose"] = purpose
     return p
 
 
 def is_generated(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_FRAMES,
                  height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH, seed: int = DEFAULT_SEED,
                  ext: str = DEFAULT_EXT, test_scenes: int = DEFAULT_TEST_SCENES,
-                 val_scenes: int = DEFAULT_VAL_SCENES, texture_contrast: float = 1.0) -> bool:
+                 val_scenes: int = DEFAULT_VAL_SCENES, texture_contrast: float = 1.0, purpose: str = "depth") -> bool:
     """Whether ``out/meta.json`` records a complete set generated with these parameters."""
     try:
         meta = json.loads((Path(out) / "meta.json").read_text())
     except (OSError, ValueError):
         return False
     want = _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes)
-    return isinstance(meta, dict) and not meta_mismatches(meta, **want, texture_contrast=texture_contrast)
+    return isinstance(meta, dict) and not meta_mismatches(meta, **want, texture_contrast=texture_contrast,
+                                                          purpose=purpose)
 
 
 #: what a ``meta.json`` that lacks a field records for it (sets made before the field existed)
-META_DEFAULTS = {"texture_contrast": 1.0}
+META_DEFAULTS = {"texture_contrast": 1.0, "purpose": "depth"}
 
 
 def meta_mismatches(meta: dict, **wanted) -> dict[str, tuple[object, object]]:
@@ -136,7 +146,7 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
              height: int = DEFAULT_HEIGHT, width: int = DEFAULT_WIDTH, seed: int = DEFAULT_SEED,
              ext: str = DEFAULT_EXT, test_scenes: int = DEFAULT_TEST_SCENES,
              val_scenes: int = DEFAULT_VAL_SCENES, progress: bool = True,
-             workers: int = DEFAULT_WORKERS, texture_contrast: float = 1.0) -> Path:
+             workers: int = DEFAULT_WORKERS, texture_contrast: float = 1.0, purpose: str = "depth") -> Path:
     """Generate the dataset under ``out`` (see the module docstring for the format); returns
     ``Path(out)``.
 
@@ -146,8 +156,12 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
     > 1 renders scenes in that many processes (the files are identical either way).
     ``texture_contrast`` multiplies the amplitude of every textured surface (road, walls,
     vehicles; uniform surfaces stay uniform): the same scenes, motion and GT, with more
-    photometric signal (docs/results.md, section 3).
+    photometric signal (docs/results.md, section 3). ``purpose`` ("depth" or "flow", see
+    :data:`PURPOSES`) is recorded in ``meta.json`` (a depth set's ``meta.json`` omits it); it
+    changes no file but that one: a flow set's scenes differ from a depth set's by their ``seed``.
     """
+    if purpose not in PURPOSES:
+        raise ValueError(f"generate: purpose must be one of {PURPOSES}, got {purpose!r}")
     if not texture_contrast > 0:
         raise ValueError(f"generate: texture_contrast must be > 0, got {texture_contrast}")
     ext = ext.lower().lstrip(".")
@@ -214,7 +228,7 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
         bar.close()
     (out / "train.txt").write_text("".join(n + "\n" for n in names["train"]))
     (out / "val.txt").write_text("".join(n + "\n" for n in names["val"]))
-    meta = _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes, texture_contrast)
+    meta = _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes, texture_contrast, purpose)
     stats = {}
     for j, s in zip(jobs, summaries):
         name = f"{j[2]}_{j[3]:03d}"
@@ -286,7 +300,8 @@ def _write_scene_bar(job: list, bar) -> list[dict]:
 
 def ensure_generated(out: PathLike, **kwargs) -> Path:
     """:func:`generate` unless ``out`` already holds a complete set with the same parameters."""
-    keys = ("scenes", "frames", "height", "width", "seed", "ext", "test_scenes", "val_scenes", "texture_contrast")
+    keys = ("scenes", "frames", "height", "width", "seed", "ext", "test_scenes", "val_scenes", "texture_contrast",
+            "purpose")
     if is_generated(out, **{k: kwargs[k] for k in keys if k in kwargs}):
         return Path(out)
     return generate(out, **kwargs)
