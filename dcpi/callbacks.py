@@ -21,7 +21,8 @@ log = logging.getLogger(__name__)
 class DCPICheckpoint(ModelCheckpoint):
     """The best checkpoint on the validation metric, weights only, plus a complete ``last.ckpt``.
 
-    * **best** (this ``ModelCheckpoint``): ``val/abs_rel`` (median-scaled, lower is better) when
+    * **best** (this ``ModelCheckpoint``): the module's ``checkpoint_monitor`` if it names one
+      (``dcpi.flow.FlowTraining``: ``val/epe``); else ``val/abs_rel`` (median-scaled, lower is better) when
       the validation set has GT depth (the DataModule's ``val_has_depth_gt`` is True), otherwise
       the validation photometric loss ``val/photometric``. It holds the weights and the
       hyper-parameters only (``save_weights_only``): what ``test``/``predict``/``export`` need.
@@ -66,6 +67,12 @@ class DCPICheckpoint(ModelCheckpoint):
             # no validation set: nothing val/... is logged, so there is no best; last.ckpt only
             self.monitor, self.save_top_k = None, 0
             log.info("DCPICheckpoint: no validation set, keeping last.ckpt only")
+        elif self._auto and self.monitor is None and getattr(pl_module, "checkpoint_monitor", None):
+            # a module that names its own validation metric (dcpi.flow.FlowTraining: val/epe)
+            self.monitor = pl_module.checkpoint_monitor
+            if self.filename is None:
+                self.filename = "epoch{epoch:03d}-step{step}-" + self.monitor.split("/")[-1] + "{" + self.monitor + ":.4f}"
+            log.info("DCPICheckpoint monitors %s", self.monitor)
         elif self._auto and self.monitor is None:
             has_gt = bool(getattr(dm, "val_has_depth_gt", False))
             self.monitor = "val/abs_rel" if has_gt else "val/photometric"

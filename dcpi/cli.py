@@ -59,6 +59,7 @@ from dcpi.clitools import (  # noqa: F401 - re-exported: the names the tests and
     _typed_keys,
     check_config_files,
     check_fits,
+    is_depth_model,
     join_negative_numbers,
     load_weights,
     original_error,
@@ -100,8 +101,8 @@ class DCPICLI(LightningCLI):
     build_as: str = "predict"
 
     def add_arguments_to_parser(self, parser) -> None:
-        if isinstance(parser, HelpParser) and self.model_class is not None:
-            parser.help_classes = {"model": self.model_class}  # --help lists DCPIDepth's arguments
+        if isinstance(parser, HelpParser):
+            parser.help_classes = {"model": DCPIDepth}  # --help lists DCPIDepth's arguments
         parser.add_argument("--test_after_fit", type=bool, default=False,
                             help="after `fit`, run `test` on the best checkpoint and print the table")
         if self.accept_ckpt_path:
@@ -274,7 +275,8 @@ class DCPICLI(LightningCLI):
         # its parameters get no gradient there and DDP must be told (find_unused_parameters).
         # Only the plain string "ddp" is upgraded; an explicit DDPStrategy is left as given.
         trainer, model = cfg.get("trainer"), cfg.get("model")
-        if sub != "fit" or trainer is None or model is None or trainer.get("strategy") != "ddp":
+        if sub != "fit" or trainer is None or model is None or trainer.get("strategy") != "ddp" \
+                or not is_depth_model(model):
             return
         args = model.get("init_args") or {}
         loss, schedule = args.get("loss") or {}, args.get("schedule") or {}
@@ -358,11 +360,13 @@ class DCPICLI(LightningCLI):
             ckpt = "best" if getattr(self.trainer.checkpoint_callback, "best_model_path", "") else None
             # verbose=False: the evaluation callback prints the project's table; Lightning's own
             # "Test metric" table would repeat its 27 numbers under it
-            self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=ckpt, verbose=False)
+            verbose = not isinstance(self.model, DCPIDepth)  # other models (FlowTraining) have no table of their own
+            self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=ckpt, verbose=verbose)
 
     def before_test(self) -> None:
-        # the same for `test`, unless --verbose was typed
-        if not any(a == "--verbose" or a.startswith("--verbose=") for a in self.argv):
+        # the same for `test` of a DCPIDepth, unless --verbose was typed
+        typed = any(a == "--verbose" or a.startswith("--verbose=") for a in self.argv)
+        if isinstance(self.model, DCPIDepth) and not typed:
             self.config_init[self.subcommand]["verbose"] = False
 
 
@@ -384,7 +388,8 @@ def make_cli(args: Optional[Sequence[str]] = None, run: bool = True, build_as: s
     check_config_files(argv)
     try:
         return cls(
-            model_class=DCPIDepth,
+            # any LightningModule: DCPIDepth (configs/*.yaml) or dcpi.flow.FlowTraining (configs/flow/)
+            model_class=L.LightningModule,
             datamodule_class=L.LightningDataModule,
             subclass_mode_model=True,
             subclass_mode_data=True,

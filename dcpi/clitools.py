@@ -55,6 +55,22 @@ def original_error(exc: BaseException) -> BaseException:
     return exc
 
 
+def is_depth_model(model_cfg: Any) -> bool:
+    """Whether a config's ``model`` entry (``class_path``/``init_args``) builds a DCPIDepth or a
+    subclass (the CLI also trains other modules, e.g. ``dcpi.flow.FlowTraining``)."""
+    import importlib
+
+    from dcpi.module import DCPIDepth
+
+    path = str(model_cfg.get("class_path", "")) if hasattr(model_cfg, "get") else ""
+    mod, _, name = path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(mod), name)
+    except (ImportError, AttributeError, ValueError):
+        return False
+    return isinstance(cls, type) and issubclass(cls, DCPIDepth)
+
+
 def _one_line(exc: BaseException) -> str:
     """The message of ``exc`` without a DataLoader worker's embedded traceback."""
     msg = str(exc).strip()

@@ -353,6 +353,8 @@ RULES = [
     (r"benchmarks/speed\.py", "elsewhere:tests/test_benchmarks.py::test_speed_script_end_to_end"),
     (r"benchmarks/baseline\.py", "elsewhere:tests/test_benchmarks.py::test_baseline_curve_script_resumes_and_stops_on_budget"),
     (r"benchmarks/depth_bands\.py", "elsewhere:tests/test_benchmarks.py::test_depth_bands_script_end_to_end"),
+    (r"cli\.py (fit|test) --config configs/flow/synthetic\.yaml",
+     "elsewhere:tests/test_flow_training.py::test_the_flow_job_runs_through_the_cli"),
     (r"cli\.py fit --config configs/synthetic\.yaml$", "job"),
     (r"--trainer\.devices [24]", "parse"),  # multi-device: tests/test_scaleout.py runs DDP on the CPU
     (r"cli\.py fit --config (CFG|configs/synthetic\.yaml)", "fast"),

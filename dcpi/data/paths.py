@@ -1,4 +1,4 @@
-"""The data paths of a config, checked before anything is built.
+"""The data paths of a depth DataModule's config, checked before anything is built.
 
 A run whose data are not there should say so before it builds (and possibly downloads) any
 network, and a run that lacks both the data and the weights should say both at once (the CLI
@@ -24,16 +24,13 @@ FOLDER_FIELDS = ("data_root", "split_dir", "test_split_dir")
 FILE_OR_FOLDER_FIELDS = ("train_split", "val_split", "test_split", "split_file", "gt_depths_path")
 
 
-def _generates_its_root(class_path: str) -> bool:
-    """Whether the DataModule makes a missing ``data_root`` itself (the synthetic set)."""
-    from .datamodules import SyntheticDataModule
-
+def _data_module_class(class_path: str) -> Optional[type]:
     mod, _, name = class_path.rpartition(".")
     try:
         cls = getattr(importlib.import_module(mod), name)
     except (ImportError, AttributeError, ValueError):
-        return False  # jsonargparse reports the class itself
-    return isinstance(cls, type) and issubclass(cls, SyntheticDataModule)
+        return None  # jsonargparse reports the class itself
+    return cls if isinstance(cls, type) else None
 
 
 def data_path_problems(data_cfg: Optional[Mapping[str, Any]], key: str = "data") -> list[str]:
@@ -41,7 +38,13 @@ def data_path_problems(data_cfg: Optional[Mapping[str, Any]], key: str = "data")
     run could not read: missing, or a file where a folder is wanted (and the reverse)."""
     if not data_cfg or not hasattr(data_cfg, "get"):
         return []
-    class_path = str(data_cfg.get("class_path") or "")
+    from .datamodules import SyntheticDataModule
+    from .loaders import _DataModuleBase
+
+    cls = _data_module_class(str(data_cfg.get("class_path") or ""))
+    if cls is None or not issubclass(cls, _DataModuleBase):
+        return []  # another kind of DataModule (e.g. dcpi.flow's): its fields may mean other things
+    generates = issubclass(cls, SyntheticDataModule)  # makes a missing data_root itself
     args = data_cfg.get("init_args") or {}
     problems: list[str] = []
     for field in (*FOLDER_FIELDS, *FILE_OR_FOLDER_FIELDS):
@@ -57,6 +60,6 @@ def data_path_problems(data_cfg: Optional[Mapping[str, Any]], key: str = "data")
         elif os.path.exists(path):
             if want_folder:
                 problems.append(f"{name} {path} is a file, not a folder")
-        elif not (field == "data_root" and _generates_its_root(class_path)):
+        elif not (field == "data_root" and generates):
             problems.append(f"{name} {path} does not exist ({os.path.abspath(path)})")
     return problems
