@@ -29,7 +29,7 @@ def error_lines(capsys) -> list[str]:
 @pytest.mark.parametrize("cls, field, value", [
     (LossConfig, "cpg_weight", -1.0), (LossConfig, "dpc_weight", -0.2), (LossConfig, "bsca_weight", -1e-3),
     (LossConfig, "smoothness_weight", -1e-3), (LossConfig, "normal_weight", -0.01), (LossConfig, "ssim_alpha", 1.5),
-    (LossConfig, "cgdc_outlier", 0.0), (LossConfig, "dpc_outlier", -0.2), (LossConfig, "min_depth", 0.0),
+    (LossConfig, "cgdc_outlier", -2.0), (LossConfig, "dpc_outlier", -0.2), (LossConfig, "min_depth", 0.0),
     (LossConfig, "min_parallax", -0.1), (LossConfig, "cpg_weight", float("nan")),
     (OptimConfig, "lr", 0.0), (OptimConfig, "weight_decay", -0.01), (OptimConfig, "lr_cycle_decay", 1.5),
     (OptimConfig, "lr_cycle_epochs", 0), (CPGSchedule, "dpc_start_fraction", 1.5),
@@ -42,7 +42,7 @@ def test_out_of_range_settings_are_refused_naming_the_field(cls, field, value):
 
 def test_the_defaults_and_the_edges_of_the_ranges_are_accepted():
     LossConfig(), OptimConfig(), CPGSchedule()
-    LossConfig(cpg_weight=0.0, ssim_alpha=1.0, cgdc_outlier=None, normal_weight=0.0)
+    LossConfig(cpg_weight=0.0, ssim_alpha=1.0, cgdc_outlier=None, dpc_outlier=0.0, normal_weight=0.0)
     CPGSchedule(dpc_start_fraction=0.0, cpg_warmup_epochs=0)
     with pytest.raises(ValueError, match="max_depth .* must be larger than min_depth"):
         LossConfig(min_depth=10.0, max_depth=5.0)

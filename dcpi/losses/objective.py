@@ -120,7 +120,8 @@ class LossConfig:
         check_ranges(self, {
             "ssim_alpha": UNIT, "smoothness_weight": NON_NEGATIVE, "min_depth": POSITIVE, "max_depth": POSITIVE,
             "cpg_weight": NON_NEGATIVE, "dpc_weight": NON_NEGATIVE, "bsca_weight": NON_NEGATIVE,
-            "cgdc_outlier": POSITIVE, "dpc_outlier": POSITIVE, "bsca_outlier": POSITIVE,
+            # 0 keeps no pixel (an empty mask; the losses stay finite), None switches the mask off
+            "cgdc_outlier": NON_NEGATIVE, "dpc_outlier": NON_NEGATIVE, "bsca_outlier": NON_NEGATIVE,
             "min_parallax": NON_NEGATIVE, "normal_weight": NON_NEGATIVE,
         })
         if self.max_depth <= self.min_depth:
