@@ -26,6 +26,17 @@ It prints ``PCG / networks-only`` (issue 17's goal: <= 1.10 for ResNet18 at B=2,
     python benchmarks/speed.py --backbones resnet18 --sizes 96x320 192x640 [--batch 2 --iters 15
                                --compiled --ref e85ce1e --no-inference --out benchmarks/results/speed_run.md]
 
+A size may carry its own batch, ``HxW:B``. The networks' CPU settings of issue #40
+(``DCPIDepth(cpu_precision=..., cpu_channels_last=...)``, ``compile``) are timed as a matrix: every
+combination of ``--precision``, ``--channels-last`` (contiguous and channels_last) and
+``--compile-networks`` (eager and compiled), each its own model with the same weights, times the
+networks-only step and the full DCPI step, all interleaved in the same rounds, and is given as the
+paired ratio (median of per-round ratios, 95% bootstrap interval) to float32 contiguous eager.
+bf16 on a CPU without native bf16 is timed anyway (emulated: the header says so; ``fit`` refuses it):
+
+    python benchmarks/speed.py --matrix-only --precision bf16-mixed --channels-last --compile-networks
+                               --backbones resnet18 lite-mono --sizes 64x224:8 96x320:2 192x640:2
+
 Times are medians over ``--iters`` rounds after 2 warm-up rounds; the order of the calls rotates
 from round to round, so no step always runs first. The goal's ratios are also given as a paired
 statistic: the median over rounds of each round's own ratio, with a 95% bootstrap interval over
@@ -54,9 +65,10 @@ try:
 except ImportError:  # not on Windows: no fault counts
     resource = None
 
+from dcpi import precision
 from dcpi.losses import _fused_cpu as fused
 from dcpi.models import PoseNet, create_depth_net, create_flow_net, list_depth_nets
-from dcpi.models.compile import compile_losses
+from dcpi.models.compile import compile_losses, compile_networks
 from dcpi.module import DCPIDepth
 from dcpi.runtime import keep_freed_memory
 
@@ -136,11 +148,18 @@ def make_batch(B: int, H: int, W: int) -> dict:
     return {"frames": frames, "frames_aug": frames.clone(), "K": K, "frame_ids": torch.tensor([[0, -1, 1]] * B)}
 
 
-def build_model(backbone: str, seed: int = 0) -> DCPIDepth:
-    """The synthetic config's model with ``backbone`` as DepthNet (PoseNet, DIS + refiner)."""
+def build_model(backbone: str, seed: int = 0, cpu_precision: str = "32", channels_last: bool = False,
+                compiled: bool = False) -> DCPIDepth:
+    """The synthetic config's model with ``backbone`` as DepthNet (PoseNet, DIS + refiner), with the
+    networks' CPU precision and memory format (issue #40) and, ``compiled``, its networks compiled as
+    ``fit`` does (``compile: true``: channels_last first); the same weights for every setting."""
     torch.manual_seed(seed)
     model = DCPIDepth(create_depth_net(backbone), PoseNet(), create_flow_net("opencv_dis", refine=True),
-                      log_images_every_n_steps=0)
+                      log_images_every_n_steps=0, cpu_precision=cpu_precision, cpu_channels_last=channels_last)
+    if channels_last:
+        precision.set_memory_format(model._networks(), True)
+    if compiled:
+        compile_networks(model)
     return model.train()
 
 
@@ -170,20 +189,19 @@ def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module, compi
 
 
 def networks_only_fn(model: DCPIDepth, batch: dict, with_flow: bool = False):
-    """The floor: the same networks' forward (on the same inputs as ``compute_losses``), a trivial
-    loss on the disparities and poses (and the flow), backward and the same AdamW step."""
-    nets = [model.depth_net, model.pose_net] + ([model.flow_net] if with_flow else [])
+    """The floor: the same networks' forward (``DCPIDepth.run_networks``: the same inputs, precision
+    and memory format as ``compute_losses``), a trivial loss on the disparities and poses (and the
+    flow), backward and the same AdamW step."""
+    flow_net = model.flow_net  # a step_fn of the same round may have left another one in the model
+    nets = [model.depth_net, model.pose_net] + ([flow_net] if with_flow else [])
     opt = torch.optim.AdamW([p for n in nets for p in n.parameters() if p.requires_grad], lr=1e-4)
-    ids = model.frame_ids
-    ti, si = ids.index(0), ids.index(1)
 
     def run():
-        frames, aug = batch["frames"], batch["frames_aug"]
-        disps = model.depth_net(aug[:, ti])
-        poses = [model.pose_net.pose(aug[:, ti], aug[:, i], fid) for i, fid in enumerate(ids) if fid != 0]
-        loss = sum(d.mean() for d in disps.values()) + sum(T.mean() for T in poses)
+        model.flow_net = flow_net
+        disps, poses, flow = model.run_networks(batch, with_flow)
+        loss = sum(d.mean() for d in disps.values()) + sum(T.mean() for T in poses.values())
         if with_flow:
-            loss = loss + model.flow_net(frames[:, ti], frames[:, si]).mean()
+            loss = loss + flow.mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -271,6 +289,62 @@ def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: b
     return t
 
 
+#: a combination of the networks' CPU settings: (cpu_precision, channels_last, compiled networks)
+Combo = tuple[str, bool, bool]
+BASELINE: Combo = ("32", False, False)
+
+
+def combo_label(c: Combo) -> str:
+    return "+".join([c[0]] + (["channels_last"] if c[1] else []) + (["compiled"] if c[2] else []))
+
+
+def combinations(precisions: list[str], channels_last: bool, compiled: bool) -> list[Combo]:
+    """Every combination of the given precisions, contiguous (and channels_last) and eager (and
+    compiled networks), the baseline (float32, contiguous, eager) first."""
+    out = [BASELINE]
+    for p in dict.fromkeys(["32", *precisions]):
+        for cl in (False, True) if channels_last else (False,):
+            for comp in (False, True) if compiled else (False,):
+                if (p, cl, comp) not in out:
+                    out.append((p, cl, comp))
+    return out
+
+
+def time_combinations(backbone: str, B: int, H: int, W: int, iters: int, combos: list[Combo]) -> dict:
+    """For each combination (its own model, the same weights) the networks-only step (DepthNet +
+    PoseNet, ``networks_only_fn``) and the full DCPI step (PCG + CGDC + DPC + BSCA, DIS + refiner),
+    all interleaved in the same rounds. Returns ``{"rounds": {(kind, combo): [s, ...]}, "median":
+    {(kind, combo): s}}`` with kind ``nets`` or ``full``."""
+    batch = make_batch(B, H, W)
+    fns = {}
+    for c in combos:
+        model = build_model(backbone, cpu_precision=c[0], channels_last=c[1], compiled=c[2])
+        fns[("nets", c)] = networks_only_fn(model, batch)
+        fns[("full", c)] = step_fn(model, batch, True, model.flow_net)
+    rounds: dict = {}
+    med = _interleaved(fns, iters, rounds=rounds)
+    return {"rounds": rounds, "median": med}
+
+
+def combination_lines(rows: list, iters: int) -> list[str]:
+    """The Markdown table of :func:`time_combinations`: ms per step and the paired ratio (median of
+    per-round ratios, 95% bootstrap interval) of each combination to the baseline, per step kind."""
+    lines = ["", f"Networks' CPU precision / memory format / compile (issue #40): each combination against float32 "
+             f"contiguous eager, paired over the same {iters} interleaved rounds (median of per-round ratios, 95% "
+             "bootstrap interval; < 1 is faster):", "",
+             "| backbone | size | batch | combination | networks-only ms | full step ms | networks-only / baseline | "
+             "95% interval | full / baseline | 95% interval |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, size, B, t in rows:
+        r, m = t["rounds"], t["median"]
+        for c in dict.fromkeys(k[1] for k in r):
+            cells = [f"{m[('nets', c)]*1e3:.0f}", f"{m[('full', c)]*1e3:.0f}"]
+            for kind in ("nets", "full"):
+                med, lo, hi = paired_ratio(r[(kind, c)], r[(kind, BASELINE)])
+                cells += [f"{med:.3f}", f"[{lo:.3f}, {hi:.3f}]"]
+            lines.append(f"| {name} | {size} | {B} | {combo_label(c)} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def time_inference(backbone: str, H: int, W: int, iters: int) -> tuple[float, float]:
     """ms/frame at batch 1: eager under inference_mode, and ONNX Runtime (nan if unavailable)."""
     torch.manual_seed(0)
@@ -338,8 +412,13 @@ def time_predict(folder: Path, backbone: str, H: int, W: int, batch_size: int = 
 
 
 def _size(s: str) -> tuple[int, int]:
-    h, w = s.lower().split("x")
+    h, w = s.lower().split(":")[0].split("x")
     return int(h), int(w)
+
+
+def _size_batch(s: str, batch: int) -> tuple[int, int, int]:
+    """``HxW`` (batch ``batch``) or ``HxW:B``."""
+    return (*_size(s), int(s.split(":")[1]) if ":" in s else batch)
 
 
 def main(argv=None) -> int:
@@ -377,7 +456,21 @@ def main(argv=None) -> int:
     ap.add_argument("--malloc", choices=["keep", "default"], default="keep",
                     help="keep: glibc keeps freed memory for the next step (dcpi.runtime.keep_freed_memory, what the "
                          "dcpi command line does); default: glibc's own trimming and mmap thresholds")
+    ap.add_argument("--precision", nargs="+", choices=list(precision.CPU_PRECISIONS), default=None,
+                    help="issue #40: also time the networks-only and full steps with the networks at these CPU "
+                         "precisions (DCPIDepth cpu_precision), against float32, in a table of its own")
+    ap.add_argument("--channels-last", action="store_true",
+                    help="issue #40: every combination also with the networks in channels_last (cpu_channels_last)")
+    ap.add_argument("--compile-networks", action="store_true",
+                    help="issue #40: every combination also with the DepthNet and PoseNet compiled (compile: true; "
+                         "the warm-up rounds compile)")
+    ap.add_argument("--matrix-only", action="store_true",
+                    help="time only the combinations of --precision / --channels-last / --compile-networks")
     args = ap.parse_args(argv)
+    combos = combinations(args.precision or [], args.channels_last, args.compile_networks)
+    matrix = len(combos) > 1
+    if args.matrix_only and not matrix:
+        ap.error("--matrix-only needs --precision bf16-mixed, --channels-last or --compile-networks")
     malloc = "glibc default"
     if args.malloc == "keep":
         malloc = "freed memory kept (keep_freed_memory)" if keep_freed_memory() else "glibc default (no mallopt here)"
@@ -390,18 +483,30 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     global CLOCK
     CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
-    sizes = [_size(s) for s in args.sizes] if args.sizes else [(args.height, args.width)]
-    B = args.batch
-    head = (f"device cpu, threads {torch.get_num_threads()}, batch {B}, sizes "
-            f"{', '.join(f'{h}x{w}' for h, w in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
+    sizes = ([_size_batch(s, args.batch) for s in args.sizes] if args.sizes
+             else [(args.height, args.width, args.batch)])
+    bf16 = ""
+    if any(c[0] == "bf16-mixed" for c in combos):
+        flags = precision.cpu_bf16_flags()
+        bf16 = (f", bf16: native ({', '.join(sorted(flags))})" if flags else
+                ", bf16: EMULATED (this CPU has no avx512_bf16 / amx_bf16 / bf16; fit would refuse it)")
+    head = (f"device cpu, threads {torch.get_num_threads()}, sizes "
+            f"{', '.join(f'{h}x{w} B={b}' for h, w, b in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
             f"medians of {args.clock} time, torch {torch.__version__}, photometric kernel: {kernel}"
             + f", malloc: {malloc}"
             + (", PCG and networks-only steps only" if args.pcg_only else "")
-            + (", compiled photometric kernel" if args.compile_losses else ""))
+            + (", compiled photometric kernel" if args.compile_losses else "") + bf16)
     print(head, flush=True)
-    rows, inf_rows = [], []
+    rows, inf_rows, combo_rows = [], [], []
     for name in args.backbones:
-        for H, W in sizes:
+        for H, W, B in sizes:
+            if matrix:
+                ct = time_combinations(name, B, H, W, args.iters, combos)
+                combo_rows.append((name, f"{H}x{W}", B, ct))
+                print(f"[{name} {H}x{W} B={B}] " + ", ".join(
+                    f"{k} {combo_label(c)} {v*1e3:.0f} ms" for (k, c), v in ct["median"].items()), flush=True)
+            if args.matrix_only:
+                continue
             try:
                 t = time_training(name, B, H, W, args.iters, compiled=args.compiled, ref=args.ref,
                                   full=not args.pcg_only)
@@ -465,6 +570,10 @@ def main(argv=None) -> int:
         for name, size, t in rows:
             lines.append(f"| {name} | {size} | {t['pcg_ref']*1e3:.0f} | {t['pcg']*1e3:.0f} | {t['nets']*1e3:.0f} | "
                          f"{t['pcg_ref']/t['nets']:.3f} | {t['pcg']/t['nets']:.3f} |")
+    if args.matrix_only:
+        lines = []
+    if combo_rows:
+        lines += combination_lines(combo_rows, args.iters)
     if inf_rows:
         lines += ["", "| inference (batch 1) | backbone | eager ms/frame | ONNX Runtime ms/frame | ORT / eager |",
                   "|---|---|---|---|---|"]
@@ -474,7 +583,7 @@ def main(argv=None) -> int:
         lines += ["", f"| predict {args.predict.name} (batch {args.predict_batch}, read + write) | backbone | frames | "
                   "eager frames/s | ONNX Runtime frames/s |", "|---|---|---|---|---|"]
         for name in args.backbones:
-            for H, W in sizes:
+            for H, W, _ in sizes:
                 r = time_predict(args.predict, name, H, W, args.predict_batch)
                 lines.append(f"| {H}x{W} | {name} | {r['frames']} | {r['eager']:.1f} | {r['onnx']:.1f} |")
     text = "\n".join(lines)

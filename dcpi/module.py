@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import asdict, fields
-from typing import Any, Optional, TypeVar
+from typing import Any, Literal, Optional, TypeVar
 
 import lightning as L
 from torch import Tensor
 
+from dcpi import precision as _precision
 from dcpi.eval.evaluate import validation_evaluator
 from dcpi.geometry import disp_to_depth
 from dcpi.losses import LossConfig, dcpi_objective
@@ -76,6 +77,16 @@ class DCPIDepth(L.LightningModule):
             photometric SSIM + L1 kernel (:mod:`dcpi.models.compile`; values equal to eager, the
             first steps are slow while it compiles, and a C++ compiler must be installed). Only
             ``fit`` compiles: the ``test``, ``predict`` and ``export`` commands run eager.
+        cpu_precision: the networks' precision on the CPU (:mod:`dcpi.precision`): ``"32"``
+            (default; an unquoted YAML ``32`` too) or ``"bf16-mixed"``: the DepthNet, PoseNet and FlowNet forward passes under
+            bf16 autocast, their outputs cast to float32 before the geometry and losses (which,
+            like the parameters and the optimiser state, stay float32). ``fit`` stops with an error
+            on a CPU without native bf16 (``avx512_bf16`` / ``amx_bf16`` / ARM ``bf16``). Training
+            and validation steps only (``test``, ``predict``, ``export`` run float32).
+        cpu_channels_last: the networks' parameters and image inputs in ``channels_last`` memory
+            format on the CPU during ``fit`` (back to contiguous at its end). Both settings combine
+            with each other and with ``compile``; on a GPU both are ignored (with a warning): the
+            Trainer's ``precision`` sets the precision there.
         **legacy: the flat arguments of earlier versions (``cgdc=False``, ``lr=3e-4``,
             ``cpg_warmup_epochs=0``, ...): each goes to the dataclass that has a field of its name,
             so that old checkpoints and scripts keep working.
@@ -95,9 +106,13 @@ class DCPIDepth(L.LightningModule):
         num_vis: int = 8,
         diagnostics_samples: int = 4,
         compile: bool = False,
+        cpu_precision: Literal["32", "bf16-mixed", 32] = "32",
+        cpu_channels_last: bool = False,
         **legacy: Any,
     ) -> None:
         super().__init__()
+        cpu_precision = str(cpu_precision)  # 32: an unquoted YAML value
+        _precision.check_settings(cpu_precision, cpu_channels_last)
         loss, optim, schedule = _with_legacy(legacy, _as(LossConfig, loss), _as(OptimConfig, optim),
                                              _as(CPGSchedule, schedule))
         # The networks are not hyper-parameters (their weights are in the state dict); LightningCLI
@@ -107,7 +122,8 @@ class DCPIDepth(L.LightningModule):
         self.save_hyperparameters(ignore=["depth_net", "pose_net", "flow_net"])
         for key in legacy:
             self.hparams.pop(key, None)
-        self.hparams.update(loss=asdict(loss), optim=asdict(optim), schedule=asdict(schedule))
+        self.hparams.update(loss=asdict(loss), optim=asdict(optim), schedule=asdict(schedule),
+                            cpu_precision=cpu_precision)
         self.depth_net = depth_net
         self.pose_net = pose_net
         self.flow_net = flow_net
@@ -123,8 +139,26 @@ class DCPIDepth(L.LightningModule):
         if flow_net is not None:
             self._set_flow_trainable(loss.bsca)
         self.val_evaluator = validation_evaluator(loss.min_depth, loss.max_depth)
+        # what compute_losses applies (on CPU tensors only); setup("fit") checks the CPU first
+        self.cpu_precision, self.cpu_channels_last = cpu_precision, cpu_channels_last
+
+    def _fit_device(self) -> str:
+        try:
+            return self.trainer.strategy.root_device.type
+        except (RuntimeError, AttributeError):  # not attached to a trainer
+            return self.device.type
 
     def setup(self, stage: str) -> None:
+        if stage == "fit" and (self.cpu_precision != "32" or self.cpu_channels_last):
+            device = self._fit_device()
+            if device != "cpu":
+                log.warning("cpu_precision=%s / cpu_channels_last=%s apply on the CPU only: ignored on %s "
+                            "(the Trainer's precision sets the precision there)", self.cpu_precision,
+                            self.cpu_channels_last, device)
+            else:
+                _precision.check_cpu_precision(self.cpu_precision)
+                if self.cpu_channels_last:  # before compile: it specialises on the strides
+                    _precision.set_memory_format(self._networks(), True)
         if stage == "fit" and self.hparams.get("compile"):
             from dcpi.models.compile import compile_losses, compile_networks
 
@@ -132,10 +166,15 @@ class DCPIDepth(L.LightningModule):
             compile_losses(True)
 
     def teardown(self, stage: str) -> None:
+        if stage == "fit" and self.cpu_channels_last:
+            _precision.set_memory_format(self._networks(), False)
         if stage == "fit" and self.hparams.get("compile"):
             from dcpi.models.compile import compile_losses
 
             compile_losses(False)  # a process-global switch: leave later runs eager
+
+    def _networks(self) -> list:
+        return [self.depth_net, self.pose_net, self.flow_net]
 
     @staticmethod
     def legacy_arguments() -> set[str]:
@@ -192,20 +231,35 @@ class DCPIDepth(L.LightningModule):
             if [sign(i) for i in ids] != [sign(i) for i in self.frame_ids]:
                 raise ValueError(f"batch frame_ids {ids} do not match the model's frame_ids {self.frame_ids}")
 
+    def run_networks(self, batch: dict[str, Any], with_flow: bool) -> tuple[dict, dict, Optional[Tensor]]:
+        """(disparities {scale: map}, poses {frame id: T_{t->s}}, flow or None) of a training batch,
+        float32, with the CPU precision and memory format of ``cpu_precision`` / ``cpu_channels_last``."""
+        frames, aug = batch["frames"], batch["frames_aug"]
+        ti = self.frame_ids.index(0)
+        on_cpu = frames.device.type == "cpu"
+        cl = self.cpu_channels_last and on_cpu
+        fast = cl or (self.cpu_precision != "32" and on_cpu)
+        img = (lambda x: _precision.image_format(x, cl)) if fast else (lambda x: x)  # noqa: E731
+        with _precision.network_autocast(self.cpu_precision, frames.device.type):
+            target = img(aug[:, ti])
+            disps = self.depth_net(target)
+            poses = {fid: self.pose_net.pose(target, img(aug[:, i]), fid)
+                     for i, fid in enumerate(self.frame_ids) if fid != 0}
+            flow = None
+            if with_flow:
+                si = self.frame_ids.index(1)
+                flow = self.flow_net(img(frames[:, ti]), img(frames[:, si]))
+        if fast:  # the networks' outputs go to the geometry and the losses as float32
+            disps, poses, flow = _precision.to_float32((disps, poses, flow))
+        return disps, poses, flow
+
     def compute_losses(self, batch: dict[str, Any], cpg_on: bool, dpc_on: bool) -> dict[str, Any]:
         """Run the networks on a batch and evaluate the objective (no maths here)."""
         self._check_batch(batch)
-        frames, aug, K = batch["frames"], batch["frames_aug"], batch["K"]
-        ti = self.frame_ids.index(0)
-        disps = self.depth_net(aug[:, ti])
-        poses = {fid: self.pose_net.pose(aug[:, ti], aug[:, i], fid)
-                 for i, fid in enumerate(self.frame_ids) if fid != 0}
+        frames, K = batch["frames"], batch["K"]
         cfg = self.loss_cfg
         need_flow = cpg_on and (cfg.cgdc or cfg.bsca or (cfg.dpc and dpc_on))
-        flow = None
-        if need_flow:
-            si = self.frame_ids.index(1)
-            flow = self.flow_net(frames[:, ti], frames[:, si])
+        disps, poses, flow = self.run_networks(batch, need_flow)
         return dcpi_objective(frames, self.frame_ids, disps, poses, K, cfg, flow=flow, cpg_on=cpg_on,
                               dpc_on=dpc_on, pseudo_depth=batch.get("pseudo_depth"))
 

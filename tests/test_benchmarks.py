@@ -108,6 +108,50 @@ def test_speed_pcg_only_times_the_goals_steps_only(monkeypatch):
     assert timed[1] == ["full", "nets", "nets_flow", "noflow", "pcg"]
 
 
+def test_speed_times_each_cpu_precision_combination_against_float32(monkeypatch, capsys):
+    """Issue #40's matrix: each combination of --precision / --channels-last gets its own model (its
+    settings applied) and both step kinds, all in one interleaved call; the table pairs each with the
+    float32 contiguous baseline. Timings stubbed: a combination's time is 1 s, 2 s for bf16."""
+    speed = _load("speed")
+    assert speed.combinations(["bf16-mixed"], True, False) == [
+        ("32", False, False), ("32", True, False), ("bf16-mixed", False, False), ("bf16-mixed", True, False)]
+    assert speed.combinations([], False, True) == [("32", False, False), ("32", False, True)]
+    calls = []
+
+    def interleaved(fns, iters, rounds=None, **kw):
+        calls.append(sorted((k, speed.combo_label(c)) for k, c in fns))
+        t = {k: 2.0 if k[1][0] == "bf16-mixed" else 1.0 for k in fns}
+        rounds.update({k: [v] * iters for k, v in t.items()})
+        return t
+
+    monkeypatch.setattr(speed, "_interleaved", interleaved)
+    built = []
+    real_build = speed.build_model
+    monkeypatch.setattr(speed, "build_model", lambda *a, **kw: built.append(kw) or real_build(*a, **kw))
+    from dcpi.losses import _fused_cpu as fused
+
+    kernel = fused.get_kernel()  # --kernel torch: no build of the C++ kernel for a test of the table
+    try:
+        assert speed.main(["--matrix-only", "--precision", "bf16-mixed", "--channels-last", "--sizes", "64x192:1",
+                           "--iters", "2", "--backbones", "lite-mono-tiny", "--kernel", "torch"]) == 0
+    finally:
+        fused.set_kernel(kernel)
+    labels = ["32", "32+channels_last", "bf16-mixed", "bf16-mixed+channels_last"]
+    assert calls == [sorted((k, lb) for k in ("full", "nets") for lb in labels)]  # one call: interleaved
+    assert [(b["cpu_precision"], b["channels_last"], b["compiled"]) for b in built] == [
+        ("32", False, False), ("32", True, False), ("bf16-mixed", False, False), ("bf16-mixed", True, False)]
+    out = capsys.readouterr().out
+    assert "B=1" in out and "bf16: " in out
+    rows = {line.split("|")[4].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in out.splitlines() if line.startswith("| lite-mono-tiny | 64x192 | 1 |")}
+    assert list(rows) == labels
+    assert rows["32"][6:] == ["1.000", "[1.000, 1.000]", "1.000", "[1.000, 1.000]"]
+    assert rows["bf16-mixed+channels_last"][6] == rows["bf16-mixed+channels_last"][8] == "2.000"
+    assert "| PCG step ms |" not in out  # --matrix-only: not the other tables
+    with pytest.raises(SystemExit):
+        speed.main(["--matrix-only", "--backbones", "lite-mono-tiny"])
+
+
 def test_speed_paired_ratio_and_rotation():
     """The per-round ratio's median and bootstrap interval, the verdict, and the rotated order."""
     speed = _load("speed")

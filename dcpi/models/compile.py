@@ -9,6 +9,10 @@ not a torch graph; RAFT compiles, ask for it with ``names``).
 ``compile_losses()`` switches the objective's per-pair SSIM + L1 kernel to a compiled one
 (``dcpi.losses.photometric.set_compiled``): its values are the eager ones bit for bit.
 
+``DCPIDepth(compile=True, cpu_channels_last=True)`` converts the networks to channels_last before
+it compiles them (compile specialises on the strides); ``cpu_precision="bf16-mixed"``'s autocast is
+entered around the compiled calls, which trace it (:mod:`dcpi.precision`).
+
 The first step after compiling is slow (tens of seconds on a CPU, per input shape and for
 train/eval); a C++ compiler must be installed for the CPU backend (inductor).
 """
