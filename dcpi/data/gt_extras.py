@@ -13,6 +13,22 @@ from .base import TrainItem, index_problems
 from .io import DatasetError, list_dir, listing, read_dense_npy, read_mask, read_pose_txt
 
 
+def read_flow_npy(path) -> np.ndarray:
+    """A GT flow file of the folder format (``flow/<frame>.npy``): float32 (2,H,W), finite; any
+    other content is a :class:`DatasetError` naming the file."""
+    p = Path(path)
+    try:
+        f = np.load(p, allow_pickle=False)
+    except FileNotFoundError:
+        raise DatasetError(f"missing flow file {p}", p) from None
+    except (ValueError, OSError, EOFError) as e:
+        raise DatasetError(f"cannot read flow file {p}: {e}", p) from None
+    if f.ndim != 3 or f.shape[0] != 2:
+        raise DatasetError(f"flow file {p} must have shape (2,H,W), got {f.shape}", p)
+    if not np.all(np.isfinite(f)):
+        raise DatasetError(f"flow file {p}: {int(np.count_nonzero(~np.isfinite(f)))} NaN/inf value(s)", p)
+    return f.astype(np.float32)
+
 class GTExtras:
     """Mixed into :class:`dcpi.data.folder.FolderDataset`: it uses the dataset's ``samples``,
     ``offsets``, ``root``, ``_want_pair_gt``, ``_want_snippet_poses`` and ``_extra_kinds``."""
@@ -67,18 +83,7 @@ class GTExtras:
         if "dynamic" in kinds:
             item.dynamic_mask = read_mask(d / "dynamic" / f"{stem}.png")
         if "flow" in kinds:
-            p = d / "flow" / f"{stem}.npy"
-            try:
-                f = np.load(p, allow_pickle=False)
-            except FileNotFoundError:
-                raise DatasetError(f"missing flow file {p}", p) from None
-            except (ValueError, OSError, EOFError) as e:
-                raise DatasetError(f"cannot read flow file {p}: {e}", p) from None
-            if f.ndim != 3 or f.shape[0] != 2:
-                raise DatasetError(f"flow file {p} must have shape (2,H,W), got {f.shape}", p)
-            if not np.all(np.isfinite(f)):
-                raise DatasetError(f"flow file {p}: {int(np.count_nonzero(~np.isfinite(f)))} NaN/inf value(s)", p)
-            item.flow_gt = f.astype(np.float32)
+            item.flow_gt = read_flow_npy(d / "flow" / f"{stem}.npy")
         if "pose" in kinds:
             item.pose_gt = read_pose_txt(d / "pose" / f"{stem}.txt")
             if self._want_snippet_poses:

@@ -24,6 +24,7 @@ from typing import Optional, Union
 import cv2
 import numpy as np
 
+from dcpi.data.gt_extras import read_flow_npy as read_dense_flow
 from dcpi.data.io import DatasetError, read_png_unchanged
 
 __all__ = ["FLO_MAGIC", "FLO_UNKNOWN", "KITTI_SCALE", "KITTI_OFFSET", "read_flo", "write_flo", "read_kitti_flow",
@@ -126,19 +127,10 @@ def write_kitti_flow(path: PathLike, flow: np.ndarray, valid: Optional[np.ndarra
 
 # --------------------------------------------------------------------------- the synthetic set
 def read_flow_npy(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """The synthetic set's ``flow/%06d.npy`` (float32 (2,H,W), every pixel valid)."""
-    p = Path(path)
-    try:
-        f = np.load(p, allow_pickle=False)
-    except FileNotFoundError:
-        raise DatasetError(f"missing flow file {p}", p) from None
-    except (ValueError, OSError, EOFError) as e:
-        raise DatasetError(f"cannot read flow file {p}: {e}", p) from None
-    if f.ndim != 3 or f.shape[0] != 2:
-        raise DatasetError(f"flow file {p} must have shape (2,H,W), got {f.shape}", p)
-    if not np.all(np.isfinite(f)):
-        raise DatasetError(f"flow file {p}: {int(np.count_nonzero(~np.isfinite(f)))} NaN/inf value(s)", p)
-    return f.astype(np.float32), np.ones(f.shape[1:], bool)
+    """The synthetic set's ``flow/%06d.npy`` (float32 (2,H,W), every pixel valid; read by the folder
+    format's own reader, :func:`dcpi.data.gt_extras.read_flow_npy`)."""
+    f = read_dense_flow(path)
+    return f, np.ones(f.shape[1:], bool)
 
 
 def read_flow(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
