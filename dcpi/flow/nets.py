@@ -97,14 +97,6 @@ class RAFTLevelsFlowNet(FlowNet):
                                             trust_pickled_weights=trust_pickled_weights)
         self._apply_trainable()
 
-    def train(self, mode: bool = True) -> "RAFTLevelsFlowNet":
-        super().train(mode)
-        if self.freeze_bn:
-            for m in self.modules():
-                if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                    m.eval()
-        return self
-
     def flow_sequence(self, img_t: Tensor, img_s: Tensor, num_flow_updates: Optional[int] = None) -> list[Tensor]:
         """Every iteration's flow ``F_{t->s}`` (B,2,H,W), first to last (with gradients when they
         are enabled)."""

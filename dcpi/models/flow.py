@@ -151,7 +151,10 @@ def _check_pair(img_t: Tensor, img_s: Tensor, name: str) -> None:
 
 
 class FlowNet(nn.Module):
-    """Base class; subclasses implement ``_flow(img_t, img_s)``."""
+    """Base class; subclasses implement ``_flow(img_t, img_s)``. A subclass that sets
+    ``freeze_bn`` keeps its BatchNorm layers in eval mode while it trains (RAFT's recipe)."""
+
+    freeze_bn: bool = False
 
     def __init__(self, trainable: bool = False) -> None:
         super().__init__()
@@ -175,6 +178,10 @@ class FlowNet(nn.Module):
 
     def train(self, mode: bool = True) -> "FlowNet":
         super().train(mode and self._trainable)
+        if self.freeze_bn:
+            for m in self.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
         return self
 
     def forward(self, img_t: Tensor, img_s: Tensor) -> Tensor:
@@ -251,14 +258,6 @@ class RAFTFlowNet(FlowNet):
             raise ValueError(f"this is a princeton-vl RAFT checkpoint; its conversion is implemented for "
                              f"variant='raft_large' (the paper's prior), not {self.variant!r}")
         return convert_princeton_raft(sd)
-
-    def train(self, mode: bool = True) -> "RAFTFlowNet":
-        super().train(mode)
-        if self.freeze_bn:
-            for m in self.modules():
-                if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                    m.eval()
-        return self
 
     def _flow(self, img_t: Tensor, img_s: Tensor) -> Tensor:
         h, w = img_t.shape[-2:]
