@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Mapping
 
 
 def _alternatives(tp) -> tuple:
@@ -71,3 +72,16 @@ def check_ranges(obj, ranges: dict[str, Range]) -> None:
             hi = "inf" if high is None else f"{high:g}"
             interval = f"{'[' if low_in else '('}{lo}, {hi}{']' if high_in else ')'}"
             raise ValueError(f"{name}.{field} must be in {interval}, got {value!r}")
+
+
+_C = typing.TypeVar("_C")
+
+
+def config_copy(cls: type[_C], value: typing.Any) -> _C:
+    """A private copy of the config dataclass ``cls``, given as an instance or a mapping of its
+    fields (what a checkpoint's hyper-parameters hold); anything else is a TypeError."""
+    if isinstance(value, Mapping):
+        return cls(**value)
+    if not isinstance(value, cls):
+        raise TypeError(f"expected a {cls.__name__} (or a dict of its fields), got {type(value).__name__}")
+    return cls(**dataclasses.asdict(value))

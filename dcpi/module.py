@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import logging
 from dataclasses import asdict, fields
-from typing import Any, Literal, Optional, TypeVar
+from typing import Any, Literal, Optional
 
 import lightning as L
 from torch import Tensor
 
 from dcpi import precision as _precision
+from dcpi._checks import config_copy
 from dcpi.eval.evaluate import validation_evaluator
 from dcpi.geometry import disp_to_depth
 from dcpi.losses import LossConfig, dcpi_objective
@@ -26,16 +27,6 @@ from dcpi.models import DepthNet, FlowNet, PoseNet
 from dcpi.optim import CPGSchedule, OptimConfig
 
 log = logging.getLogger(__name__)
-_C = TypeVar("_C")
-
-
-def _as(cls: type[_C], value: Any) -> _C:
-    """A private copy of a config dataclass (given as an instance or a dict of its fields)."""
-    if isinstance(value, dict):
-        return cls(**value)
-    if not isinstance(value, cls):
-        raise TypeError(f"expected a {cls.__name__} (or a dict of its fields), got {type(value).__name__}")
-    return cls(**asdict(value))
 
 
 def _with_legacy(legacy: dict[str, Any], *configs: Any) -> tuple:
@@ -113,8 +104,8 @@ class DCPIDepth(L.LightningModule):
         super().__init__()
         cpu_precision = str(cpu_precision)  # 32: an unquoted YAML value
         _precision.check_settings(cpu_precision, cpu_channels_last)
-        loss, optim, schedule = _with_legacy(legacy, _as(LossConfig, loss), _as(OptimConfig, optim),
-                                             _as(CPGSchedule, schedule))
+        loss, optim, schedule = _with_legacy(legacy, config_copy(LossConfig, loss), config_copy(OptimConfig, optim),
+                                             config_copy(CPGSchedule, schedule))
         # The networks are not hyper-parameters (their weights are in the state dict); LightningCLI
         # adds their configs (dcpi.cli), which lets `test`/`predict` rebuild them from a checkpoint.
         # The dataclasses are stored as plain dicts (a checkpoint loads with weights_only=True), the

@@ -21,13 +21,13 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Mapping, Optional, TypeVar, Union
+from typing import Mapping, Optional, Union
 
 import lightning as L
 import torch
 from torch import Tensor, nn
 
-from dcpi._checks import POSITIVE, check_field_types, check_ranges
+from dcpi._checks import POSITIVE, check_field_types, check_ranges, config_copy
 from dcpi.models import FlowNet
 
 from .metrics import FlowLossConfig, FlowMetrics, endpoint_error, flow_loss, masked_mean
@@ -35,7 +35,6 @@ from .nets import build_flow_net, checkpoint_spec, flow_net_spec, flow_predictio
 
 __all__ = ["FlowTraining", "FlowOptimConfig", "export_flow_weights"]
 
-_C = TypeVar("_C")
 
 
 @dataclass
@@ -66,14 +65,6 @@ class FlowOptimConfig:
                             "pct_start": (0.0, 1.0, False, False), "total_steps": POSITIVE})
         if self.anneal_strategy not in ("linear", "cos"):
             raise ValueError(f"FlowOptimConfig.anneal_strategy must be 'linear' or 'cos', got {self.anneal_strategy!r}")
-
-
-def _as(cls: type[_C], value: Any) -> _C:
-    if isinstance(value, Mapping):
-        return cls(**value)
-    if not isinstance(value, cls):
-        raise TypeError(f"expected a {cls.__name__} (or a dict of its fields), got {type(value).__name__}")
-    return cls(**asdict(value))
 
 
 class FlowTraining(L.LightningModule):
@@ -116,7 +107,7 @@ class FlowTraining(L.LightningModule):
         if train_flow_updates < 1 or (eval_flow_updates is not None and eval_flow_updates < 1):
             raise ValueError(f"FlowTraining: flow updates must be >= 1, got train {train_flow_updates}, "
                              f"eval {eval_flow_updates}")
-        loss, optim = _as(FlowLossConfig, loss), _as(FlowOptimConfig, optim)
+        loss, optim = config_copy(FlowLossConfig, loss), config_copy(FlowOptimConfig, optim)
         # plain containers only: a checkpoint loads with weights_only=True
         self.save_hyperparameters(ignore=["flow_net"])
         self.hparams.update(flow_net=spec, loss=asdict(loss), optim=asdict(optim))
