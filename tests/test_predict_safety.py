@@ -8,7 +8,6 @@ The runs use ``configs/synthetic.yaml`` without a checkpoint (an untrained netwo
 what is tested is the reading, the checks and the writing, not the depth values."""
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from PIL import Image
 
 from dcpi import cli, commands
 from dcpi import predict as media
+from tests.test_cli_robustness import digest, one_error_line
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
@@ -27,18 +27,6 @@ NET_H, NET_W = 64, 224  # the network input of configs/synthetic.yaml
 
 def predict(*args: str) -> int:
     return cli.main(["predict", "--config", CONFIG, *args])
-
-
-def one_error_line(capsys) -> str:
-    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    errors = [ln for ln in err if ln.startswith("error: ")]
-    assert len(errors) == 1, err
-    assert not any("Traceback" in ln for ln in err), err
-    return errors[0]
-
-
-def digest(folder: Path) -> dict:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
 
 
 def images(folder: Path, sizes: dict[str, tuple[int, int]]) -> Path:
