@@ -280,7 +280,7 @@ def masked_abs_rel(depth: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, me
     ``depth`` first scaled per image by median(gt) / median(depth) over the mask when
     ``median_scale`` (as the evaluation scores a monocular depth); NaN where the mask is empty."""
     out = []
-    for d, g, m in zip(depth, gt, mask):
+    for d, g, m in zip(depth, gt, mask, strict=True):
         if not bool(m.any()):
             out.append(float("nan"))
             continue
@@ -341,9 +341,9 @@ def diagnose_weights(model: DCPIDepth, dm: SyntheticDataModule, max_batches: int
         flows = {"gt_flow": batch["flow_gt"], "dis": dis(img_t, img_s)}
         poses = {"gt_pose": batch["pose_gt"], "posenet": model.pose_net.pose(img_t, img_s, 1)}
         epe = (flows["dis"] - flows["gt_flow"]).norm(dim=1, keepdim=True)
-        add("dis_epe_static_px", [float(e[m].mean()) if m.any() else float("nan") for e, m in zip(epe, static)])
+        add("dis_epe_static_px", [float(e[m].mean()) if m.any() else float("nan") for e, m in zip(epe, static, strict=True)])
         add("gt_flow_magnitude_static_px", [float(f.norm(dim=0, keepdim=True)[m].mean()) if m.any() else float("nan")
-                                            for f, m in zip(flows["gt_flow"], static)])
+                                            for f, m in zip(flows["gt_flow"], static, strict=True)])
         depth = model(img_t)
         add("depthnet_abs_rel", masked_abs_rel(depth, gt, static, median_scale=True))
         add("depthnet_abs_rel_median", masked_abs_rel(depth, gt, static, median_scale=True, stat="median"))
@@ -360,7 +360,7 @@ def diagnose_weights(model: DCPIDepth, dm: SyntheticDataModule, max_batches: int
                     if pname == "gt_pose":
                         add(f"{tag}_abs_rel_metric{suffix}", masked_abs_rel(d, gt, m, median_scale=False, stat=stat))
                 add(f"{tag}_valid_static", [float(v[s].float().mean()) if s.any() else float("nan")
-                                            for v, s in zip(valid, static)])
+                                            for v, s in zip(valid, static, strict=True)])
     model.train(was_training)
     if not n_batches:
         raise ValueError("the diagnosis found no validation batch")

@@ -47,7 +47,7 @@ def load_rows(spec: str) -> dict:
     for region, by_metric in first.items():
         for metric, vals in by_metric.items():
             stack = []
-            for p, rec in zip(paths, recs):
+            for p, rec in zip(paths, recs, strict=True):
                 v = rec["per_image"].get(region, {}).get(metric)
                 if v is None or len(v) != len(vals):
                     raise SystemExit(f"{p}: per_image.{region}.{metric} is missing or scores another number of "

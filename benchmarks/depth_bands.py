@@ -14,9 +14,10 @@ differs from the protocol's per-image mean.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 import torch
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=8)
     args = ap.parse_args(argv)
     bands = tuple(args.bands)
-    if len(bands) < 2 or any(b >= a for a, b in zip(bands[1:], bands)):
+    if len(bands) < 2 or any(b >= a for b, a in itertools.pairwise(bands)):
         raise SystemExit(f"--bands must be at least two increasing edges, got {list(bands)}")
     dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=0, height=args.height,
                              width=args.width)

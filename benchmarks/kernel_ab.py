@@ -87,7 +87,7 @@ def main(argv=None) -> int:
                         else:
                             m.backward(gr, *args, CLAMP_GRAD_INCLUSIVE)
                     t[name].append((time.perf_counter() - t0) / a.calls * 1e3)
-            ratios = sorted(n / o for n, o in zip(t["new"], t["old"]))
+            ratios = sorted(n / o for n, o in zip(t["new"], t["old"], strict=True))
             lo, hi = ratios[int(0.1 * (len(ratios) - 1))], ratios[int(0.9 * (len(ratios) - 1))]
             print(f"| {size} | {what} | old {st.median(t['old']):.3f} ms | new {st.median(t['new']):.3f} ms | "
                   f"new/old {st.median(ratios):.3f} [{lo:.3f}, {hi:.3f}] | bits equal |")

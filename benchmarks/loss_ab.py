@@ -84,8 +84,8 @@ def _same_bits(a, b) -> tuple[bool, float]:
     (oa, ga), (ob, gb) = a, b
     equal = oa["terms"].keys() == ob["terms"].keys() and all(
         torch.equal(oa["terms"][k], ob["terms"][k]) for k in oa["terms"])
-    equal = equal and len(ga) == len(gb) and all(x.equal(y) for x, y in zip(ga, gb))
-    rel = max(float((x - y).abs().max() / y.abs().max().clamp_min(1e-30)) for x, y in zip(ga, gb))
+    equal = equal and len(ga) == len(gb) and all(x.equal(y) for x, y in zip(ga, gb, strict=True))
+    rel = max(float((x - y).abs().max() / y.abs().max().clamp_min(1e-30)) for x, y in zip(ga, gb, strict=True))
     return equal, rel
 
 
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
                     t = time.perf_counter()
                     fns[k]()
                     ts[k].append(time.perf_counter() - t)
-            ratios = sorted(a / b for a, b in zip(ts["new"], ts["old"]))
+            ratios = sorted(a / b for a, b in zip(ts["new"], ts["old"], strict=True))
             lo, hi = ratios[len(ratios) // 10], ratios[(9 * len(ratios)) // 10 - (len(ratios) >= 10)]
             if args.profile:
                 _profile(fns[args.profile_side], args.profile, args.profile_side)

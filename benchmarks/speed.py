@@ -124,7 +124,7 @@ def paired_ratio(num: list[float], den: list[float], n_boot: int = 4000, seed: i
 
     if len(num) != len(den) or not num:
         raise ValueError(f"paired_ratio needs rounds of equal, nonzero count, got {len(num)} and {len(den)}")
-    ratios = [a / b for a, b in zip(num, den)]
+    ratios = [a / b for a, b in zip(num, den, strict=True)]
     rng = random.Random(seed)
     boots = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(n_boot))
     return statistics.median(ratios), boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1]

@@ -44,7 +44,7 @@ def check_field_types(obj) -> None:
 
 
 #: A field's allowed range: ``(low, high, low_inclusive, high_inclusive)``; ``None`` = unbounded.
-Range = tuple[typing.Optional[float], typing.Optional[float], bool, bool]
+Range = tuple[float | None, float | None, bool, bool]
 
 #: weights and ``>= 0`` quantities; thresholds and strictly positive quantities; fractions in [0, 1]
 NON_NEGATIVE: Range = (0.0, None, True, False)

@@ -11,7 +11,7 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
@@ -43,13 +43,13 @@ class DCPICheckpoint(ModelCheckpoint):
     """
 
     def __init__(self, monitor: str = "auto", save_top_k: int = 1, save_last: bool = True,
-                 every_n_train_steps: Optional[int] = None, dirpath: Optional[str] = None,
-                 filename: Optional[str] = None, save_weights_only: bool = True) -> None:
+                 every_n_train_steps: int | None = None, dirpath: str | None = None,
+                 filename: str | None = None, save_weights_only: bool = True) -> None:
         self._auto = monitor == "auto"
         super().__init__(dirpath=dirpath, filename=filename, monitor=None if self._auto else monitor, mode="min",
                          save_top_k=save_top_k, save_last=False, save_weights_only=save_weights_only,
                          every_n_train_steps=every_n_train_steps, auto_insert_metric_name=False)
-        self.last: Optional[ModelCheckpoint] = None
+        self.last: ModelCheckpoint | None = None
         if save_last:
             self.last = ModelCheckpoint(
                 dirpath=dirpath, filename="last" if not every_n_train_steps else "last-steps", monitor=None,
@@ -57,7 +57,7 @@ class DCPICheckpoint(ModelCheckpoint):
                 enable_version_counter=False)
 
     @property
-    def last_path(self) -> Optional[str]:
+    def last_path(self) -> str | None:
         """The newest complete checkpoint this callback wrote (empty before the first save)."""
         return self.last.best_model_path if self.last is not None else None
 
@@ -126,7 +126,7 @@ class TrainingInterrupted(Exception):
     ``checkpoint`` is the complete checkpoint written at that point (None when none could be).
     """
 
-    def __init__(self, signum: int, checkpoint: Optional[str], step: int, epoch: int) -> None:
+    def __init__(self, signum: int, checkpoint: str | None, step: int, epoch: int) -> None:
         self.signum, self.checkpoint, self.step, self.epoch = signum, checkpoint, step, epoch
         name = signal.Signals(signum).name
         where = f"saved {checkpoint}" if checkpoint else "no checkpoint saved"
@@ -147,8 +147,8 @@ class GracefulInterrupt(Callback):
 
     def __init__(self) -> None:
         super().__init__()
-        self.signum: Optional[int] = None
-        self.checkpoint: Optional[str] = None
+        self.signum: int | None = None
+        self.checkpoint: str | None = None
         self._previous: dict[int, Any] = {}
 
     def _handler(self, signum, frame) -> None:
@@ -279,11 +279,11 @@ class DepthTestEvaluation(Callback):
         num_vis: test images kept for the qualitative grid.
     """
 
-    def __init__(self, protocol: Optional[str] = None, num_vis: int = 8) -> None:
+    def __init__(self, protocol: str | None = None, num_vis: int = 8) -> None:
         super().__init__()
         self.protocol, self.num_vis = protocol, int(num_vis)
         self.evaluator = None
-        self.results: Optional[dict[str, Any]] = None
+        self.results: dict[str, Any] | None = None
 
     def on_test_epoch_start(self, trainer, pl_module) -> None:
         from dcpi.eval.evaluate import DepthEvaluator

@@ -33,8 +33,9 @@ import shlex
 import shutil
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any
 
 import lightning as L
 from jsonargparse import Namespace
@@ -97,7 +98,7 @@ class DCPICLI(LightningCLI):
     accept_ckpt_path = False
     #: the command line as given (after our own preprocessing), and options we handle ourselves
     argv: list[str] = []
-    stack: Optional[str] = None
+    stack: str | None = None
     build_as: str = "predict"
 
     def add_arguments_to_parser(self, parser) -> None:
@@ -106,9 +107,9 @@ class DCPICLI(LightningCLI):
         parser.add_argument("--test_after_fit", type=bool, default=False,
                             help="after `fit`, run `test` on the best checkpoint and print the table")
         if self.accept_ckpt_path:
-            parser.add_argument("--ckpt_path", type=Optional[str], default=None,
+            parser.add_argument("--ckpt_path", type=str | None, default=None,
                                 help="checkpoint to load the weights from")
-            parser.add_argument("--weights_only", type=Optional[bool], default=None,
+            parser.add_argument("--weights_only", type=bool | None, default=None,
                                 help="accepted for configs saved by fit; unused here")
         parser.set_defaults({
             "trainer.logger": {
@@ -120,7 +121,7 @@ class DCPICLI(LightningCLI):
     # -------------------------------------------------------------- after parsing, before Lightning
     def parse_arguments(self, parser, args) -> None:
         super().parse_arguments(parser, args)
-        self._ckpt: Optional[dict] = None
+        self._ckpt: dict | None = None
         self._typed_model: dict[str, Any] = {}
         sub = self.config.get("subcommand")
         cfg = self.config[sub] if sub else self.config
@@ -179,7 +180,7 @@ class DCPICLI(LightningCLI):
                 _check_not_file(str(Path(save_dir) / name), "the run folder <save_dir>/<name>")
 
     @staticmethod
-    def _runs_root(cfg: Namespace) -> Optional[Path]:
+    def _runs_root(cfg: Namespace) -> Path | None:
         logger = cfg.get("trainer.logger")
         if isinstance(logger, Namespace) and isinstance(logger.get("init_args"), Namespace):
             save_dir, name = logger.init_args.get("save_dir"), logger.init_args.get("name")
@@ -187,7 +188,7 @@ class DCPICLI(LightningCLI):
                 return Path(save_dir) / name if name else Path(save_dir)
         return None
 
-    def _check_hparams_parse(self, sub: Optional[str], ckpt_path: str) -> None:
+    def _check_hparams_parse(self, sub: str | None, ckpt_path: str) -> None:
         """The checkpoint's hyper-parameters must parse as the current model's arguments."""
         hp = dict(self._ckpt.get("hyper_parameters") or {})
         hp.pop("_instantiator", None)
@@ -316,7 +317,7 @@ class DCPICLI(LightningCLI):
             typed = [f"--{k}" for k in _typed_keys(self.argv, "model")]
             check_fits(self.model, self._ckpt, self._ckpt_path(), typed)
 
-    def _ckpt_path(self) -> Optional[str]:
+    def _ckpt_path(self) -> str | None:
         sub = self.subcommand
         cfg = self.config.get(sub) if sub else self.config
         return cfg.get("ckpt_path")
@@ -381,7 +382,7 @@ def _default_callbacks() -> list:
     return [DCPICheckpoint(), LearningRateMonitor(logging_interval="epoch"), GracefulInterrupt(), progress]
 
 
-def make_cli(args: Optional[Sequence[str]] = None, run: bool = True, build_as: str = "predict") -> DCPICLI:
+def make_cli(args: Sequence[str] | None = None, run: bool = True, build_as: str = "predict") -> DCPICLI:
     cls = DCPICLI if run else _BuildCLI
     argv = list(args) if args is not None else list(sys.argv[1:])
     cls.argv, cls.build_as = argv, build_as
@@ -407,7 +408,7 @@ def make_cli(args: Optional[Sequence[str]] = None, run: bool = True, build_as: s
 
 
 # ------------------------------------------------------------------------------- entry point
-def _resume_line(argv: Sequence[str], exc: TrainingInterrupted) -> Optional[str]:
+def _resume_line(argv: Sequence[str], exc: TrainingInterrupted) -> str | None:
     if not exc.checkpoint:
         return None
     args, _ = _pop_option(list(argv), "--ckpt_path")
@@ -454,7 +455,7 @@ def _dispatch(argv: list[str]) -> int:
     return 0
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("DCPI_DEBUG", "").strip() not in ("", "0") or "--traceback" in argv
     argv = join_negative_numbers([a for a in argv if a != "--traceback"])

@@ -9,8 +9,9 @@ import logging
 import os
 import re
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any
 
 from jsonargparse import ArgumentParser, Namespace
 from lightning.fabric.plugins.io.checkpoint_io import CheckpointIO
@@ -42,7 +43,7 @@ def original_error(exc: BaseException) -> BaseException:
     value out of range) in a ValueError per nesting level, the outer one a "Does not validate
     against any of the Union subtypes" dump of the whole config; the user needs the inner one."""
     seen: set[int] = set()
-    e: Optional[BaseException] = exc
+    e: BaseException | None = exc
     while e is not None and id(e) not in seen:
         seen.add(id(e))
         tb, last = e.__traceback__, None
@@ -131,7 +132,7 @@ def read_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
-def _class_of(hp: Any, key: str) -> Optional[str]:
+def _class_of(hp: Any, key: str) -> str | None:
     v = hp.get(key) if isinstance(hp, dict) else None
     if isinstance(v, dict):
         return v.get("class_path")
@@ -170,7 +171,7 @@ def check_fits(model, ckpt: dict, path: str | Path, typed: Sequence[str] = ()) -
     raise CheckpointError(msg)
 
 
-def load_weights(model, ckpt_path: Optional[str]) -> None:
+def load_weights(model, ckpt_path: str | None) -> None:
     """Load a checkpoint's weights into ``model`` after :func:`check_fits`."""
     if ckpt_path is None:
         return
@@ -182,7 +183,7 @@ def load_weights(model, ckpt_path: Optional[str]) -> None:
 _load_weights = load_weights  # the name the tests and benchmarks used
 
 
-def _ckpt_score(p: Path) -> Optional[float]:
+def _ckpt_score(p: Path) -> float | None:
     m = re.search(r"(?:absrel|photo)(-?[0-9.]+?)(?:-v\d+)?\.ckpt$", p.name)
     return float(m.group(1)) if m else None
 
@@ -208,7 +209,7 @@ def resolve_run_checkpoint(root: Path, which: str) -> Path:
     return max(found, key=lambda f: f.stat().st_mtime)
 
 
-def _run_dir_of(ckpt: Path) -> Optional[Path]:
+def _run_dir_of(ckpt: Path) -> Path | None:
     """The run folder ``<save_dir>/<name>/<version>`` of a checkpoint in its ``checkpoints/``."""
     ckpt = ckpt.resolve()
     if ckpt.parent.name != "checkpoints":
@@ -318,7 +319,7 @@ def _typed_keys(argv: Sequence[str], prefix: str) -> list[str]:
     return keys
 
 
-def _resolve_key(ns: Namespace, key: str) -> Optional[str]:
+def _resolve_key(ns: Namespace, key: str) -> str | None:
     """``model.depth_net`` -> ``model.init_args.depth_net`` (subclass-mode shorthand)."""
     cur: Any = ns
     out: list[str] = []
@@ -334,7 +335,7 @@ def _resolve_key(ns: Namespace, key: str) -> Optional[str]:
     return ".".join(out)
 
 
-def _pop_option(argv: list[str], name: str) -> tuple[list[str], Optional[str]]:
+def _pop_option(argv: list[str], name: str) -> tuple[list[str], str | None]:
     """Remove ``name VALUE`` / ``name=VALUE`` from argv; return (argv, VALUE)."""
     out, value, skip = [], None, False
     for i, tok in enumerate(argv):
@@ -352,7 +353,7 @@ def _pop_option(argv: list[str], name: str) -> tuple[list[str], Optional[str]]:
     return out, value
 
 
-def _check_not_file(path: Optional[str], what: str) -> None:
+def _check_not_file(path: str | None, what: str) -> None:
     if path is None:
         return
     p = Path(path)
@@ -385,7 +386,7 @@ def _config_args(argv: Sequence[str]) -> list[str]:
     return out
 
 
-def _yaml_problem(path: Path, seen: set[Path]) -> Optional[str]:
+def _yaml_problem(path: Path, seen: set[Path]) -> str | None:
     """A syntax error in the YAML file ``path`` or in a config file it names (jsonargparse reads
     those relative to the naming file's folder), as a sentence naming the file and the line."""
     import yaml

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import importlib.util
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping, Optional
 
 import torch
 from torch import Tensor, nn
@@ -72,7 +72,7 @@ def export_onnx(depth_net: nn.Module, path: str | Path, height: int, width: int,
     return path
 
 
-def export_state_dicts(networks: Mapping[str, Optional[nn.Module]], out_dir: str | Path) -> dict[str, Path]:
+def export_state_dicts(networks: Mapping[str, nn.Module | None], out_dir: str | Path) -> dict[str, Path]:
     """Write ``<out_dir>/<name>.pt`` (a plain ``state_dict()``, CPU tensors) for every network
     that has parameters or buffers; returns ``{name: path}``. Each file loads back through the
     network's ``weights_path``."""

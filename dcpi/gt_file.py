@@ -34,8 +34,9 @@ from __future__ import annotations
 import os
 import pickle
 import zipfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any, Mapping, Sequence, Union
+from typing import IO, Any
 
 import numpy as np
 
@@ -56,7 +57,7 @@ _ARRAY_GLOBALS = frozenset({
 _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
 _NPY_MAGIC = b"\x93NUMPY"
 
-GTItem = Union[np.ndarray, dict]
+GTItem = np.ndarray | dict
 
 
 class GTFileError(ValueError):
@@ -157,7 +158,7 @@ class _Archive:
         self.zip.close()
 
 
-def read_array(path: Union[str, os.PathLike], key: str = "data", encoding: str = "latin1") -> np.ndarray:
+def read_array(path: str | os.PathLike, key: str = "data", encoding: str = "latin1") -> np.ndarray:
     """The array ``key`` of an ``.npz`` (or the array of an ``.npy``), never running a pickle."""
     path = os.fspath(path)
     if _file_kind(path) == "npy":
@@ -181,7 +182,7 @@ def _with_masks(depth: np.ndarray, masks: Mapping[str, np.ndarray]) -> GTItem:
     return {"depth_gt": depth, **masks} if masks else depth
 
 
-def read_gt_file(path: Union[str, os.PathLike], encoding: str = "latin1") -> list[GTItem]:
+def read_gt_file(path: str | os.PathLike, encoding: str = "latin1") -> list[GTItem]:
     """The samples of a GT file (see the module docstring), in file order.
 
     Each is an array -- an (H,W) depth map or an (M,3) point list -- or, when the file holds
@@ -238,7 +239,7 @@ def _plain(value: Any, what: str) -> np.ndarray:
     return a
 
 
-def write_gt_file(path: Union[str, os.PathLike], items: Sequence[Any]) -> Path:
+def write_gt_file(path: str | os.PathLike, items: Sequence[Any]) -> Path:
     """Write GT samples in the pickle-free format of the module docstring; returns the path.
 
     Each item is a depth map (H,W) / point list (M,3), or a mapping with ``depth_gt`` and optional

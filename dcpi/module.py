@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import asdict, fields
-from typing import Any, Literal, Optional
+from typing import Any, Literal
 
 import lightning as L
 from torch import Tensor
@@ -87,12 +87,12 @@ class DCPIDepth(L.LightningModule):
         self,
         depth_net: DepthNet,
         pose_net: PoseNet,
-        flow_net: Optional[FlowNet] = None,
+        flow_net: FlowNet | None = None,
         frame_ids: list[int] = [0, -1, 1],  # noqa: B006 - LightningCLI shows the default
         loss: LossConfig = LossConfig(),  # noqa: B008 - copied below
         optim: OptimConfig = OptimConfig(),  # noqa: B008
         schedule: CPGSchedule = CPGSchedule(),  # noqa: B008
-        eval_protocol: Optional[str] = None,
+        eval_protocol: str | None = None,
         log_images_every_n_steps: int = 500,
         num_vis: int = 8,
         diagnostics_samples: int = 4,
@@ -222,7 +222,7 @@ class DCPIDepth(L.LightningModule):
             if [sign(i) for i in ids] != [sign(i) for i in self.frame_ids]:
                 raise ValueError(f"batch frame_ids {ids} do not match the model's frame_ids {self.frame_ids}")
 
-    def run_networks(self, batch: dict[str, Any], with_flow: bool) -> tuple[dict, dict, Optional[Tensor]]:
+    def run_networks(self, batch: dict[str, Any], with_flow: bool) -> tuple[dict, dict, Tensor | None]:
         """(disparities {scale: map}, poses {frame id: T_{t->s}}, flow or None) of a training batch,
         float32, with the CPU precision and memory format of ``cpu_precision`` / ``cpu_channels_last``."""
         frames, aug = batch["frames"], batch["frames_aug"]

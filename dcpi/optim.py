@@ -13,8 +13,9 @@ argument), :class:`CPGSchedule` when the CPG losses come on (its ``schedule`` ar
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Optional, Sequence
+from typing import Any
 
 import torch
 
@@ -43,7 +44,7 @@ def cosine_restarts(optimizer: torch.optim.Optimizer, lr_min: Sequence[float], c
         return lambda e: cosine_restarts_lr(e, base, floor, cycle_epochs, cycle_decay) / base
 
     return torch.optim.lr_scheduler.LambdaLR(
-        optimizer, [factor(g["lr"], m) for g, m in zip(groups, lr_min)])
+        optimizer, [factor(g["lr"], m) for g, m in zip(groups, lr_min, strict=True)])
 
 
 @dataclass
@@ -63,11 +64,11 @@ class OptimConfig:
     """
 
     lr: float = 1e-4
-    pose_lr: Optional[float] = None
-    flow_lr: Optional[float] = None
+    pose_lr: float | None = None
+    flow_lr: float | None = None
     weight_decay: float = 1e-2
     lr_min: float = 5e-6
-    pose_lr_min: Optional[float] = None
+    pose_lr_min: float | None = None
     lr_cycle_epochs: int = 31
     lr_cycle_decay: float = 0.9
 
@@ -105,14 +106,14 @@ class CPGSchedule:
 
     cpg_warmup_epochs: int = 1
     dpc_start_fraction: float = 2.0 / 3.0
-    dpc_start_epoch: Optional[int] = None
+    dpc_start_epoch: int | None = None
 
     def __post_init__(self) -> None:
         check_field_types(self)
         check_ranges(self, {"cpg_warmup_epochs": NON_NEGATIVE, "dpc_start_fraction": UNIT,
                             "dpc_start_epoch": NON_NEGATIVE})
 
-    def __call__(self, epoch: int, max_epochs: Optional[int]) -> tuple[bool, bool]:
+    def __call__(self, epoch: int, max_epochs: int | None) -> tuple[bool, bool]:
         """(cpg_on, dpc_on) at a 0-based ``epoch`` of a run of ``max_epochs``."""
         from dcpi.losses.objective import cpg_schedule
 

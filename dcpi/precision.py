@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import contextlib
 import platform
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable, Optional
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -43,7 +44,7 @@ class UnsupportedPrecisionError(RuntimeError):
     """``cpu_precision="bf16-mixed"`` on a CPU without native bf16 arithmetic."""
 
 
-def cpu_bf16_flags(cpuinfo: Optional[str] = None) -> set[str]:
+def cpu_bf16_flags(cpuinfo: str | None = None) -> set[str]:
     """The native-bf16 feature flags of this CPU (a subset of :data:`X86_BF16_FLAGS` /
     :data:`ARM_BF16_FLAGS`), read from ``cpuinfo`` (the text of ``/proc/cpuinfo``; None: read it).
     Empty where there is no ``/proc/cpuinfo`` (macOS, Windows)."""
@@ -107,7 +108,7 @@ def to_float32(x: Any) -> Any:
     return x
 
 
-def set_memory_format(nets: Iterable[Optional[nn.Module]], channels_last: bool) -> None:
+def set_memory_format(nets: Iterable[nn.Module | None], channels_last: bool) -> None:
     """Convert the networks' 4-d parameters and buffers in place to ``channels_last`` (or back to
     contiguous); the Parameter objects stay the same, so an optimiser holding them is unaffected."""
     fmt = torch.channels_last if channels_last else torch.contiguous_format

@@ -27,9 +27,10 @@ from __future__ import annotations
 import logging
 import re
 import tempfile
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, Iterator, Optional, Sequence
+from typing import Any
 
 import cv2
 import lightning as L
@@ -105,7 +106,7 @@ class ImageFilesDataset(Dataset):
     ``names`` are the output names (default: the file stems). Depth is written at
     :func:`output_size` of each image (``max_output_side``); each input size is reported once."""
 
-    def __init__(self, files: list[Path], height: int, width: int, names: Optional[list[str]] = None,
+    def __init__(self, files: list[Path], height: int, width: int, names: list[str] | None = None,
                  max_output_side: int = MAX_OUTPUT_SIDE) -> None:
         self.files, self.height, self.width = files, height, width
         self.names = list(names) if names is not None else [f.stem for f in files]
@@ -147,7 +148,7 @@ class VideoDataset(IterableDataset):
             raise MediaError(f"cannot open video {path}")
         self.fps = cap.get(cv2.CAP_PROP_FPS) or 10.0
         count = cap.get(cv2.CAP_PROP_FRAME_COUNT)
-        self.expected: Optional[int] = int(count) if count and count > 0 else None
+        self.expected: int | None = int(count) if count and count > 0 else None
         self.decoded = 0
         cap.release()
 
@@ -349,7 +350,7 @@ class MediaDataModule(L.LightningDataModule):
         self.is_video = False
         self.fps = 10.0
 
-    def setup(self, stage: Optional[str] = None) -> None:
+    def setup(self, stage: str | None = None) -> None:
         kind, files = resolve_input(self.input)
         if kind == "video":
             self.dataset = VideoDataset(files[0], self.height, self.width, self.max_output_side)

@@ -15,7 +15,7 @@ import math
 import sys
 import time
 from datetime import timedelta
-from typing import Any, Optional
+from typing import Any
 
 import torch
 from lightning.pytorch.callbacks import ProgressBar
@@ -27,7 +27,7 @@ def _fmt_eta(seconds: float) -> str:
     return str(timedelta(seconds=int(round(seconds))))
 
 
-def _loss_of(outputs: Any) -> Optional[float]:
+def _loss_of(outputs: Any) -> float | None:
     if isinstance(outputs, dict):
         outputs = outputs.get("loss")
     if torch.is_tensor(outputs) and outputs.numel() == 1:
@@ -45,7 +45,7 @@ class LineProgress(ProgressBar):
         stream: where to write (default ``sys.stdout``, flushed after every line).
     """
 
-    def __init__(self, every_n_steps: Optional[int] = None, stream=None) -> None:
+    def __init__(self, every_n_steps: int | None = None, stream=None) -> None:
         super().__init__()
         self.every_n_steps = every_n_steps
         self._stream = stream

@@ -28,7 +28,7 @@ or PNG files under ``<log_dir>/diagnostics/step<step>/`` for a logger that takes
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import cv2
 import lightning as L
@@ -42,7 +42,7 @@ from dcpi.losses.objective import collect_maps
 __all__ = ["colorize", "colorize_rgb", "diagnostic_panels", "Diagnostics"]
 
 
-def colorize_rgb(values: np.ndarray, valid: Optional[np.ndarray], vmin: float, vmax: float) -> np.ndarray:
+def colorize_rgb(values: np.ndarray, valid: np.ndarray | None, vmin: float, vmax: float) -> np.ndarray:
     """:func:`dcpi.eval.report.colorize` as RGB (H,W,3) uint8 (loggers take RGB)."""
     return np.ascontiguousarray(colorize(values, valid, vmin, vmax)[..., ::-1])
 
@@ -61,7 +61,7 @@ def _mask(m: Tensor) -> np.ndarray:
     return np.repeat(g[..., None], 3, axis=2)
 
 
-def _error(err: Tensor, valid: Optional[Tensor]) -> np.ndarray:
+def _error(err: Tensor, valid: Tensor | None) -> np.ndarray:
     e = _np(err.reshape(err.shape[-2:]))
     v = None if valid is None else _np(valid.reshape(valid.shape[-2:])) > 0.5
     sel = e[v] if v is not None and v.any() else e.reshape(-1)
@@ -128,11 +128,11 @@ class Diagnostics(L.Callback):
     def __init__(self, num_samples: int = 4, every_n_steps: int = 500) -> None:
         super().__init__()
         self.num_samples, self.every_n_steps = int(num_samples), int(every_n_steps)
-        self._batch: Optional[dict[str, Any]] = None
+        self._batch: dict[str, Any] | None = None
         self.written: list[str] = []  # what was logged (tags or PNG paths), for tests
 
     # ------------------------------------------------------------------ samples
-    def _samples(self, trainer, pl_module) -> Optional[dict[str, Any]]:
+    def _samples(self, trainer, pl_module) -> dict[str, Any] | None:
         if self._batch is not None:
             return self._batch
         dm = getattr(trainer, "datamodule", None)

@@ -284,7 +284,7 @@ def test_depth_bands_split_the_protocols_static_scores_by_gt_depth(tiny_set):
     for b in batches:
         gt = b["depth_gt"][:, 0].numpy()
         valid = (gt > 1e-3) & (gt < 80) & b["eval_mask"][:, 0].numpy().astype(bool)
-        assert all(np.median(g[v]) < 20 for g, v in zip(gt, valid))  # the premise of the expected values
+        assert all(np.median(g[v]) < 20 for g, v in zip(gt, valid, strict=True))  # the premise of the expected values
         static.append(gt[valid & ~b["dynamic_mask"][:, 0].numpy().astype(bool)])
     static = np.concatenate(static)
 

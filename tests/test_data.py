@@ -435,7 +435,7 @@ def test_augmentation_is_deterministic_under_seed(kitti_root, tmp_path):
     for _ in range(2):
         torch.manual_seed(123)
         runs.append([ds[i]["frames_aug"] for i in range(3)] + [ds[i]["flipped"] for i in range(3)])
-    assert all(torch.equal(a, b) for a, b in zip(*runs))
+    assert all(torch.equal(a, b) for a, b in zip(*runs, strict=True))
 
 
 def test_kitti_test_samples_velodyne_and_benchmark(kitti_root, tmp_path):
@@ -945,7 +945,7 @@ def test_train_loader_is_keyed_by_seed_and_epoch(resumable_root):
     assert order(e0) != order(e1) and order(_epoch(c, 0)) != order(e0)
     # the augmentation of one sample is drawn per (seed, epoch, index): the flips and jitter
     # differ across epochs (with flip_p = jitter_p = 0.5, 8 samples cannot all draw the same)
-    aug = lambda bs: {int(i): x for b in bs for i, x in zip(b["index"], b["frames_aug"])}  # noqa: E731
+    aug = lambda bs: {int(i): x for b in bs for i, x in zip(b["index"], b["frames_aug"], strict=True)}  # noqa: E731
     a0, a1 = aug(e0), aug(e1)
     assert any(not torch.equal(a0[i], a1[i]) for i in a0)
     # and the global RNG is untouched by the loader

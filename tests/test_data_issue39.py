@@ -173,7 +173,7 @@ def test_no_line_of_the_real_split_files_is_a_duplicate_or_outside():
     for f in files:
         lines = read_split_file(f)
         kitti = lines[0].folder.startswith("2011_")  # KITTI raw: l and r of one frame are two cameras
-        kept, msgs = _data_warnings(lambda: drop_duplicate_lines(lines, f, ignore_side=not kitti))
+        kept, msgs = _data_warnings(lambda lines=lines, f=f, kitti=kitti: drop_duplicate_lines(lines, f, ignore_side=not kitti))
         assert kept == lines and msgs == [], f
         assert [ln for ln in lines if entry_outside("/data/root/training", ln.folder)] == [], f
 

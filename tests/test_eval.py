@@ -479,7 +479,7 @@ def test_evaluate_saved_predictions_matches_evaluator(tmp_path, object_array):
     pred_path, gt_path, gts, disps = _saved(tmp_path, object_array=object_array)
     res = evaluate_saved_predictions(pred_path, gt_path, "kitti_eigen", kind="disp")
     ev = DepthEvaluator("kitti_eigen")
-    for p, g in zip(disps, gts):
+    for p, g in zip(disps, gts, strict=True):
         ev.add_sample(p, g)
     ref = ev.compute()
     assert res["regions"]["all"] == pytest.approx(ref["regions"]["all"])

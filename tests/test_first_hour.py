@@ -288,8 +288,8 @@ def test_known_third_party_notices_are_filtered_and_ours_are_kept(job):
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("default")
         cli.quiet_third_party()
-        warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated, use ...", FutureWarning)
-        warnings.warn("a warning of our own", UserWarning)
+        warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated, use ...", FutureWarning, stacklevel=2)
+        warnings.warn("a warning of our own", UserWarning, stacklevel=2)
     assert [str(w.message) for w in rec] == ["a warning of our own"]
 
 

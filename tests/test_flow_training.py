@@ -132,7 +132,7 @@ def test_weights_file_loads_strictly_into_the_flow_nets(tmp_path):
     pd = d.save_flow_weights(tmp_path / "dis.pth")
     dis = DISFlowNet(refine=True, weights_path=str(pd), strict_load=True)
     assert dis.load_report.clean and all(k.startswith("refiner.") for k in torch.load(pd, weights_only=True))
-    assert all(torch.equal(a, b) for a, b in zip(dis.state_dict().values(), d.flow_net.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(dis.state_dict().values(), d.flow_net.state_dict().values(), strict=True))
     with pytest.raises(ValueError, match="no trainable"):
         FlowTraining(DISFlowNet())
 

@@ -113,7 +113,7 @@ def test_objective_with_the_fused_kernel_equals_the_torch_formulation(kernel, ca
     for name in a["masks"]:
         assert torch.equal(a["masks"][name], b["masks"][name]), name
     assert len(ga) == len(gb) == (6 if case == "pcg" else 7)
-    for x, y in zip(ga, gb):
+    for x, y in zip(ga, gb, strict=True):
         assert torch.equal(x, y)
 
 
@@ -209,7 +209,7 @@ def test_rigid_grid_equals_the_geometry_warp_bit_for_bit(kernel, seed, B, H, W):
     depth, T, K, src, gout = _rigid_scene(seed, B, H, W)
     ref = _warp_and_grads(depth, T, K, src, gout, fused=False)
     got = _warp_and_grads(depth, T, K, src, gout, fused=True)
-    for name, a, b in zip(("warped", "depth grad", "pose grad"), got, ref):
+    for name, a, b in zip(("warped", "depth grad", "pose grad"), got, ref, strict=True):
         assert torch.equal(a.isnan(), b.isnan()), name
         assert torch.equal(a.nan_to_num(), b.nan_to_num()), (name, float((a - b).abs().nan_to_num().max()))
     assert ref[1].nan_to_num().abs().sum() > 0 and ref[2].nan_to_num().abs().sum() > 0  # the gradients exist

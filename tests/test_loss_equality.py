@@ -188,7 +188,7 @@ def _check_scalars(got: dict, ref: dict, where: str) -> list[str]:
 
 def compare_case(got: dict, ref: dict) -> list[str]:
     errs = []
-    if not all(_close(a, b) for a, b in zip(got["checksum"], ref["checksum"])):
+    if not all(_close(a, b) for a, b in zip(got["checksum"], ref["checksum"], strict=True)):
         return ["inputs differ from the reference's (make_inputs or dcpi.geometry's pose/warp changed)"]
     errs += _check_scalars({"loss": got["loss"]}, {"loss": ref["loss"]}, "")
     errs += _check_scalars(got["terms"], ref["terms"], "terms")
@@ -208,7 +208,7 @@ def compare_case(got: dict, ref: dict) -> list[str]:
         # float32 sum of many terms; its own relative error is not meaningful)
         if not _close(g["sum"], r["sum"], scale=r["absmax"] * math.sqrt(len(r["samples"]))):
             errs.append(f"grad {k} sum: {g['sum']!r} vs reference {r['sum']!r}")
-        bad = [i for i, (a, b) in enumerate(zip(g["samples"], r["samples"])) if not _close(a, b, scale=r["absmax"])]
+        bad = [i for i, (a, b) in enumerate(zip(g["samples"], r["samples"], strict=True)) if not _close(a, b, scale=r["absmax"])]
         if bad:
             i = bad[0]
             errs.append(f"grad {k}: {len(bad)} of {len(r['samples'])} sampled entries differ, e.g. "
@@ -245,7 +245,7 @@ def test_losses_and_gradients_equal_reference(name, loss_references):
 
 def compare_networks(got: dict, ref: dict) -> list[str] | None:
     """Errors of the networks case; None when the networks' outputs themselves differ."""
-    if not all(_close(a, b) for a, b in zip(got["net_outputs"], ref["net_outputs"])):
+    if not all(_close(a, b) for a, b in zip(got["net_outputs"], ref["net_outputs"], strict=True)):
         return None
     errs = _check_scalars({"loss": got["loss"]}, {"loss": ref["loss"]}, "")
     errs += _check_scalars(got["terms"], ref["terms"], "terms")

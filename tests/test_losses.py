@@ -93,7 +93,7 @@ def test_mean_over_all_is_the_valid_mean_gradient_scaled_by_the_valid_fraction()
     grads_valid = torch.autograd.grad(loss_valid, rep)
     frac = mask.float().mean()
     assert torch.equal(mask, mask_v) and 0.2 < frac < 0.8  # both kinds of pixel are present
-    for ga, gv in zip(grads_all, grads_valid):
+    for ga, gv in zip(grads_all, grads_valid, strict=True):
         torch.testing.assert_close(ga, frac * gv)
 
 
@@ -385,7 +385,7 @@ def test_cosine_restarts_matches_timm_and_keeps_a_floor_per_group():
         ours_opt.step()
         ours.step()
         ref.step(epoch)
-        for a, b in zip(ours_opt.param_groups, ref_opt.param_groups):
+        for a, b in zip(ours_opt.param_groups, ref_opt.param_groups, strict=True):
             assert a["lr"] == pytest.approx(b["lr"], rel=1e-9), epoch
     opt = torch.optim.AdamW(groups())
     sched = cosine_restarts(opt, [5e-6, 1e-5], 31, 0.9)

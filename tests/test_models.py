@@ -272,7 +272,7 @@ def test_offline_pretrained_gives_clear_error(offline, factory, downloads):
     assert "download" in msg
     # every download went through the seam (one that bypassed it would not be seen here)
     assert len(offline) == len(downloads)
-    assert all(what.startswith(want) for what, want in zip(offline, downloads)), offline
+    assert all(what.startswith(want) for what, want in zip(offline, downloads, strict=True)), offline
     if downloads:
         assert "simulated offline" in msg and offline[0] in msg
 

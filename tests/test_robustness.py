@@ -239,7 +239,7 @@ def _grads(out: torch.Tensor, inputs: dict[str, torch.Tensor]) -> dict[str, torc
     names = list(inputs)
     g = torch.autograd.grad(out, [inputs[n] for n in names], grad_outputs=torch.ones_like(out),
                             retain_graph=True, allow_unused=True)
-    return {f"d/d{n}": gi for n, gi in zip(names, g)}
+    return {f"d/d{n}": gi for n, gi in zip(names, g, strict=True)}
 
 
 def fuzz_objective(c: dict, cfg: LossConfig, seed: int, fails: Failures) -> dict[str, float]:

@@ -187,21 +187,22 @@ def test_legacy_object_array_gt_still_reads_identically(tmp_path):
     # as Python 2 / numpy 1.x wrote it; numpy itself reads it the same way
     py2 = _py2_npz(tmp_path / "gt_py2.npz", maps)
     ref = np.load(py2, allow_pickle=True, encoding="latin1")["data"]
-    assert all(np.array_equal(r, m) for r, m in zip(ref, maps))
+    assert all(np.array_equal(r, m) for r, m in zip(ref, maps, strict=True))
     for path in (md2, py2):
         got = read_gt_file(path)
         assert len(got) == len(maps)
-        for g, m in zip(got, maps):
+        for g, m in zip(got, maps, strict=True):
             assert g.dtype == np.float32 and g.shape == m.shape and np.array_equal(g, m)
         scored = load_gt_source(path, "kitti_eigen")
-        assert all(np.array_equal(s["depth_gt"], m) for s, m in zip(scored, maps))
+        assert all(np.array_equal(s["depth_gt"], m) for s, m in zip(scored, maps, strict=True))
     # a legacy object array of dicts (earlier `export-gt --config`) reads too
     dicts = np.empty(2, dtype=object)
     dicts[:] = [{"depth_gt": m, "eval_mask": m > 10} for m in maps[:2]]
     legacy = tmp_path / "legacy_dicts.npz"
     np.savez_compressed(legacy, data=dicts)
     got = read_gt_file(legacy)
-    assert all(np.array_equal(g["depth_gt"], m) and np.array_equal(g["eval_mask"], m > 10) for g, m in zip(got, maps))
+    pairs = zip(got, maps, strict=True)
+    assert all(np.array_equal(g["depth_gt"], m) and np.array_equal(g["eval_mask"], m > 10) for g, m in pairs)
 
 
 def test_legacy_object_array_drives_the_kitti_test_set(tmp_path):
@@ -247,11 +248,11 @@ def test_export_gt_format_roundtrips_exactly_without_pickle(tmp_path):
     raw = _members_without_pickle(out)
     assert str(raw["layout"]) == "stacked" and raw["data"].shape == (3, 6, 8) and raw["eval_mask"].dtype == bool
     got = read_gt_file(out)
-    assert all(np.array_equal(g["depth_gt"], m) and np.array_equal(g["eval_mask"], m > 0) for g, m in zip(got, same))
+    assert all(np.array_equal(g["depth_gt"], m) and np.array_equal(g["eval_mask"], m > 0) for g, m in zip(got, same, strict=True))
     # a plain (N,H,W) 'data' array without a layout key
     plain = tmp_path / "plain.npz"
     np.savez(plain, data=np.stack(same))
-    assert all(np.array_equal(g, m) for g, m in zip(read_gt_file(plain), same))
+    assert all(np.array_equal(g, m) for g, m in zip(read_gt_file(plain), same, strict=True))
 
 
 def test_kitti_export_gt_writes_no_pickle(tmp_path):
@@ -325,7 +326,7 @@ def test_trust_pickled_weights_is_the_only_way_to_load_a_pickled_checkpoint(tmp_
     assert str(ckpt) in msg and "argparse.Namespace" in msg and "trust_pickled_weights" in msg
     other = M.ResNet18DepthNet(weights_path=str(ckpt), trust_pickled_weights=True)
     assert other.load_report.complete
-    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), other.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), other.state_dict().values(), strict=True))
     # the setting reaches every network that takes weights_path (LightningCLI builds it from the hint)
     import inspect
 

@@ -10,7 +10,7 @@ from dcpi.models.compile import compile_losses, compile_networks
 
 def _grad_errors(grads: list[torch.Tensor], oracle: list[torch.Tensor]) -> list[float]:
     """Per parameter tensor: max |g - g64| / max |g64|."""
-    return [float((g.double() - o).abs().max() / o.abs().max().clamp_min(1e-30)) for g, o in zip(grads, oracle)]
+    return [float((g.double() - o).abs().max() / o.abs().max().clamp_min(1e-30)) for g, o in zip(grads, oracle, strict=True)]
 
 
 @pytest.mark.slow
@@ -57,7 +57,7 @@ def test_compiled_networks_are_as_accurate_as_eager():
     torch.testing.assert_close(got_pose.double(), pose_64, rtol=1e-5, atol=1e-6)
     names = [n for n, _ in depth64.named_parameters()]
     eager, compiled = _grad_errors(eager_grad, grad64), _grad_errors(got_grad, grad64)
-    worse = [(n, e, c) for n, e, c in zip(names, eager, compiled) if c > max(2 * e, 1e-4)]
+    worse = [(n, e, c) for n, e, c in zip(names, eager, compiled, strict=True) if c > max(2 * e, 1e-4)]
     assert not worse, f"compiled gradients less accurate than eager's (name, eager, compiled): {worse[:5]}"
 
 
@@ -152,5 +152,5 @@ def test_hand_written_geometry_backwards_equal_autograd_bit_for_bit():
         pix, valid = fn(pts, K)
         pix.backward(gp)
         res.append((pix.detach(), valid, pts.grad))
-    for a, b in zip(*res):
+    for a, b in zip(*res, strict=True):
         assert torch.equal(a, b)

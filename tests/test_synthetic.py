@@ -210,7 +210,7 @@ def test_gt_flow_warps_moving_vehicles(png_set):
     num = num_rigid = count = 0.0
     for split in ("train", "val"):
         frames = list(S.render_scene(SEED, split, 0, FRAMES, H, W))
-        for i, (a, b) in enumerate(zip(frames[:-1], frames[1:])):
+        for i, (a, b) in enumerate(zip(frames[:-1], frames[1:], strict=True)):
             d = png_set / "training" / f"{split}_000"
             assert np.array_equal(a["flow"], np.load(d / "flow" / f"{i:06d}.npy"))
             assert np.array_equal(a["depth"], np.load(d / "depth" / f"{i:06d}.npy"))

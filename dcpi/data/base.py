@@ -33,8 +33,9 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from typing import ContextManager, Optional, Sequence
 
 import numpy as np
 import torch
@@ -77,7 +78,7 @@ def check_frame_ids(frame_ids: Sequence[int], stride: int) -> list[int]:
 _lenient = ThreadCollector()
 
 
-def lenient_index() -> ContextManager[list]:
+def lenient_index() -> AbstractContextManager[list]:
     """``with lenient_index() as problems:`` -- datasets built in this thread record the problems
     of their index (as ``(path, message)``) and leave out the samples concerned instead of
     raising at the first one. The data check (:mod:`dcpi.data.check`) builds datasets this way."""
@@ -129,7 +130,7 @@ PP_SCALE_LIMIT = 1.4
 FOCAL_RANGE = (0.1, 10.0)
 
 
-def intrinsics_problem(K: np.ndarray, hw: Sequence[int]) -> Optional[str]:
+def intrinsics_problem(K: np.ndarray, hw: Sequence[int]) -> str | None:
     """Why the (3,3) ``K`` (pixels) cannot be the intrinsics of an image of size ``hw`` = (H, W),
     or None. The rule is the module docstring's; it is a heuristic, so callers warn."""
     H, W = int(hw[0]), int(hw[1])
@@ -173,13 +174,13 @@ class TrainItem:
     images: list  # uint8 (h,w,3) RGB, in frame_ids order
     K: np.ndarray  # (3,3) in pixels of images[0]
     paths: list = field(default_factory=list)  # for error messages
-    pseudo_depth: Optional[np.ndarray] = None  # (h',w') float32
-    depth_gt: Optional[np.ndarray] = None  # (h',w') float32
-    flow_gt: Optional[np.ndarray] = None  # (2,h',w') float32, pixels of its own size
-    pose_gt: Optional[np.ndarray] = None  # (4,4)
-    poses_gt: Optional[np.ndarray] = None  # (F,4,4): T target -> each frame, frame_ids order
-    dynamic_mask: Optional[np.ndarray] = None  # (h',w') bool
-    K_path: Optional[str] = None  # the file K was read from (cam.txt), for messages
+    pseudo_depth: np.ndarray | None = None  # (h',w') float32
+    depth_gt: np.ndarray | None = None  # (h',w') float32
+    flow_gt: np.ndarray | None = None  # (2,h',w') float32, pixels of its own size
+    pose_gt: np.ndarray | None = None  # (4,4)
+    poses_gt: np.ndarray | None = None  # (F,4,4): T target -> each frame, frame_ids order
+    dynamic_mask: np.ndarray | None = None  # (h',w') bool
+    K_path: str | None = None  # the file K was read from (cam.txt), for messages
 
 
 @dataclass
@@ -187,10 +188,10 @@ class TestItem:
     image: np.ndarray  # uint8 (h,w,3) RGB
     K: np.ndarray  # (3,3) in pixels of image
     depth_gt: np.ndarray  # (Hg,Wg) float32
-    eval_mask: Optional[np.ndarray] = None  # (Hg,Wg) bool
-    dynamic_mask: Optional[np.ndarray] = None  # (Hg,Wg) bool
+    eval_mask: np.ndarray | None = None  # (Hg,Wg) bool
+    dynamic_mask: np.ndarray | None = None  # (Hg,Wg) bool
     path: str = ""
-    K_path: Optional[str] = None  # the file K was read from (cam file), for messages
+    K_path: str | None = None  # the file K was read from (cam file), for messages
 
 
 class SequenceDataset(Dataset):
@@ -214,7 +215,7 @@ class SequenceDataset(Dataset):
         frame_ids: Sequence[int] = (0, -1, 1),
         stride: int = 1,
         num_scales: int = 4,
-        augment: Optional[bool] = None,
+        augment: bool | None = None,
         flip_p: float = 0.5,
         jitter_p: float = 0.5,
     ):
@@ -266,14 +267,14 @@ class SequenceDataset(Dataset):
     def check_frame_sizes(item: TrainItem) -> None:
         """Every frame of a snippet must have the target frame's size."""
         src_hw = item.images[0].shape[:2]
-        for img, p in zip(item.images[1:], item.paths[1:] or [""] * len(item.images)):
+        for img, p in zip(item.images[1:], item.paths[1:] or [""] * (len(item.images) - 1), strict=True):
             if img.shape[:2] != src_hw:
                 raise DatasetError(
                     f"frame {p} has size {img.shape[0]}x{img.shape[1]}, the target frame "
                     f"{item.paths[0] if item.paths else ''} {src_hw[0]}x{src_hw[1]}", p or None,
                 )
 
-    def check_intrinsics(self, item: "TrainItem | TestItem", once: bool = True) -> Optional[str]:
+    def check_intrinsics(self, item: TrainItem | TestItem, once: bool = True) -> str | None:
         """A :class:`~dcpi.data.io.DataWarning` (returned too) when the item's K does not fit its
         image (:func:`intrinsics_problem`): it names the K's file, the image and its size, and says
         that K is used as it is. ``once``: at most once per (K file, image size) in this process

@@ -22,9 +22,10 @@ check in ``setup`` and raises one :class:`~dcpi.data.io.DatasetError` listing ev
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Iterable, Optional, Sequence
+from typing import Any
 
 from .base import lenient_index
 from .io import DatasetError, collect_data_warnings, listing
@@ -59,7 +60,7 @@ def _from_error(e: DatasetError, fallback: str, split: str) -> list[DataProblem]
     return [DataProblem(e.path or fallback, str(e))]
 
 
-def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], Optional[tuple]]:
+def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], tuple | None]:
     paths = ds.sample_paths(index) if hasattr(ds, "sample_paths") else []
     where = paths[0] if paths else f"sample {index}"
     out: list[DataProblem] = []

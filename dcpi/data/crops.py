@@ -3,7 +3,7 @@ datasets (Make3D crops its input images) and by ``dcpi.eval.protocols``, which r
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Tuple
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -11,7 +11,7 @@ import numpy as np
 GARG_CROP_FRACTIONS = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 
 
-def garg_crop_box(height: int, width: int) -> Tuple[int, int, int, int]:
+def garg_crop_box(height: int, width: int) -> tuple[int, int, int, int]:
     """Garg crop ``(top, bottom, left, right)`` for slicing ``[top:bottom, left:right]``.
 
     Same arithmetic as Monodepth2 (fractions times size, truncated with ``astype(int32)``):
@@ -23,8 +23,8 @@ def garg_crop_box(height: int, width: int) -> Tuple[int, int, int, int]:
 
 
 def make3d_crop_box(
-    height: int, width: int, image_hw: Optional[Sequence[int]] = None
-) -> Tuple[int, int, int, int]:
+    height: int, width: int, image_hw: Sequence[int] | None = None
+) -> tuple[int, int, int, int]:
     """Centre crop to a 2:1 (W:H) frame, as ``(top, bottom, left, right)``.
 
     The GT grid (``height x width``) is assumed to span a physical image of ``image_hw``

@@ -34,7 +34,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 from torch.utils.data import Dataset
 
@@ -96,20 +96,20 @@ class KittiDataModule(_DataModuleBase):
         stride: int = 1,
         num_scales: int = 4,
         batch_size: int = 12,
-        val_batch_size: Optional[int] = None,
+        val_batch_size: int | None = None,
         test_batch_size: int = 1,
         num_workers: int = 4,
-        test_split_dir: Optional[str] = None,
+        test_split_dir: str | None = None,
         test_gt: str = "auto",
-        gt_depths_path: Optional[str] = None,
+        gt_depths_path: str | None = None,
         img_ext: str = "auto",
         flip_p: float = 0.5,
         jitter_p: float = 0.5,
         allow_missing_neighbors: bool = False,
-        seed: Optional[int] = None,
+        seed: int | None = None,
         pin_memory: bool = True,
         check: bool = False,
-        pseudo_depth: Optional[str] = None,
+        pseudo_depth: str | None = None,
     ):
         super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory, check)
         self.save_hyperparameters()
@@ -127,7 +127,7 @@ class KittiDataModule(_DataModuleBase):
         self.eval_protocol = "kitti_eigen_benchmark" if bench else "kitti_eigen"
         self.gt_depths_path = gt_depths_path
 
-    def _make(self, split: str) -> Optional[Dataset]:
+    def _make(self, split: str) -> Dataset | None:
         check_dir(self.data_root, "KITTI raw root (data_root)")
         if split == "train":
             return KittiRawDataset(self.data_root, str(self.split_dir / "train_files.txt"), "train", **self.ds_kwargs)
@@ -180,26 +180,26 @@ class FolderDataModule(_DataModuleBase):
         stride: int = 1,
         num_scales: int = 4,
         batch_size: int = 12,
-        val_batch_size: Optional[int] = None,
+        val_batch_size: int | None = None,
         test_batch_size: int = 1,
         num_workers: int = 4,
-        train_split: Optional[str] = None,
-        val_split: Optional[str] = None,
-        test_split: Optional[str] = None,
+        train_split: str | None = None,
+        val_split: str | None = None,
+        test_split: str | None = None,
         gt_format: Literal["npy", "sparse_npz", "points"] = "npy",
-        gt_size: Optional[tuple[int, int]] = None,
-        pseudo_depth: Optional[str] = None,
+        gt_size: tuple[int, int] | None = None,
+        pseudo_depth: str | None = None,
         use_frame_index: bool = True,
         load_gt_extras: bool = False,
         load_test_masks: bool = True,
-        test_intrinsics: Optional[list[float]] = None,
+        test_intrinsics: list[float] | None = None,
         flip_p: float = 0.5,
         jitter_p: float = 0.5,
         allow_missing_neighbors: bool = False,
-        seed: Optional[int] = None,
+        seed: int | None = None,
         pin_memory: bool = True,
         check: bool = False,
-        eval_protocol: Optional[str] = None,
+        eval_protocol: str | None = None,
     ):
         super().__init__(batch_size, val_batch_size, test_batch_size, num_workers, seed, pin_memory, check)
         # not a hyper-parameter: the model's own eval_protocol may differ (it wins), and Lightning
@@ -222,7 +222,7 @@ class FolderDataModule(_DataModuleBase):
     def _size(self) -> tuple[int, int]:
         return int(self.height), int(self.width)
 
-    def _make(self, split: str) -> Optional[Dataset]:
+    def _make(self, split: str) -> Dataset | None:
         root = check_dir(self.data_root, "dataset root (data_root)")
         split_file = {"train": self.train_split, "val": self.val_split, "test": self.test_split}[split]
         if split == "val" and split_file is None:
@@ -271,14 +271,14 @@ class SyntheticDataModule(FolderDataModule):
     def __init__(
         self,
         data_root: str = DEFAULT_SYNTHETIC_ROOT,
-        height: Optional[int] = None,
-        width: Optional[int] = None,
-        scenes: Optional[int] = None,
-        val_scenes: Optional[int] = None,
-        test_scenes: Optional[int] = None,
-        frames: Optional[int] = None,
-        gen_seed: Optional[int] = None,
-        texture_contrast: Optional[float] = None,
+        height: int | None = None,
+        width: int | None = None,
+        scenes: int | None = None,
+        val_scenes: int | None = None,
+        test_scenes: int | None = None,
+        frames: int | None = None,
+        gen_seed: int | None = None,
+        texture_contrast: float | None = None,
         generate: bool = False,
         load_gt_extras: bool = True,
         **kwargs,
@@ -364,7 +364,7 @@ class SyntheticDataModule(FolderDataModule):
                 + f"; point data_root at another folder (it is generated there on first use) or "
                 f"remove {root} to regenerate it", meta_path)
 
-    def setup(self, stage: Optional[str] = None) -> None:
+    def setup(self, stage: str | None = None) -> None:
         self.prepare_data()  # no-op when the set exists
         super().setup(stage)
 
@@ -401,7 +401,7 @@ class Make3DDataModule(_DataModuleBase):
     def __init__(
         self,
         data_root: str,
-        split_file: Optional[str] = None,
+        split_file: str | None = None,
         height: int = 192,
         width: int = 640,
         crop: bool = True,
@@ -415,7 +415,7 @@ class Make3DDataModule(_DataModuleBase):
         self.data_root, self.split_file = data_root, split_file
         self.height, self.width, self.crop = height, width, crop
 
-    def _make(self, split: str) -> Optional[Dataset]:
+    def _make(self, split: str) -> Dataset | None:
         if split != "test":
             return None
         check_dir(self.data_root, "Make3D root (data_root)")

@@ -53,10 +53,12 @@ says what it is (missing, or a file).
 """
 from __future__ import annotations
 
+import itertools
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal, Optional, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -178,15 +180,15 @@ class _FolderData(SequenceDataset):
         frame_ids: Sequence[int] = (0, -1, 1),
         stride: int = 1,
         num_scales: int = 4,
-        split_file: Optional[str] = None,
+        split_file: str | None = None,
         gt_format: str = "npy",
-        gt_size: Optional[Sequence[int]] = None,
-        pseudo_depth: Optional[str] = None,
+        gt_size: Sequence[int] | None = None,
+        pseudo_depth: str | None = None,
         use_frame_index: bool = True,
         load_gt_extras: bool = False,
         load_test_masks: bool = True,
-        test_intrinsics: Optional[Sequence[float]] = None,
-        augment: Optional[bool] = None,
+        test_intrinsics: Sequence[float] | None = None,
+        augment: bool | None = None,
         flip_p: float = 0.5,
         jitter_p: float = 0.5,
         allow_missing_neighbors: bool = False,
@@ -242,7 +244,7 @@ class FolderDataset(GTExtras, _FolderData):
         d, names, _ = self.samples[index]
         return [str(d / n) for n in names]
 
-    def _scene(self, name: str, cache: dict) -> Optional[dict]:
+    def _scene(self, name: str, cache: dict) -> dict | None:
         if name in cache:
             return cache[name]
         d = self.root / "training" / name
@@ -359,7 +361,7 @@ class FolderDataset(GTExtras, _FolderData):
                          f"(frame_ids {self.frame_ids}, stride {self.stride}); the scene is left out", sc["dir"])
             return []
         out = []
-        step = (min(b - a for a, b in zip(nums, nums[1:])) if nums is not None and len(nums) > 1 else None)
+        step = (min(b - a for a, b in itertools.pairwise(nums)) if nums is not None and len(nums) > 1 else None)
         for i in range(-lo, n - hi):
             if step is not None and any(nums[i + o] != nums[i] + o * step for o in self.offsets):
                 bridged.append(str(sc["dir"] / names[i]))
@@ -442,7 +444,7 @@ class FolderTestDataset(_FolderData):
         self.samples = samples
         self._test_cam = test / "cam.txt" if (test / "cam.txt").is_file() else None
 
-    def _test_K_path(self, rec: dict) -> Optional[Path]:
+    def _test_K_path(self, rec: dict) -> Path | None:
         """The file the test image's K is read from (None: test_intrinsics or a nominal K)."""
         return rec.get("cam", self._test_cam)
 

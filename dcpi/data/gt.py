@@ -69,7 +69,7 @@ def nonfinite_fraction(depth: Any) -> float:
     return float(np.count_nonzero(~np.isfinite(d))) / d.size
 
 
-def gt_problem(depth: Any) -> "str | None":
+def gt_problem(depth: Any) -> str | None:
     """Why a depth map cannot serve as test GT (None if it can).
 
     Protocol-free checks: at least one finite depth > 0, and a median of the valid depths that

@@ -21,8 +21,9 @@ import contextlib
 import os
 import threading
 import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import ContextManager, Iterator, Optional, Sequence, Union
 
 import cv2
 import numpy as np
@@ -55,7 +56,7 @@ __all__ = [
     "listing",
 ]
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 #: Image file extensions recognised in the folder layouts (lower case).
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
@@ -68,8 +69,8 @@ class DatasetError(ValueError):
     one error reports several problems (e.g. every missing frame of a scene list).
     """
 
-    def __init__(self, message: str, path: Optional[PathLike] = None,
-                 problems: Optional[Sequence[tuple[str, str]]] = None):
+    def __init__(self, message: str, path: PathLike | None = None,
+                 problems: Sequence[tuple[str, str]] | None = None):
         super().__init__(message)
         self.path = os.fspath(path) if path is not None else None
         self.problems = list(problems) if problems else []
@@ -130,7 +131,7 @@ def _read_bytes(path: PathLike, what: str) -> np.ndarray:
     return buf
 
 
-def _pil_reports_truncation(data: bytes) -> Optional[str]:
+def _pil_reports_truncation(data: bytes) -> str | None:
     import io as _io
 
     try:
@@ -145,7 +146,7 @@ def _pil_reports_truncation(data: bytes) -> Optional[str]:
     return None
 
 
-def image_truncation(buf: "np.ndarray | bytes") -> Optional[str]:
+def image_truncation(buf: np.ndarray | bytes) -> str | None:
     """Why an encoded JPEG / PNG is cut short, or None (also None for other formats).
 
     JPEG: it must end with the end-of-image marker ``FF D9`` (trailing zero padding allowed);
@@ -357,7 +358,7 @@ def _load_npy(path: PathLike) -> np.ndarray:
         raise DatasetError(f"cannot read .npy file {path}: {e}", path) from None
 
 
-def _check_size(arr: np.ndarray, path: PathLike, size: Optional[Sequence[int]], ref_hw: Optional[Sequence[int]]):
+def _check_size(arr: np.ndarray, path: PathLike, size: Sequence[int] | None, ref_hw: Sequence[int] | None):
     h, w = arr.shape
     if size is not None:
         if (h, w) != tuple(size):
@@ -370,7 +371,7 @@ def _check_size(arr: np.ndarray, path: PathLike, size: Optional[Sequence[int]], 
             )
 
 
-def read_dense_npy(path: PathLike, size: Optional[Sequence[int]] = None, ref_hw: Optional[Sequence[int]] = None) -> np.ndarray:
+def read_dense_npy(path: PathLike, size: Sequence[int] | None = None, ref_hw: Sequence[int] | None = None) -> np.ndarray:
     """Dense depth ``.npy`` of shape (H,W) or (1,H,W) -> (H,W) float32 (0 = invalid).
 
     ``size`` (H,W), if given, must match exactly; otherwise the aspect ratio must match ``ref_hw``.
@@ -386,7 +387,7 @@ def read_dense_npy(path: PathLike, size: Optional[Sequence[int]] = None, ref_hw:
     return warn_nonfinite(d.astype(np.float32), path)
 
 
-def read_sparse_npz(path: PathLike, size: Optional[Sequence[int]] = None, ref_hw: Optional[Sequence[int]] = None) -> np.ndarray:
+def read_sparse_npz(path: PathLike, size: Sequence[int] | None = None, ref_hw: Sequence[int] | None = None) -> np.ndarray:
     """DDAD GT: a scipy sparse matrix saved with ``scipy.sparse.save_npz`` -> dense (H,W) float32."""
     from scipy import sparse
 
@@ -425,7 +426,7 @@ class ThreadCollector:
     def __init__(self) -> None:
         self._local = threading.local()
 
-    def active(self) -> Optional[list]:
+    def active(self) -> list | None:
         return getattr(self._local, "items", None)
 
     @contextlib.contextmanager
@@ -441,7 +442,7 @@ class ThreadCollector:
 _warnings = ThreadCollector()
 
 
-def data_warning(message: str, path: Optional[PathLike] = None, stacklevel: int = 2) -> None:
+def data_warning(message: str, path: PathLike | None = None, stacklevel: int = 2) -> None:
     """Issue a :class:`DataWarning` about ``path``, or hand ``(path, message)`` to the collector of
     this thread (see :func:`collect_data_warnings`; the data check uses it, as ``warnings`` is
     not thread-safe)."""
@@ -452,7 +453,7 @@ def data_warning(message: str, path: Optional[PathLike] = None, stacklevel: int 
         warnings.warn(message, DataWarning, stacklevel=stacklevel + 1)
 
 
-def collect_data_warnings() -> ContextManager[list]:
+def collect_data_warnings() -> AbstractContextManager[list]:
     """``with collect_data_warnings() as msgs:`` -- data warnings of this thread go to ``msgs``
     as ``(path or None, message)``."""
     return _warnings.collect()

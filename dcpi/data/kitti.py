@@ -21,8 +21,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal, Optional, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -64,7 +65,7 @@ class KittiCalib:
         self.cam_path = self.dir / "calib_cam_to_cam.txt"
         self.velo_path = self.dir / "calib_velo_to_cam.txt"
         self.cam2cam = read_kitti_calib(self.cam_path)
-        self._velo2cam: Optional[dict] = None
+        self._velo2cam: dict | None = None
 
     def P_rect(self, cam: int) -> np.ndarray:
         """(3,4) rectified projection matrix of camera ``cam`` (0..3)."""
@@ -171,7 +172,7 @@ class _DirCache:
                 self._c[key] = set()
         return self._c[key]
 
-    def find(self, d: Path, frame: int, exts: Sequence[str]) -> Optional[Path]:
+    def find(self, d: Path, frame: int, exts: Sequence[str]) -> Path | None:
         names = self.names(d)
         for ext in exts:
             n = _frame_name(frame, ext)
@@ -180,7 +181,7 @@ class _DirCache:
         return None
 
 
-def _gt_source_for(split_file: Path, gt: str, gt_depths_path: Optional[str]) -> str:
+def _gt_source_for(split_file: Path, gt: str, gt_depths_path: str | None) -> str:
     if gt not in GT_SOURCES:
         raise ValueError(f"gt must be one of {GT_SOURCES}, got {gt!r}")
     if gt != "auto":
@@ -228,12 +229,12 @@ class _KittiData(SequenceDataset):
         num_scales: int = 4,
         img_ext: str = "auto",
         gt: str = "auto",
-        gt_depths_path: Optional[str] = None,
-        augment: Optional[bool] = None,
+        gt_depths_path: str | None = None,
+        augment: bool | None = None,
         flip_p: float = 0.5,
         jitter_p: float = 0.5,
         allow_missing_neighbors: bool = False,
-        pseudo_depth: Optional[str] = None,
+        pseudo_depth: str | None = None,
     ):
         super().__init__(split, height, width, frame_ids, stride, num_scales, augment, flip_p, jitter_p)
         self.root = check_dir(data_root, "KITTI raw root (data_root)")
@@ -447,7 +448,7 @@ def export_gt_depths(
     return out
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m dcpi.data.kitti", description="KITTI raw utilities")
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("export-gt", help="export gt_depths.npz for the eigen / eigen_benchmark test split")

@@ -6,8 +6,6 @@ loaders, whose test / predict batches go through :class:`GTSizeCollate`.
 """
 from __future__ import annotations
 
-from typing import Optional
-
 import lightning as L
 import torch
 from lightning.pytorch.utilities import rank_zero_warn
@@ -31,7 +29,7 @@ class GTSizeCollate:
             shapes = [tuple(s[key].shape[-2:]) for s in samples if key in s]
             if len(set(shapes)) > 1:
                 describe = getattr(self.ds, "describe", lambda i: f"sample {i}")
-                rows = [f"{describe(int(s['index']))}: {h}x{w}" for s, (h, w) in zip(samples, shapes)]
+                rows = [f"{describe(int(s['index']))}: {h}x{w}" for s, (h, w) in zip(samples, shapes, strict=True)]
                 raise DatasetError(
                     f"{key} maps of different sizes in one test batch (HxW):\n  " + "\n  ".join(rows)
                     + "\nuse test_batch_size: 1 (the default) for test sets whose GT sizes differ",
@@ -51,28 +49,28 @@ class _DataModuleBase(L.LightningDataModule):
     False, nothing ``val/...`` is ever logged, and ``val_has_depth_gt`` is False).
     """
 
-    eval_protocol: Optional[str] = None
+    eval_protocol: str | None = None
     val_has_depth_gt: bool = False
-    has_val_set: Optional[bool] = None
+    has_val_set: bool | None = None
 
-    train_set: Optional[Dataset]
-    val_set: Optional[Dataset]
-    test_set: Optional[Dataset]
+    train_set: Dataset | None
+    val_set: Dataset | None
+    test_set: Dataset | None
 
     def __init__(
         self,
         batch_size: int,
-        val_batch_size: Optional[int],
+        val_batch_size: int | None,
         test_batch_size: int,
         num_workers: int,
-        seed: Optional[int],
+        seed: int | None,
         pin_memory: bool,
         check: bool = False,
     ):
         super().__init__()
         self.check = bool(check)
         self._checked: set = set()
-        self._val_off_reason: Optional[str] = None
+        self._val_off_reason: str | None = None
         self.batch_size = int(batch_size)
         self.val_batch_size = int(val_batch_size) if val_batch_size is not None else self.batch_size
         self.test_batch_size = int(test_batch_size)
@@ -80,8 +78,8 @@ class _DataModuleBase(L.LightningDataModule):
         self.seed = seed
         self.pin_memory = bool(pin_memory)
         self.train_set = self.val_set = self.test_set = None
-        self._train_seed: Optional[int] = None  # the seed of the last training loader built
-        self._resumed_seed: Optional[int] = None  # the seed restored from a checkpoint
+        self._train_seed: int | None = None  # the seed of the last training loader built
+        self._resumed_seed: int | None = None  # the seed restored from a checkpoint
 
     def state_dict(self) -> dict:
         """Stored in checkpoints by Lightning: the training loader's seed."""
@@ -92,10 +90,10 @@ class _DataModuleBase(L.LightningDataModule):
             self._resumed_seed = int(state_dict["train_seed"])
 
     # subclasses build the datasets
-    def _make(self, split: str) -> Optional[Dataset]:  # pragma: no cover - abstract
+    def _make(self, split: str) -> Dataset | None:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def setup(self, stage: Optional[str] = None) -> None:
+    def setup(self, stage: str | None = None) -> None:
         if self.check:
             self._run_check(stage)
         if stage in (None, "fit"):
@@ -116,7 +114,7 @@ class _DataModuleBase(L.LightningDataModule):
             if self.test_set is None:
                 self.test_set = self._make("test")
 
-    def _run_check(self, stage: Optional[str]) -> None:
+    def _run_check(self, stage: str | None) -> None:
         """``check=True``: read every file of the stage first, raise all problems at once."""
         from .check import check_data, raise_problems
 

@@ -18,8 +18,8 @@ point) and must not be used for metric geometry.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -33,7 +33,7 @@ __all__ = ["Make3DDataset", "read_make3d_depth", "MAKE3D_GT_SIZE"]
 MAKE3D_GT_SIZE = (55, 305)
 
 
-def read_make3d_depth(path: os.PathLike | str, gt_size: Optional[Sequence[int]] = MAKE3D_GT_SIZE) -> np.ndarray:
+def read_make3d_depth(path: os.PathLike | str, gt_size: Sequence[int] | None = MAKE3D_GT_SIZE) -> np.ndarray:
     """``Position3DGrid[:, :, 3]`` of a Make3D ``.mat`` file as (55,305) float32."""
     from scipy.io import loadmat
 
@@ -74,11 +74,11 @@ class Make3DDataset(SequenceDataset):
     def __init__(
         self,
         data_root: str,
-        split_file: Optional[str] = None,
+        split_file: str | None = None,
         height: int = 192,
         width: int = 640,
         crop: bool = True,
-        gt_size: Optional[Sequence[int]] = MAKE3D_GT_SIZE,
+        gt_size: Sequence[int] | None = MAKE3D_GT_SIZE,
     ):
         super().__init__("test", height, width)
         self.root = Path(data_root)

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import importlib
 import os
-from typing import Any, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any
 
 __all__ = ["data_path_problems", "FOLDER_FIELDS", "FILE_OR_FOLDER_FIELDS"]
 
@@ -24,7 +25,7 @@ FOLDER_FIELDS = ("data_root", "split_dir", "test_split_dir")
 FILE_OR_FOLDER_FIELDS = ("train_split", "val_split", "test_split", "split_file", "gt_depths_path")
 
 
-def _data_module_class(class_path: str) -> Optional[type]:
+def _data_module_class(class_path: str) -> type | None:
     mod, _, name = class_path.rpartition(".")
     try:
         cls = getattr(importlib.import_module(mod), name)
@@ -33,7 +34,7 @@ def _data_module_class(class_path: str) -> Optional[type]:
     return cls if isinstance(cls, type) else None
 
 
-def data_path_problems(data_cfg: Optional[Mapping[str, Any]], key: str = "data") -> list[str]:
+def data_path_problems(data_cfg: Mapping[str, Any] | None, key: str = "data") -> list[str]:
     """One sentence per path of ``data_cfg`` (``{"class_path": ..., "init_args": {...}}``) that a
     run could not read: missing, or a file where a folder is wanted (and the reverse)."""
     if not data_cfg or not hasattr(data_cfg, "get"):

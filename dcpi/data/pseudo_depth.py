@@ -27,7 +27,6 @@ import json
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -107,7 +106,7 @@ def write_pseudo_depth(root: str | Path, seed: int = 0, model: PseudoDepthModel 
     return written
 
 
-def affine_fit_residual(pseudo: np.ndarray, depth: np.ndarray, mask: Optional[np.ndarray] = None) -> float:
+def affine_fit_residual(pseudo: np.ndarray, depth: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Median relative depth error left after the best least-squares affine map of the pseudo
     inverse depth onto the GT inverse depth (what an affine-invariant evaluation would see)."""
     m = np.ones_like(depth, dtype=bool) if mask is None else mask

@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import os
 import random
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -40,7 +39,7 @@ def worker_init_fn(worker_id: int) -> None:
     random.seed(seed)
 
 
-def _train_seed(seed: Optional[int]) -> int:
+def _train_seed(seed: int | None) -> int:
     if seed is not None:
         return int(seed)
     return int(os.environ.get("PL_GLOBAL_SEED", 0))
@@ -68,8 +67,8 @@ class EpochSampler(DistributedSampler):
     being iterated, so a checkpoint written at the end of an epoch skips nothing in the next.
     ``len()`` stays the full epoch: Lightning reads it before it restores the loader state."""
 
-    def __init__(self, dataset: Dataset, seed: int, num_replicas: Optional[int] = None,
-                 rank: Optional[int] = None) -> None:
+    def __init__(self, dataset: Dataset, seed: int, num_replicas: int | None = None,
+                 rank: int | None = None) -> None:
         import torch.distributed as dist
 
         on = dist.is_available() and dist.is_initialized()
@@ -78,7 +77,7 @@ class EpochSampler(DistributedSampler):
         if rank is None:
             rank = dist.get_rank() if on else 0
         super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=int(seed))
-        self._resume: Optional[tuple[int, int]] = None
+        self._resume: tuple[int, int] | None = None
 
     def _order(self) -> list[int]:
         # torch's DistributedSampler seeds its shuffle with seed + epoch; this mixes the two
@@ -134,11 +133,11 @@ class ResumableLoader(DataLoader):
     rebuilds it with a sampler of its own (``overfit_batches``) it is a plain loader that keeps
     no position."""
 
-    def __init__(self, dataset: KeyedAugment, *args, sampler: Optional[Sampler] = None, **kwargs) -> None:
+    def __init__(self, dataset: KeyedAugment, *args, sampler: Sampler | None = None, **kwargs) -> None:
         if not isinstance(dataset, KeyedAugment):
             raise TypeError(f"ResumableLoader needs a KeyedAugment dataset, got {type(dataset).__name__}")
         super().__init__(dataset, *args, sampler=sampler, **kwargs)
-        self._epoch: Optional[int] = None  # the epoch whose batches _handed_out counts
+        self._epoch: int | None = None  # the epoch whose batches _handed_out counts
         self._handed_out = 0
         self._saved_layout = (self.batch_size, getattr(sampler, "num_replicas", 1))
 

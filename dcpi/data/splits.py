@@ -32,10 +32,11 @@ line as written):
 """
 from __future__ import annotations
 
+import itertools
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence, Union
 
 from .io import DatasetError, data_warning, listing, read_text_file
 
@@ -51,9 +52,9 @@ class SplitLine:
     """One split-file line. ``frame``/``side`` are None when the file has fewer columns."""
 
     folder: str
-    frame: Optional[int] = None
-    side: Optional[str] = None
-    frame_str: Optional[str] = None
+    frame: int | None = None
+    side: str | None = None
+    frame_str: str | None = None
     lineno: int = 0
 
     @property
@@ -62,7 +63,7 @@ class SplitLine:
         return SIDE_TO_CAM[self.side] if self.side is not None else 2
 
 
-def read_split_file(path: Union[str, os.PathLike], columns: Optional[int] = None) -> list[SplitLine]:
+def read_split_file(path: str | os.PathLike, columns: int | None = None) -> list[SplitLine]:
     """Parse a split file into :class:`SplitLine` records (in file order).
 
     Args:
@@ -75,7 +76,7 @@ def read_split_file(path: Union[str, os.PathLike], columns: Optional[int] = None
     p = Path(path)
     text = read_text_file(p, "split")
     out: list[SplitLine] = []
-    ncols_seen: Optional[int] = None
+    ncols_seen: int | None = None
     for lineno, raw in enumerate(text.splitlines(), 1):
         toks = raw.split()
         if not toks:
@@ -107,7 +108,7 @@ def read_split_file(path: Union[str, os.PathLike], columns: Optional[int] = None
     return out
 
 
-def read_scene_list_lines(path: Union[str, os.PathLike]) -> list[SplitLine]:
+def read_scene_list_lines(path: str | os.PathLike) -> list[SplitLine]:
     """SC-Depth ``train.txt`` / ``val.txt`` as :class:`SplitLine` records (``folder`` and
     ``lineno``; blank lines skipped), for messages that name the line."""
     p = Path(path)
@@ -118,7 +119,7 @@ def read_scene_list_lines(path: Union[str, os.PathLike]) -> list[SplitLine]:
     return scenes
 
 
-def read_scene_list(path: Union[str, os.PathLike]) -> list[str]:
+def read_scene_list(path: str | os.PathLike) -> list[str]:
     """SC-Depth ``train.txt`` / ``val.txt``: one scene folder name per line (blank lines skipped)."""
     return [ln.folder for ln in read_scene_list_lines(path)]
 
@@ -127,7 +128,7 @@ def _line_text(ln: SplitLine) -> str:
     return " ".join(t for t in (ln.folder, ln.frame_str, ln.side) if t is not None)
 
 
-def drop_duplicate_lines(lines: Sequence[SplitLine], path: Union[str, os.PathLike], what: str = "split file",
+def drop_duplicate_lines(lines: Sequence[SplitLine], path: str | os.PathLike, what: str = "split file",
                          ignore_side: bool = False) -> list[SplitLine]:
     """``lines`` without the lines that repeat an earlier one (see the module docstring), with a
     :class:`~dcpi.data.io.DataWarning` naming ``path`` and both line numbers of each duplicate.
@@ -154,7 +155,7 @@ def drop_duplicate_lines(lines: Sequence[SplitLine], path: Union[str, os.PathLik
     return out
 
 
-def entry_outside(base: Union[str, os.PathLike], entry: str) -> Optional[str]:
+def entry_outside(base: str | os.PathLike, entry: str) -> str | None:
     """Why the split-file / scene-list ``entry`` (a folder relative to ``base``) does not name a
     folder inside ``base``, or None when it does. Lexical (``os.path.normpath``): symbolic links
     are not followed, so a scene folder that links elsewhere is inside."""
@@ -169,7 +170,7 @@ def entry_outside(base: Union[str, os.PathLike], entry: str) -> Optional[str]:
     return None
 
 
-def numbering_problems(names: Sequence[str], where: Path) -> tuple[Optional[list[int]], list[str]]:
+def numbering_problems(names: Sequence[str], where: Path) -> tuple[list[int] | None, list[str]]:
     """The frame numbers of a scene's sorted image names and what is wrong with them.
 
     Returns ``(numbers, problems)``. ``numbers`` is None when the stems are not all integers or
@@ -191,7 +192,7 @@ def numbering_problems(names: Sequence[str], where: Path) -> tuple[Optional[list
         problems.append(f"frame names in {where} do not sort in numeric order ({names[k - 1]} sorts before "
                         f"{names[k]}): zero-pad the file names")
         return None, problems
-    diffs = [b - a for a, b in zip(nums, nums[1:])]
+    diffs = [b - a for a, b in itertools.pairwise(nums)]
     for k, d in enumerate(diffs):
         if d == 0:
             problems.append(f"two frames with number {nums[k]} in {where}: {names[k]} and {names[k + 1]}")

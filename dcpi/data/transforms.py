@@ -18,8 +18,8 @@
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import cv2
 import numpy as np
@@ -127,12 +127,12 @@ class JitterParams:
     order: tuple[int, ...] = (0, 1, 2, 3)
 
 
-def sample_jitter(generator: Optional[torch.Generator] = None) -> JitterParams:
+def sample_jitter(generator: torch.Generator | None = None) -> JitterParams:
     """Draw jitter parameters uniformly in :data:`JITTER_RANGES` with a random order."""
     r = torch.rand(4, generator=generator).tolist()
     order = tuple(torch.randperm(4, generator=generator).tolist())
     vals = []
-    for u, key in zip(r, ("brightness", "contrast", "saturation", "hue")):
+    for u, key in zip(r, ("brightness", "contrast", "saturation", "hue"), strict=True):
         lo, hi = JITTER_RANGES[key]
         vals.append(lo + (hi - lo) * u)
     return JitterParams(*vals, order=order)
@@ -178,10 +178,10 @@ def adjust_hue(images: Tensor, hue: float) -> Tensor:
 @dataclass(frozen=True)
 class AugParams:
     flip: bool
-    jitter: Optional[JitterParams]
+    jitter: JitterParams | None
 
 
-def sample_aug(flip_p: float, jitter_p: float, generator: Optional[torch.Generator] = None) -> AugParams:
+def sample_aug(flip_p: float, jitter_p: float, generator: torch.Generator | None = None) -> AugParams:
     """Per-sample augmentation draw: flip with prob ``flip_p``, jitter with prob ``jitter_p``."""
     u = torch.rand(2, generator=generator).tolist()
     flip = u[0] < flip_p

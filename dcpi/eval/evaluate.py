@@ -25,8 +25,9 @@ that a table shows by itself whether the model learned.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any
 
 import cv2
 import numpy as np
@@ -35,7 +36,7 @@ from .gt import is_point_list, points_to_depth_map
 from .metrics import METRIC_NAMES, compute_depth_metrics, to_numpy
 from .protocols import EvalProtocol, crop_box, crop_mask, get_protocol
 
-REGIONS: Tuple[str, ...] = ("all", "static", "dynamic")
+REGIONS: tuple[str, ...] = ("all", "static", "dynamic")
 PRED_KINDS = ("disp", "depth")
 REGION_SCALINGS = ("shared", "per_region")
 
@@ -44,14 +45,14 @@ REGION_SCALINGS = ("shared", "per_region")
 class SampleResult:
     """Scores of one image."""
 
-    index: Optional[int]
-    metrics: Dict[str, Dict[str, float]] = field(default_factory=dict)  # region -> metric -> value
-    num_pixels: Dict[str, int] = field(default_factory=dict)
-    ratio: Optional[float] = None  # median-scaling ratio (region "all"), None without median scaling
+    index: int | None
+    metrics: dict[str, dict[str, float]] = field(default_factory=dict)  # region -> metric -> value
+    num_pixels: dict[str, int] = field(default_factory=dict)
+    ratio: float | None = None  # median-scaling ratio (region "all"), None without median scaling
     skipped: bool = False
     has_dynamic_mask: bool = False
-    maps: Optional[Dict[str, np.ndarray]] = None  # for visualisation: pred_depth, gt, valid
-    constant: Dict[str, Dict[str, float]] = field(default_factory=dict)  # a constant prediction's metrics
+    maps: dict[str, np.ndarray] | None = None  # for visualisation: pred_depth, gt, valid
+    constant: dict[str, dict[str, float]] = field(default_factory=dict)  # a constant prediction's metrics
 
 
 def _as_2d(x: Any, name: str, dtype=np.float64) -> np.ndarray:
@@ -63,7 +64,7 @@ def _as_2d(x: Any, name: str, dtype=np.float64) -> np.ndarray:
     return arr
 
 
-def resize_prediction(pred: np.ndarray, out_hw: Tuple[int, int], protocol: EvalProtocol, kind: str) -> np.ndarray:
+def resize_prediction(pred: np.ndarray, out_hw: tuple[int, int], protocol: EvalProtocol, kind: str) -> np.ndarray:
     """Prediction (disparity or depth, any size) -> depth at ``out_hw`` (float64).
 
     Interpolates in ``protocol.resize_space`` (default disparity, like Monodepth2:
@@ -85,7 +86,7 @@ def resize_prediction(pred: np.ndarray, out_hw: Tuple[int, int], protocol: EvalP
         return 1.0 / src if protocol.resize_space == "disp" else src
 
 
-def check_prediction_values(pred: np.ndarray, kind: str, index: Optional[int] = None) -> None:
+def check_prediction_values(pred: np.ndarray, kind: str, index: int | None = None) -> None:
     """A disparity / depth map must hold no NaN and no negative value (median scaling would
     flip the sign of an all-negative map and score it like a positive one)."""
     nan = int(np.count_nonzero(np.isnan(pred)))
@@ -99,8 +100,8 @@ def check_prediction_values(pred: np.ndarray, kind: str, index: Optional[int] = 
         )
 
 
-def check_prediction_shape(pred_hw: Tuple[int, int], gt_hw: Tuple[int, int], protocol: EvalProtocol,
-                           index: Optional[int] = None) -> None:
+def check_prediction_shape(pred_hw: tuple[int, int], gt_hw: tuple[int, int], protocol: EvalProtocol,
+                           index: int | None = None) -> None:
     """The prediction is resized onto the GT (or onto its crop when the prediction covers the
     crop): a transposed prediction, or one whose aspect ratio differs from the GT's by more than
     ``protocol.pred_aspect_tol``, is an error naming the sample."""
@@ -130,13 +131,13 @@ def _maybe_rasterise(gt: np.ndarray, protocol: EvalProtocol) -> np.ndarray:
 def evaluate_sample(
     pred: Any,
     gt: Any,
-    protocol: "str | EvalProtocol" = "kitti_eigen",
+    protocol: str | EvalProtocol = "kitti_eigen",
     kind: str = "disp",
     eval_mask: Any = None,
     dynamic_mask: Any = None,
     region_scaling: str = "shared",
     keep_maps: bool = False,
-    index: Optional[int] = None,
+    index: int | None = None,
     min_valid_pixels: int = 1,
 ) -> SampleResult:
     """Score one prediction against one GT map.
@@ -238,7 +239,7 @@ def aggregate(
     protocol: EvalProtocol,
     pred_kind: str = "disp",
     region_scaling: str = "shared",
-) -> Dict[str, Any]:
+) -> dict[str, Any]:
     """Average per-image results into the results dict used by :mod:`dcpi.eval.report`."""
     evaluated = [r for r in records if not r.skipped]
     if not evaluated:
@@ -256,7 +257,7 @@ def aggregate(
         rows = [r.constant[region] for r in evaluated if region in r.constant]
         if rows and len(rows) == counts[region]:
             constant[region] = {k: float(np.mean([row[k] for row in rows])) for k in METRIC_NAMES}
-    scaling: Dict[str, Any] = {"mode": protocol.scaling}
+    scaling: dict[str, Any] = {"mode": protocol.scaling}
     if protocol.scaling == "median":
         ratios = np.array([r.ratio for r in evaluated], dtype=np.float64)
         med = float(np.median(ratios))
@@ -279,7 +280,7 @@ def aggregate(
     return out
 
 
-def validation_evaluator(min_depth: float, max_depth: float) -> "DepthEvaluator":
+def validation_evaluator(min_depth: float, max_depth: float) -> DepthEvaluator:
     """The evaluator of validation batches: depth predictions at the GT's resolution, median
     scaling per image, GT valid in ``(min_depth, max_depth)`` (the model's depth range) and in the
     batch's ``eval_mask``, no crop, no clamp; images with fewer than 10 valid pixels are skipped
@@ -335,7 +336,7 @@ class DepthEvaluator:
 
     def __init__(
         self,
-        protocol: "str | EvalProtocol" = "kitti_eigen",
+        protocol: str | EvalProtocol = "kitti_eigen",
         pred_kind: str = "disp",
         num_vis: int = 0,
         region_scaling: str = "shared",
@@ -356,8 +357,8 @@ class DepthEvaluator:
         self.reset()
 
     def reset(self) -> None:
-        self.records: List[SampleResult] = []
-        self.vis_samples: List[Dict[str, Any]] = []
+        self.records: list[SampleResult] = []
+        self.vis_samples: list[dict[str, Any]] = []
 
     def __len__(self) -> int:
         return len(self.records)
@@ -369,7 +370,7 @@ class DepthEvaluator:
         eval_mask: Any = None,
         dynamic_mask: Any = None,
         image: Any = None,
-        index: Optional[int] = None,
+        index: int | None = None,
     ) -> SampleResult:
         """Score one sample (pred (h,w) or (1,h,w); depth_gt (Hg,Wg) or (1,Hg,Wg))."""
         keep = len(self.vis_samples) < self.num_vis
@@ -381,7 +382,7 @@ class DepthEvaluator:
         )
         if res.skipped and self.warn_skipped:
             warnings.warn(f"sample {index}: no valid GT pixel under protocol {self.protocol.name!r} "
-                          f"({_gt_range(depth_gt, self.protocol)}); skipped")
+                          f"({_gt_range(depth_gt, self.protocol)}); skipped", stacklevel=2)
         if keep and res.maps is not None:
             vis = dict(res.maps, index=index)
             if image is not None:
@@ -393,7 +394,7 @@ class DepthEvaluator:
         self.records.append(res)
         return res
 
-    def update(self, pred: Any, batch: Mapping[str, Any]) -> List[SampleResult]:
+    def update(self, pred: Any, batch: Mapping[str, Any]) -> list[SampleResult]:
         """Score a batch: ``pred`` (B,1,h,w) or (B,h,w); ``batch`` follows docs/batch.md.
 
         ``batch["depth_gt"]`` may be a (B,1,Hg,Wg) tensor or a list of per-sample maps of
@@ -426,16 +427,16 @@ class DepthEvaluator:
     def dedupe(self) -> None:
         """One record per dataset index, in index order (a DistributedSampler pads the last shard
         with repeated samples; every dcpi dataset puts ``index`` in its test samples)."""
-        unique: Dict[int, SampleResult] = {}
+        unique: dict[int, SampleResult] = {}
         for r in self.records:
             unique.setdefault(r.index, r)
         self.records = [unique[i] for i in sorted(unique)]
 
-    def compute(self) -> Dict[str, Any]:
+    def compute(self) -> dict[str, Any]:
         """Results dict (see :func:`aggregate`)."""
         return aggregate(self.records, self.protocol, self.pred_kind, self.region_scaling)
 
-    def write(self, out_dir: str, results: Optional[Dict[str, Any]] = None) -> Dict[str, str]:
+    def write(self, out_dir: str, results: dict[str, Any] | None = None) -> dict[str, str]:
         """:func:`~dcpi.eval.report.write_reports` plus the qualitative grid (if ``num_vis``)."""
         from .report import write_reports
 

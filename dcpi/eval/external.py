@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import os
 import warnings
-from typing import Any, Dict, Iterable, List, Mapping, Optional
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +45,7 @@ def load_predictions(pred: Any) -> np.ndarray:
     return arr.astype(np.float32, copy=False)
 
 
-def _gt_entry(item: Any, i: int, source: str, protocol: EvalProtocol) -> Dict[str, Any]:
+def _gt_entry(item: Any, i: int, source: str, protocol: EvalProtocol) -> dict[str, Any]:
     if isinstance(item, Mapping):
         if "depth_gt" not in item:
             raise EvalInputError(f"GT item {i} from {source} has no 'depth_gt' key (keys: {sorted(item)})")
@@ -82,7 +83,7 @@ def _gt_entry(item: Any, i: int, source: str, protocol: EvalProtocol) -> Dict[st
     return sample
 
 
-def load_gt_source(gt_source: Any, protocol: "str | EvalProtocol") -> List[Dict[str, Any]]:
+def load_gt_source(gt_source: Any, protocol: str | EvalProtocol) -> list[dict[str, Any]]:
     """GT samples (dicts with ``depth_gt`` and optional masks) from
 
     * a ``.npz`` path in the layout ``export-gt`` writes, or with key ``'data'`` (Monodepth2's
@@ -119,13 +120,13 @@ def load_gt_source(gt_source: Any, protocol: "str | EvalProtocol") -> List[Dict[
 def evaluate_saved_predictions(
     pred_path: Any,
     gt_source: Any,
-    protocol: "str | EvalProtocol" = "kitti_eigen",
+    protocol: str | EvalProtocol = "kitti_eigen",
     kind: str = "disp",
     region_scaling: str = "shared",
-    out_dir: Optional[str] = None,
+    out_dir: str | None = None,
     num_vis: int = 0,
     **protocol_overrides,
-) -> Dict[str, Any]:
+) -> dict[str, Any]:
     """Score a saved prediction array against GT under a protocol; returns the results dict.
 
     Args:
@@ -145,7 +146,7 @@ def evaluate_saved_predictions(
     if len(preds) != len(gts):
         raise EvalInputError(f"{pred_name} holds {len(preds)} predictions but {gt_name} holds {len(gts)} GT maps")
     ev = DepthEvaluator(proto, pred_kind=kind, num_vis=num_vis, region_scaling=region_scaling)
-    for i, (p, s) in enumerate(zip(preds, gts)):
+    for i, (p, s) in enumerate(zip(preds, gts, strict=True)):
         gt = s["depth_gt"]
         gt_hw = proto.gt_resolution if proto.gt_resolution is not None and is_point_list(gt, proto.gt_resolution) else gt.shape
         try:

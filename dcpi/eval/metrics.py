@@ -25,7 +25,7 @@ Arithmetic is done in float64 (Monodepth2 computes in float32; differences are ~
 from __future__ import annotations
 
 import math
-from typing import Any, Dict
+from typing import Any
 
 import numpy as np
 
@@ -67,7 +67,7 @@ def to_numpy(x: Any, dtype=np.float64) -> np.ndarray:
     return arr.astype(dtype, copy=False) if dtype is not None else arr
 
 
-def compute_depth_metrics(gt: Any, pred: Any) -> Dict[str, float]:
+def compute_depth_metrics(gt: Any, pred: Any) -> dict[str, float]:
     """Metrics between GT and predicted depth of the valid pixels of one image.
 
     Args:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple
 
 import numpy as np
 
@@ -32,10 +31,10 @@ from dcpi.data.crops import GARG_CROP_FRACTIONS, garg_crop_box, make3d_crop_box 
 
 from .metrics import METRIC_NAMES
 
-DEFAULT_METRICS: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+DEFAULT_METRICS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 #: Make3D columns as printed in Monodepth2 / Lite-Mono / DCPI Table VII (the 4th column, labelled
 #: "log10" or "RMSE log" there, is the RMS of log10 differences; see dcpi.eval.metrics).
-MAKE3D_METRICS: Tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log10")
+MAKE3D_METRICS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log10")
 
 CROPS = (None, "garg", "make3d_center")
 SCALINGS = ("median", "none", "fixed")
@@ -74,18 +73,18 @@ class EvalProtocol:
     name: str
     min_depth: float = 1e-3
     max_depth: float = 80.0
-    crop: Optional[str] = None
-    pred_cap: Optional[float] = None
+    crop: str | None = None
+    pred_cap: float | None = None
     scaling: str = "median"
     fixed_scale: float = 1.0
-    metrics: Tuple[str, ...] = DEFAULT_METRICS
-    gt_resolution: Optional[Tuple[int, int]] = None
+    metrics: tuple[str, ...] = DEFAULT_METRICS
+    gt_resolution: tuple[int, int] | None = None
     clamp_pred: bool = True
     resize_space: str = "disp"
     resize_interp: str = "bilinear"
     pred_covers_crop: bool = False
-    crop_image_hw: Optional[Tuple[int, int]] = None
-    pred_aspect_tol: Optional[float] = 0.15
+    crop_image_hw: tuple[int, int] | None = None
+    pred_aspect_tol: float | None = 0.15
     description: str = ""
 
     def __post_init__(self):
@@ -118,7 +117,7 @@ class EvalProtocol:
                     raise ValueError(f"{key} must be (H, W) with positive entries, got {val}")
                 object.__setattr__(self, key, val)
 
-    def replace(self, **changes) -> "EvalProtocol":
+    def replace(self, **changes) -> EvalProtocol:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
@@ -134,7 +133,7 @@ class EvalProtocol:
 # --------------------------------------------------------------------------------------------
 # Crops
 # --------------------------------------------------------------------------------------------
-def crop_box(protocol: EvalProtocol, height: int, width: int) -> Optional[Tuple[int, int, int, int]]:
+def crop_box(protocol: EvalProtocol, height: int, width: int) -> tuple[int, int, int, int] | None:
     """The protocol's crop on a ``height x width`` GT map, or ``None`` for no crop."""
     if protocol.crop is None:
         return None
@@ -158,7 +157,7 @@ def crop_mask(protocol: EvalProtocol, height: int, width: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Registry
 # --------------------------------------------------------------------------------------------
-_REGISTRY: Dict[str, EvalProtocol] = {}
+_REGISTRY: dict[str, EvalProtocol] = {}
 
 
 def register_protocol(protocol: EvalProtocol, overwrite: bool = False) -> EvalProtocol:
@@ -168,11 +167,11 @@ def register_protocol(protocol: EvalProtocol, overwrite: bool = False) -> EvalPr
     return protocol
 
 
-def list_protocols() -> Tuple[str, ...]:
+def list_protocols() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))
 
 
-def get_protocol(name: "str | EvalProtocol", **overrides) -> EvalProtocol:
+def get_protocol(name: str | EvalProtocol, **overrides) -> EvalProtocol:
     """Registered protocol by name (an :class:`EvalProtocol` passes through), with overrides.
 
     >>> get_protocol("kitti_eigen", scaling="none").scaling

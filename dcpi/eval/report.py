@@ -6,7 +6,8 @@ import csv
 import json
 import math
 import os
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -17,16 +18,16 @@ REGION_ORDER = ("all", "static", "dynamic")
 REGION_LABELS = {"all": "full image", "static": "static", "dynamic": "dynamic"}
 
 
-def _regions(results: Dict[str, Any]) -> List[str]:
+def _regions(results: dict[str, Any]) -> list[str]:
     regs = results.get("regions", {})
     return [r for r in REGION_ORDER if r in regs] + [r for r in regs if r not in REGION_ORDER]
 
 
-def _metrics(results: Dict[str, Any], metrics: Optional[Sequence[str]]) -> List[str]:
+def _metrics(results: dict[str, Any], metrics: Sequence[str] | None) -> list[str]:
     return list(metrics) if metrics is not None else list(results["metrics"])
 
 
-def format_scaling(results: Dict[str, Any]) -> str:
+def format_scaling(results: dict[str, Any]) -> str:
     """Monodepth2-style scaling line, e.g. ``Scaling ratios | med: 31.742 | std: 0.080``."""
     s = results.get("scaling", {})
     if s.get("mode") == "median":
@@ -37,7 +38,7 @@ def format_scaling(results: Dict[str, Any]) -> str:
 
 
 def format_table(
-    results: Dict[str, Any], metrics: Optional[Sequence[str]] = None, fmt: str = "markdown", digits: int = 3
+    results: dict[str, Any], metrics: Sequence[str] | None = None, fmt: str = "markdown", digits: int = 3
 ) -> str:
     """Table with one row per region, columns in the paper's order.
 
@@ -58,14 +59,16 @@ def format_table(
                     + [f"{vals[m]:.{digits}f}" for m in names])
     widths = [max(len(header[i]), *(len(r[i]) for r in rows)) if rows else len(header[i]) for i in range(len(header))]
     if fmt == "markdown":
-        line = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths)) + " |"
+        def line(cells):
+            return "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths, strict=True)) + " |"
         sep = "|" + "|".join("-" * (w + 1) + ":" for w in widths) + "|"
         return "\n".join([line(header), sep] + [line(r) for r in rows])
-    line = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))
+    def line(cells):
+        return "  ".join(c.rjust(w) for c, w in zip(cells, widths, strict=True))
     return "\n".join([line(header), "-" * len(line(header))] + [line(r) for r in rows])
 
 
-def format_report(results: Dict[str, Any], fmt: str = "markdown") -> str:
+def format_report(results: dict[str, Any], fmt: str = "markdown") -> str:
     """Protocol name, scaling line and table."""
     n = results.get("num_images", {}).get("all", "?")
     head = f"Protocol {results['protocol']} ({n} images, predictions as {results.get('pred_kind', '?')})"
@@ -78,7 +81,7 @@ def format_report(results: Dict[str, Any], fmt: str = "markdown") -> str:
     return "\n".join(parts)
 
 
-def format_constant_reference(results: Dict[str, Any], digits: int = 3) -> str:
+def format_constant_reference(results: dict[str, Any], digits: int = 3) -> str:
     """One line with a constant depth's Abs Rel and δ1 on the same images, e.g. ``A constant depth
     (median-scaled; what a network that learned nothing scores): full image Abs Rel 0.770, δ1
     0.203; ...``; empty when the results have no such reference (no median scaling)."""
@@ -111,11 +114,11 @@ def _json_safe(obj):
 
 
 def write_reports(
-    results: Dict[str, Any],
+    results: dict[str, Any],
     out_dir: str,
-    vis_samples: Optional[Sequence[Dict[str, Any]]] = None,
+    vis_samples: Sequence[dict[str, Any]] | None = None,
     prefix: str = "metrics",
-) -> Dict[str, str]:
+) -> dict[str, str]:
     """Write ``metrics.json``, ``metrics.csv``, ``metrics_latex.txt`` and ``metrics.md`` (and
     ``qualitative.png`` when ``vis_samples`` is given) into ``out_dir``; returns the paths.
 
@@ -155,7 +158,7 @@ def write_reports(
 # --------------------------------------------------------------------------------------------
 # Qualitative grid
 # --------------------------------------------------------------------------------------------
-def colorize(values: np.ndarray, valid: Optional[np.ndarray], vmin: float, vmax: float) -> np.ndarray:
+def colorize(values: np.ndarray, valid: np.ndarray | None, vmin: float, vmax: float) -> np.ndarray:
     """Map ``values`` to magma (BGR uint8); pixels outside ``valid`` are black."""
     v = np.nan_to_num(np.asarray(values, dtype=np.float64), nan=vmin, posinf=vmax, neginf=vmin)
     span = max(vmax - vmin, 1e-12)
@@ -166,7 +169,7 @@ def colorize(values: np.ndarray, valid: Optional[np.ndarray], vmin: float, vmax:
     return out
 
 
-def _dilate_sparse(values: np.ndarray, valid: np.ndarray, scale: float) -> Tuple[np.ndarray, np.ndarray]:
+def _dilate_sparse(values: np.ndarray, valid: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """Grow sparse GT points so they survive downscaling (max filter on ``values``)."""
     if valid.mean() > 0.3:
         return values, valid
@@ -181,9 +184,9 @@ def _label(panel: np.ndarray, text: str) -> None:
 
 
 def save_qualitative_grid(
-    samples: Sequence[Dict[str, Any]],
+    samples: Sequence[dict[str, Any]],
     path: str,
-    max_depth: Optional[float] = None,
+    max_depth: float | None = None,
     panel_width: int = 640,
     max_abs_rel: float = 0.5,
 ) -> str:
@@ -222,7 +225,7 @@ def save_qualitative_grid(
         inv_gt_d, gt_valid = _dilate_sparse(inv_gt, has_gt, scale)
         err_d, err_valid = _dilate_sparse(err, valid, scale)
 
-        def fit(a, interp):
+        def fit(a, interp, width=width, height=height):
             return cv2.resize(a, (width, height), interpolation=interp)
 
         if img is not None:
@@ -234,7 +237,8 @@ def save_qualitative_grid(
         p_gt = fit(colorize(inv_gt_d, gt_valid, vmin, vmax), cv2.INTER_NEAREST)
         p_err = fit(colorize(err_d, err_valid, 0.0, max_abs_rel), cv2.INTER_NEAREST)
         if not rows:
-            for p, t in zip((p_img, p_pred, p_gt, p_err), ("image", "pred depth", "GT", f"abs rel 0-{max_abs_rel:g}")):
+            titles = ("image", "pred depth", "GT", f"abs rel 0-{max_abs_rel:g}")
+            for p, t in zip((p_img, p_pred, p_gt, p_err), titles, strict=True):
                 _label(p, t)
         rows.append(np.concatenate([p_img, p_pred, p_gt, p_err], axis=1))
     if not rows:

@@ -1,7 +1,8 @@
 """Statistics for comparing two models on the same test images."""
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 

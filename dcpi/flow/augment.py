@@ -18,8 +18,8 @@ Randomness comes from torch's global generator (seeded per DataLoader worker by 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import torch
 from torch import Tensor
@@ -110,7 +110,7 @@ def vflip(sample: dict) -> dict:
 def _jitter_params(aug: FlowAugmentation) -> tuple:
     from torchvision.transforms import ColorJitter
 
-    def rng(x: float) -> Optional[list[float]]:
+    def rng(x: float) -> list[float] | None:
         return [max(0.0, 1.0 - x), 1.0 + x] if x > 0 else None
 
     return ColorJitter.get_params(rng(aug.brightness), rng(aug.contrast), rng(aug.saturation),
@@ -142,7 +142,7 @@ def color_jitter(sample: dict, aug: FlowAugmentation) -> dict:
     return out
 
 
-def augment(sample: dict, aug: Optional[FlowAugmentation], crop_size: Optional[Sequence[int]] = None) -> dict:
+def augment(sample: dict, aug: FlowAugmentation | None, crop_size: Sequence[int] | None = None) -> dict:
     """Crop (when ``crop_size`` is given), flips, then colour jitter, as ``aug`` says."""
     if crop_size is not None:
         sample = random_crop(sample, crop_size)

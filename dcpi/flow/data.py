@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -76,8 +77,8 @@ def read_pair(pair: FlowPair) -> dict[str, Any]:
 class FlowPairDataset(Dataset):
     """Pairs read by :func:`read_pair`, cropped and augmented when ``augmentation`` / ``crop`` are set."""
 
-    def __init__(self, pairs: Sequence[FlowPair], augmentation: Optional[FlowAugmentation] = None,
-                 crop: Optional[Sequence[int]] = None) -> None:
+    def __init__(self, pairs: Sequence[FlowPair], augmentation: FlowAugmentation | None = None,
+                 crop: Sequence[int] | None = None) -> None:
         self.pairs, self.augmentation, self.crop = list(pairs), augmentation, crop
 
     def __len__(self) -> int:
@@ -104,7 +105,7 @@ class FlowDataModule(L.LightningDataModule):
     """
 
     def __init__(self, batch_size: int = 4, val_batch_size: int = 1, num_workers: int = 2,
-                 crop: Optional[list[int]] = None,
+                 crop: list[int] | None = None,
                  augmentation: FlowAugmentation = FlowAugmentation(),  # noqa: B008 - copied below
                  pin_memory: bool = False) -> None:
         super().__init__()
@@ -130,7 +131,7 @@ class FlowDataModule(L.LightningDataModule):
     def _pairs(self, split: str) -> list[FlowPair]:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def setup(self, stage: Optional[str] = None) -> None:
+    def setup(self, stage: str | None = None) -> None:
         splits = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), None: ("train", "val", "test")}
         for split in splits.get(stage, ("train", "val", "test")):
             if split in self.datasets:
@@ -178,7 +179,7 @@ class SyntheticFlowDataModule(FlowDataModule):
         **kwargs: :class:`FlowDataModule`'s (batch sizes, workers, crop, augmentation).
     """
 
-    def __init__(self, data_root: str = DEFAULT_FLOW_ROOT, depth_root: Optional[str] = "data_cache/synthetic",
+    def __init__(self, data_root: str = DEFAULT_FLOW_ROOT, depth_root: str | None = "data_cache/synthetic",
                  gen_seed: int = 100, scenes: int = 24, val_scenes: int = 2, frames: int = 20,
                  generate: bool = False, include_sky: bool = False, test_split: str = "depth_val", **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -234,7 +235,7 @@ class SyntheticFlowDataModule(FlowDataModule):
         log.warning("generating the synthetic flow set in %s (%s)", root, ", ".join(f"{k}={v}" for k, v in kw.items()))
         write.generate(root, progress=True, **kw)
 
-    def setup(self, stage: Optional[str] = None) -> None:
+    def setup(self, stage: str | None = None) -> None:
         self.prepare_data()  # no-op when the set exists
         if self.depth_root is not None:
             check_disjoint(Path(self.data_root), Path(self.depth_root))
@@ -259,8 +260,8 @@ class KittiFlowDataModule(FlowDataModule):
         **kwargs: :class:`FlowDataModule`'s.
     """
 
-    def __init__(self, data_root: str, flow: str = "occ", val_ids: Optional[list[int]] = None,
-                 crop: Optional[list[int]] = [288, 960], **kwargs: Any) -> None:  # noqa: B006 - shown by the CLI
+    def __init__(self, data_root: str, flow: str = "occ", val_ids: list[int] | None = None,
+                 crop: list[int] | None = [288, 960], **kwargs: Any) -> None:  # noqa: B006 - shown by the CLI
         super().__init__(crop=crop, **kwargs)
         if flow not in ("occ", "noc"):
             raise ValueError(f"flow must be 'occ' or 'noc', got {flow!r}")
@@ -288,7 +289,7 @@ class SintelFlowDataModule(FlowDataModule):
     """
 
     def __init__(self, data_root: str, pass_name: str = "clean", val_scenes: list[str] = SINTEL_VAL_SCENES,  # noqa: B006
-                 crop: Optional[list[int]] = [368, 768], **kwargs: Any) -> None:  # noqa: B006
+                 crop: list[int] | None = [368, 768], **kwargs: Any) -> None:  # noqa: B006
         super().__init__(crop=crop, **kwargs)
         if pass_name not in ("clean", "final"):
             raise ValueError(f"pass_name must be 'clean' or 'final', got {pass_name!r}")
@@ -316,8 +317,8 @@ class ChairsFlowDataModule(FlowDataModule):
         **kwargs: :class:`FlowDataModule`'s.
     """
 
-    def __init__(self, data_root: str, split_file: Optional[str] = None,
-                 crop: Optional[list[int]] = [368, 496], **kwargs: Any) -> None:  # noqa: B006
+    def __init__(self, data_root: str, split_file: str | None = None,
+                 crop: list[int] | None = [368, 496], **kwargs: Any) -> None:  # noqa: B006
         super().__init__(crop=crop, **kwargs)
         self.data_root, self.split_file = str(data_root), split_file
         self._save()

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional, Union
+from typing import Union
 
 import cv2
 import numpy as np
@@ -80,7 +80,7 @@ def read_flo(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
     return np.where(valid[None], flow, 0.0).astype(np.float32), valid
 
 
-def write_flo(path: PathLike, flow: np.ndarray, valid: Optional[np.ndarray] = None) -> Path:
+def write_flo(path: PathLike, flow: np.ndarray, valid: np.ndarray | None = None) -> Path:
     """Write ``flow`` (2,H,W) as a ``.flo`` file; pixels where ``valid`` is False are written as
     unknown (1e10, Middlebury's marker)."""
     flow = _check_flow(flow, "write_flo").astype(np.float32)
@@ -107,7 +107,7 @@ def read_kitti_flow(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
     return flow.astype(np.float32), valid
 
 
-def write_kitti_flow(path: PathLike, flow: np.ndarray, valid: Optional[np.ndarray] = None) -> Path:
+def write_kitti_flow(path: PathLike, flow: np.ndarray, valid: np.ndarray | None = None) -> Path:
     """Write ``flow`` (2,H,W) as a KITTI Flow 2015 png (``valid`` default: every finite pixel).
     Values are rounded to 1/64 px and clipped to the format's range; invalid pixels are 0, 0, 0."""
     flow = _check_flow(flow, "write_kitti_flow").astype(np.float64)

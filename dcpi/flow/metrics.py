@@ -19,8 +19,8 @@ its region only and is 0 (finite, with its pixel count 0) when the region is emp
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import torch
 from torch import Tensor
@@ -69,7 +69,7 @@ def outliers(epe: Tensor, gt: Tensor) -> Tensor:
     return (epe > OUTLIER_PX) & (epe > OUTLIER_REL * mag)
 
 
-def region_masks(valid: Tensor, dynamic: Optional[Tensor] = None) -> dict[str, Tensor]:
+def region_masks(valid: Tensor, dynamic: Tensor | None = None) -> dict[str, Tensor]:
     """``{"all", "static", "dynamic"}`` masks from the validity and the dynamic mask."""
     valid = valid.bool()
     dyn = torch.zeros_like(valid) if dynamic is None else dynamic.bool()
@@ -82,13 +82,13 @@ def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
     return torch.where(m, x, torch.zeros_like(x)).sum() / m.sum().clamp_min(1)
 
 
-def flow_error_sums(pred: Tensor, gt: Tensor, valid: Tensor, dynamic: Optional[Tensor] = None) -> Tensor:
+def flow_error_sums(pred: Tensor, gt: Tensor, valid: Tensor, dynamic: Tensor | None = None) -> Tensor:
     """(3 regions, 3) float64: per region of :data:`REGIONS` the EPE sum, the outlier count and the
     pixel count."""
     epe = endpoint_error(pred, gt)
     out = outliers(epe, gt)
     rows = []
-    for r, m in region_masks(valid, dynamic).items():
+    for _r, m in region_masks(valid, dynamic).items():
         e = torch.where(m, epe, torch.zeros_like(epe))  # GT of invalid pixels may be anything
         rows.append(torch.stack([e.double().sum(), (out & m).double().sum(), m.double().sum()]))
     return torch.stack(rows)
@@ -104,7 +104,7 @@ def _metrics_from_sums(sums: Tensor) -> dict[str, float]:
     return res
 
 
-def flow_metrics(pred: Tensor, gt: Tensor, valid: Tensor, dynamic: Optional[Tensor] = None) -> dict[str, float]:
+def flow_metrics(pred: Tensor, gt: Tensor, valid: Tensor, dynamic: Tensor | None = None) -> dict[str, float]:
     """``epe_<region>`` (px), ``fl_<region>`` (percent outliers) and ``pixels_<region>`` for the
     batch, pooled over its pixels."""
     return _metrics_from_sums(flow_error_sums(pred, gt, valid, dynamic))
@@ -146,7 +146,7 @@ class FlowMetrics(Metric):
         super().__init__()
         self.add_state("sums", default=torch.zeros(len(REGIONS), 3, dtype=torch.float64), dist_reduce_fx="sum")
 
-    def update(self, pred: Tensor, gt: Tensor, valid: Tensor, dynamic: Optional[Tensor] = None) -> None:
+    def update(self, pred: Tensor, gt: Tensor, valid: Tensor, dynamic: Tensor | None = None) -> None:
         self.sums += flow_error_sums(pred, gt, valid, dynamic).to(self.sums)
 
     def compute(self) -> dict[str, float]:

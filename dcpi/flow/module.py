@@ -19,9 +19,9 @@ weights_only=True)`` needs no argument. :meth:`FlowTraining.save_flow_weights` (
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Mapping, Optional, Union
 
 import lightning as L
 import torch
@@ -57,7 +57,7 @@ class FlowOptimConfig:
     eps: float = 1e-8
     pct_start: float = 0.05
     anneal_strategy: str = "linear"
-    total_steps: Optional[int] = None
+    total_steps: int | None = None
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -90,7 +90,7 @@ class FlowTraining(L.LightningModule):
         loss: FlowLossConfig = FlowLossConfig(),  # noqa: B008 - copied below
         optim: FlowOptimConfig = FlowOptimConfig(),  # noqa: B008
         train_flow_updates: int = 12,
-        eval_flow_updates: Optional[int] = None,
+        eval_flow_updates: int | None = None,
     ) -> None:
         super().__init__()
         if flow_net is None:
@@ -98,7 +98,7 @@ class FlowTraining(L.LightningModule):
                              "(not one of the project's FlowNets) does not record how to build it: pass it, "
                              "FlowTraining.load_from_checkpoint(path, flow_net=net)")
         if isinstance(flow_net, Mapping):
-            spec: Optional[dict] = checkpoint_spec(flow_net)
+            spec: dict | None = checkpoint_spec(flow_net)
             flow_net = build_flow_net(flow_net)
         elif isinstance(flow_net, nn.Module):
             spec = flow_net_spec(flow_net)
@@ -184,7 +184,7 @@ class FlowTraining(L.LightningModule):
         """The flow net's weights in the layout its ``weights_path`` loads (``dcpi.flow.nets.weights_module``)."""
         return {k: v.detach().cpu().clone() for k, v in weights_module(self.flow_net).state_dict().items()}
 
-    def save_flow_weights(self, path: Union[str, "os.PathLike[str]"]) -> Path:
+    def save_flow_weights(self, path: str | os.PathLike[str]) -> Path:
         """Write :meth:`flow_state_dict` with ``torch.save`` (a plain state dict: loads with
         ``weights_only=True``, strictly into ``flow_net.init_args.weights_path``); returns the path."""
         p = Path(path)
@@ -195,8 +195,8 @@ class FlowTraining(L.LightningModule):
         return p
 
 
-def export_flow_weights(checkpoint: Union[str, "os.PathLike[str]"], out: Union[str, "os.PathLike[str]"],
-                        flow_net: Optional[nn.Module] = None) -> Path:
+def export_flow_weights(checkpoint: str | os.PathLike[str], out: str | os.PathLike[str],
+                        flow_net: nn.Module | None = None) -> Path:
     """Write the flow-net weights file of a ``FlowTraining`` checkpoint (read with
     ``weights_only=True``); ``flow_net`` only for a checkpoint that cannot describe its network."""
     kw = {} if flow_net is None else {"flow_net": flow_net}

@@ -21,7 +21,8 @@ from __future__ import annotations
 import importlib
 import inspect
 import logging
-from typing import Any, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any
 
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -68,9 +69,9 @@ class RAFTLevelsFlowNet(FlowNet):
         trust_pickled_weights: as for ``RAFTFlowNet``.
     """
 
-    def __init__(self, variant: str = "raft_small", corr_levels: int = 3, corr_radius: Optional[int] = None,
-                 weights_path: Optional[str] = None, num_flow_updates: int = 24, trainable: bool = False,
-                 freeze_bn: bool = True, strict_load: Optional[bool] = True, trust_pickled_weights: bool = False) -> None:
+    def __init__(self, variant: str = "raft_small", corr_levels: int = 3, corr_radius: int | None = None,
+                 weights_path: str | None = None, num_flow_updates: int = 24, trainable: bool = False,
+                 freeze_bn: bool = True, strict_load: bool | None = True, trust_pickled_weights: bool = False) -> None:
         super().__init__(trainable)
         from torchvision.models import optical_flow as of
         from torchvision.models.optical_flow.raft import CorrBlock
@@ -97,7 +98,7 @@ class RAFTLevelsFlowNet(FlowNet):
                                             trust_pickled_weights=trust_pickled_weights)
         self._apply_trainable()
 
-    def flow_sequence(self, img_t: Tensor, img_s: Tensor, num_flow_updates: Optional[int] = None) -> list[Tensor]:
+    def flow_sequence(self, img_t: Tensor, img_s: Tensor, num_flow_updates: int | None = None) -> list[Tensor]:
         """Every iteration's flow ``F_{t->s}`` (B,2,H,W), first to last (with gradients when they
         are enabled)."""
         h, w = img_t.shape[-2:]
@@ -116,7 +117,7 @@ def _is_torchvision_raft(net: nn.Module) -> bool:
     return isinstance(net, RAFT)
 
 
-def flow_predictions(net: nn.Module, img_t: Tensor, img_s: Tensor, num_flow_updates: Optional[int] = None) -> list[Tensor]:
+def flow_predictions(net: nn.Module, img_t: Tensor, img_s: Tensor, num_flow_updates: int | None = None) -> list[Tensor]:
     """The predictions of ``net`` on images in [0,1], first to last: every RAFT iteration (for
     ``RAFTLevelsFlowNet``, ``RAFTFlowNet`` and a bare torchvision RAFT, ``num_flow_updates`` of them;
     None: the net's own count, 12 for a bare RAFT), else the net's output (a list or tuple of flows is
@@ -146,7 +147,7 @@ def _class_path(cls: type) -> str:
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
-def flow_net_spec(net: nn.Module) -> Optional[dict[str, Any]]:
+def flow_net_spec(net: nn.Module) -> dict[str, Any] | None:
     """``{"class_path", "init_args"}`` that rebuilds ``net``'s architecture without reading or
     downloading weights (a checkpoint's state dict holds them), for the FlowNets of this project;
     None for any other network."""

@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
 
 from dcpi.data.io import DatasetError, check_dir, list_dir, listing
 
@@ -40,8 +40,8 @@ class FlowPair:
     img_t: Path
     img_s: Path
     flow: Path
-    dynamic: Optional[Path] = None
-    invalid: Optional[Path] = None
+    dynamic: Path | None = None
+    invalid: Path | None = None
 
 
 def _need(path: Path, what: str) -> Path:
@@ -103,7 +103,7 @@ def scene_keys(meta: dict) -> dict[tuple, str]:
     return keys
 
 
-def check_flow_purpose(meta: dict, path: Path, depth_meta: Optional[Path] = None) -> None:
+def check_flow_purpose(meta: dict, path: Path, depth_meta: Path | None = None) -> None:
     """Refuse a set whose ``meta.json`` (``path``) does not record ``purpose`` "flow"."""
     if meta.get("purpose", "depth") != "flow":
         also = f" [depth set: {depth_meta}]" if depth_meta is not None else ""
@@ -130,7 +130,7 @@ def check_disjoint(flow_root: Path, depth_root: Path) -> None:
 
 
 # -------------------------------------------------------------------------------------- KITTI
-def kitti_pairs(root: Path, ids: Optional[Sequence[int]] = None, flow: str = "occ") -> list[FlowPair]:
+def kitti_pairs(root: Path, ids: Sequence[int] | None = None, flow: str = "occ") -> list[FlowPair]:
     """KITTI Flow 2015's training pairs (``ids``: which, None: all); ``flow`` "occ" or "noc"."""
     if flow not in ("occ", "noc"):
         raise ValueError(f"KITTI flow must be 'occ' or 'noc', got {flow!r}")
@@ -171,7 +171,7 @@ def sintel_pairs(root: Path, scenes: Sequence[str], pass_name: str = "clean") ->
 
 
 # -------------------------------------------------------------------------------- FlyingChairs
-def chairs_pairs(root: Path, split: str, split_file: Optional[Path] = None) -> list[FlowPair]:
+def chairs_pairs(root: Path, split: str, split_file: Path | None = None) -> list[FlowPair]:
     """FlyingChairs' ``split`` ("train" / "val") pairs, by its split file."""
     root = Path(root)
     data = root / "data" if (root / "data").is_dir() else root
@@ -186,4 +186,4 @@ def chairs_pairs(root: Path, split: str, split_file: Optional[Path] = None) -> l
     want = {"train": "1", "val": "2"}[split]
     return [FlowPair(n[:-9], _need(data / f"{n[:-9]}_img1.ppm", "FlyingChairs image"),
                      _need(data / f"{n[:-9]}_img2.ppm", "FlyingChairs image"), data / n)
-            for n, c in zip(flows, codes) if c == want]
+            for n, c in zip(flows, codes, strict=True) if c == want]

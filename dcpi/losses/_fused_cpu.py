@@ -181,7 +181,7 @@ class _RigidGrid(torch.autograd.Function):
             g_T = gX.new_zeros((gX.shape[0], 4, 4))
             g_T[:, :3, :3] = gX.bmm(P.transpose(1, 2))
             g_T[:, :3, 3:] = gX.sum(2, keepdim=True)
-            g_Ts = [gt if need else None for gt, need in zip(g_T.split(ctx.sizes), ctx.needs_input_grad[4:])]
+            g_Ts = [gt if need else None for gt, need in zip(g_T.split(ctx.sizes), ctx.needs_input_grad[4:], strict=True)]
         return (g_depth if ctx.needs_input_grad[0] else None), None, None, None, *g_Ts
 
 

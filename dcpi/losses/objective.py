@@ -362,7 +362,7 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
 
 def _rows(t: Tensor, stacked: list[int], B: int) -> dict[int, Tensor]:
     """{frame id: its B rows} of a tensor whose batch holds the sources ``stacked``."""
-    return dict(zip(stacked, t.split(B)))
+    return dict(zip(stacked, t.split(B), strict=True))
 
 
 def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps, return_maps=False):

@@ -18,7 +18,7 @@ formulation here stays the reference, the GPU path and the fallback.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -302,7 +302,7 @@ def ssim_dissimilarity(x: Tensor, y: Tensor) -> Tensor:
 
 
 def photometric_error(pred: Tensor, target: Tensor, alpha: float = 0.85,
-                      stats: Optional[TargetStats] = None) -> Tensor:
+                      stats: TargetStats | None = None) -> Tensor:
     """Eq. (2) per pixel: ``alpha (1-SSIM)/2 + (1-alpha) |pred - target|_1`` -> (B,1,H,W).
 
     ``stats``: the target's :func:`target_stats`, when the caller compares several predictions

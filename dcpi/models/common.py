@@ -24,7 +24,6 @@ from __future__ import annotations
 import logging
 import re
 import warnings
-from typing import Optional
 
 import torch
 from torch import Tensor, nn
@@ -96,9 +95,9 @@ class DepthNet(nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
-        self.load_report: Optional[LoadReport] = None
+        self.load_report: LoadReport | None = None
         #: (height, width) stored in a release's encoder.pth (None when not loaded from one)
-        self.release_size: Optional[tuple[int, int]] = None
+        self.release_size: tuple[int, int] | None = None
         self._size_warned: set[tuple[int, int]] = set()
 
     def forward(self, x: Tensor) -> dict[int, Tensor]:
@@ -141,7 +140,7 @@ class DepthNet(nn.Module):
         """Rename the part of a decoder key below the module (e.g. ``ca.fc.0.weight``)."""
         return rest
 
-    def _release_ignored(self, key: str) -> Optional[str]:
+    def _release_ignored(self, key: str) -> str | None:
         """Why the release's ``key`` is not loaded (built but unused there), or None."""
         return None
 
@@ -190,7 +189,7 @@ class DepthNet(nn.Module):
     def _on_release_size(self, height: int, width: int) -> None:
         """Hook: the weights came with a stored input size."""
 
-    def load_weights(self, path: WeightsPath, strict: Optional[bool] = None,
+    def load_weights(self, path: WeightsPath, strict: bool | None = None,
                      trust_pickled_weights: bool = False) -> LoadReport:
         """Load a checkpoint file (whole net, encoder only, or bare backbone), or a release folder
         (``encoder.pth`` + ``depth.pth``) / a list of its files; see :mod:`dcpi.models.weights`

@@ -18,16 +18,16 @@ train/eval); a C++ compiler must be installed for the CPU backend (inductor).
 """
 from __future__ import annotations
 
-from typing import Iterable, Mapping, Optional, Union
+from collections.abc import Iterable, Mapping
 
 from torch import nn
 
 DEFAULT_NAMES = ("depth_net", "pose_net")
 
 
-def compile_networks(model: Union[nn.Module, Mapping[str, nn.Module], Iterable[nn.Module]],
-                     names: Iterable[str] = DEFAULT_NAMES, mode: Optional[str] = None,
-                     dynamic: Optional[bool] = False, backend: str = "inductor", **kwargs) -> list[nn.Module]:
+def compile_networks(model: nn.Module | Mapping[str, nn.Module] | Iterable[nn.Module],
+                     names: Iterable[str] = DEFAULT_NAMES, mode: str | None = None,
+                     dynamic: bool | None = False, backend: str = "inductor", **kwargs) -> list[nn.Module]:
     """Compile networks in place (``nn.Module.compile``) and return the compiled modules.
 
     Args:

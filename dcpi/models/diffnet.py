@@ -47,8 +47,6 @@ Released models
 """
 from __future__ import annotations
 
-from typing import Optional, Union
-
 import timm
 import torch
 from torch import Tensor, nn
@@ -171,8 +169,8 @@ class DIFFNet(DepthNet):
     _RELEASE_NAMES = ("up_x9_0", "up_x9_1", "72", "36", "18", "9",
                       "dispConvScale0", "dispConvScale1", "dispConvScale2", "dispConvScale3")
 
-    def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
-                 strict_load: Optional[bool] = None, fuse_upsample: str = "bilinear",
+    def __init__(self, pretrained: bool = False, weights_path: str | list[str] | None = None,
+                 strict_load: bool | None = None, fuse_upsample: str = "bilinear",
                  trust_pickled_weights: bool = False) -> None:
         super().__init__()
         self.encoder = build_hrnet18(pretrained, fuse_upsample)

@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import logging
 import re
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -102,7 +101,7 @@ def convert_princeton_raft(sd: dict[str, Tensor]) -> Conversion:
     ignored: dict[str, str] = {}
     differ: list[str] = []
     for k, v in sd.items():
-        new: Optional[str] = None
+        new: str | None = None
         for src, dst in _PV_ENCODERS.items():
             if not k.startswith(src):
                 continue
@@ -159,14 +158,14 @@ class FlowNet(nn.Module):
     def __init__(self, trainable: bool = False) -> None:
         super().__init__()
         self._trainable = bool(trainable)
-        self.load_report: Optional[LoadReport] = None
+        self.load_report: LoadReport | None = None
 
     @property
     def trainable(self) -> bool:
         """Whether the network has parameters that may be optimised (BSCA)."""
         return self._trainable and any(True for _ in self.parameters())
 
-    def set_trainable(self, flag: bool) -> "FlowNet":
+    def set_trainable(self, flag: bool) -> FlowNet:
         self._trainable = bool(flag)
         self._apply_trainable()
         return self
@@ -176,7 +175,7 @@ class FlowNet(nn.Module):
             p.requires_grad_(self._trainable)
         self.train(self.training)
 
-    def train(self, mode: bool = True) -> "FlowNet":
+    def train(self, mode: bool = True) -> FlowNet:
         super().train(mode and self._trainable)
         if self.freeze_bn:
             for m in self.modules():
@@ -216,9 +215,9 @@ class RAFTFlowNet(FlowNet):
             (default): such a file is an error naming it.
     """
 
-    def __init__(self, variant: str = "raft_large", weights: Optional[str] = "default",
-                 weights_path: Optional[str] = None, num_flow_updates: int = 24, trainable: bool = False,
-                 freeze_bn: bool = True, strict_load: Optional[bool] = None,
+    def __init__(self, variant: str = "raft_large", weights: str | None = "default",
+                 weights_path: str | None = None, num_flow_updates: int = 24, trainable: bool = False,
+                 freeze_bn: bool = True, strict_load: bool | None = None,
                  trust_pickled_weights: bool = False) -> None:
         super().__init__(trainable)
         from torchvision.models import optical_flow as of
@@ -315,8 +314,8 @@ class DISFlowNet(FlowNet):
             (default): such a file is an error naming it.
     """
 
-    def __init__(self, preset: str = "medium", refine: bool = False, weights_path: Optional[str] = None,
-                 strict_load: Optional[bool] = None, trust_pickled_weights: bool = False) -> None:
+    def __init__(self, preset: str = "medium", refine: bool = False, weights_path: str | None = None,
+                 strict_load: bool | None = None, trust_pickled_weights: bool = False) -> None:
         super().__init__(trainable=refine)
         if preset not in DIS_PRESETS:
             raise ValueError(f"unknown DIS preset {preset!r}; valid: {list(DIS_PRESETS)}")

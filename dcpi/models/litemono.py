@@ -68,7 +68,6 @@ from __future__ import annotations
 import logging
 import math
 import re
-from typing import Optional, Union
 
 import torch
 from timm.layers import DropPath, trunc_normal_
@@ -167,7 +166,7 @@ class CDCBlock(nn.Module):
         self.gamma = nn.Parameter(layer_scale * torch.ones(dim))
         self.drop_path = DropPath(drop_path) if drop_path > 0 else nn.Identity()
 
-    def forward(self, x: Tensor, dilation: Optional[tuple[int, int]] = None) -> Tensor:
+    def forward(self, x: Tensor, dilation: tuple[int, int] | None = None) -> Tensor:
         d = dilation if dilation is not None else (self.dilation, self.dilation)
         y = self.bn1(self.ddwconv(x, d)).permute(0, 2, 3, 1)
         y = self.gamma * self.pwconv2(self.act(self.pwconv1(y)))
@@ -243,7 +242,7 @@ class LGFI(nn.Module):
         self.gamma = nn.Parameter(layer_scale * torch.ones(dim))
         self.drop_path = DropPath(drop_path) if drop_path > 0 else nn.Identity()
 
-    def forward(self, x: Tensor, dilation: Optional[tuple[int, int]] = None) -> Tensor:
+    def forward(self, x: Tensor, dilation: tuple[int, int] | None = None) -> Tensor:
         b, c, h, w = x.shape
         t = x.flatten(2).transpose(1, 2)  # (B, N, C)
         if self.pos_embd is not None:
@@ -414,7 +413,7 @@ class LiteMono(DepthNet):
     num_scales = 3
 
     def __init__(self, variant: str = "lite-mono", pretrained: bool = False,
-                 weights_path: Optional[Union[str, list[str]]] = None, strict_load: Optional[bool] = None,
+                 weights_path: str | list[str] | None = None, strict_load: bool | None = None,
                  drop_path_rate: float = 0.2, dilations: str = "auto",
                  trust_pickled_weights: bool = False) -> None:
         super().__init__()
@@ -440,7 +439,7 @@ class LiteMono(DepthNet):
             order += [f"upconv0.{i}", f"upconv1.{i}"]
         return order + [f"dispconv.{s}" for s in range(3)]
 
-    def _release_ignored(self, key: str) -> Optional[str]:
+    def _release_ignored(self, key: str) -> str | None:
         m = _CDC_NORM.match(key)
         if m is not None:
             i, j = int(m[1]), int(m[2])

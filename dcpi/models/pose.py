@@ -36,7 +36,6 @@ Released models
 from __future__ import annotations
 
 import re
-from typing import Optional, Union
 
 import torch
 from torch import Tensor, nn
@@ -68,7 +67,7 @@ class PoseDecoder(nn.Module):
         return 0.01 * self.pose2(x).mean(dim=(2, 3))
 
 
-def _adapt_conv1(key: str, value: Tensor, target: Tensor) -> Optional[Tensor]:
+def _adapt_conv1(key: str, value: Tensor, target: Tensor) -> Tensor | None:
     """3-channel ImageNet conv1 -> 6 channels: duplicated along the input channels and halved."""
     if key.endswith("conv1.weight") and value.dim() == 4 and value.shape[1] * 2 == target.shape[1]:
         return torch.cat([value, value], 1) / 2
@@ -101,11 +100,11 @@ class PoseNet(nn.Module):
 
     release_files: tuple[str, ...] = ("pose_encoder.pth", "pose.pth")
 
-    def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
-                 strict_load: Optional[bool] = None, num_layers: int = 18,
-                 init_translation: Optional[list[float]] = None, trust_pickled_weights: bool = False) -> None:
+    def __init__(self, pretrained: bool = False, weights_path: str | list[str] | None = None,
+                 strict_load: bool | None = None, num_layers: int = 18,
+                 init_translation: list[float] | None = None, trust_pickled_weights: bool = False) -> None:
         super().__init__()
-        self.load_report: Optional[LoadReport] = None
+        self.load_report: LoadReport | None = None
         resnet, channels = build_resnet(num_layers, pretrained=pretrained)
         w3 = resnet.conv1.weight.detach()
         resnet.conv1 = nn.Conv2d(6, 64, kernel_size=7, stride=2, padding=3, bias=False)
@@ -150,7 +149,7 @@ class PoseNet(nn.Module):
             out[name] = v
         return Conversion(out, ignored, adapted)
 
-    def load_weights(self, path: WeightsPath, strict: Optional[bool] = None,
+    def load_weights(self, path: WeightsPath, strict: bool | None = None,
                      trust_pickled_weights: bool = False) -> LoadReport:
         """Load a checkpoint file, or a release folder (``pose_encoder.pth`` + ``pose.pth``) / a list
         of its files; see :mod:`dcpi.models.weights` (``trust_pickled_weights``: read a file that

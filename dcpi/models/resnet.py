@@ -29,7 +29,7 @@ ImageNet weights
 """
 from __future__ import annotations
 
-from typing import Literal, Optional, Union
+from typing import Literal
 
 import torch
 import torchvision
@@ -83,7 +83,7 @@ def resnet_features(net: nn.Module, x: Tensor) -> list[Tensor]:
 class MonodepthDecoder(nn.Module):
     """Monodepth2's depth decoder (nearest upsampling, skips, sigmoid heads at 4 scales)."""
 
-    def __init__(self, num_ch_enc: list[int], num_ch_dec: Optional[list[int]] = None, num_scales: int = 4,
+    def __init__(self, num_ch_enc: list[int], num_ch_dec: list[int] | None = None, num_scales: int = 4,
                  upsample_mode: str = "bilinear") -> None:
         super().__init__()
         dec = list(num_ch_dec) if num_ch_dec is not None else [16, 32, 64, 128, 256]
@@ -139,7 +139,7 @@ class ResNetDepthNet(DepthNet):
     num_scales = 4
 
     def __init__(self, num_layers: int = 18, pretrained: bool = False,
-                 weights_path: Optional[Union[str, list[str]]] = None, strict_load: Optional[bool] = None,
+                 weights_path: str | list[str] | None = None, strict_load: bool | None = None,
                  upsample_mode: Literal["bilinear", "nearest"] = "bilinear",
                  trust_pickled_weights: bool = False) -> None:
         super().__init__()
@@ -155,7 +155,7 @@ class ResNetDepthNet(DepthNet):
             order += [f"upconv0.{i}", f"upconv1.{i}"]
         return order + [f"dispconv.{s}" for s in range(self.decoder.num_scales)]
 
-    def _release_ignored(self, key: str) -> Optional[str]:
+    def _release_ignored(self, key: str) -> str | None:
         if key.startswith("encoder.fc."):
             return "the ImageNet classifier of Monodepth2's ResnetEncoder, unused by the depth network"
         return None
@@ -172,8 +172,8 @@ class ResNet18DepthNet(ResNetDepthNet):
     for files you trust).
     """
 
-    def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
-                 strict_load: Optional[bool] = None,
+    def __init__(self, pretrained: bool = False, weights_path: str | list[str] | None = None,
+                 strict_load: bool | None = None,
                  upsample_mode: Literal["bilinear", "nearest"] = "bilinear",
                  trust_pickled_weights: bool = False) -> None:
         super().__init__(num_layers=18, pretrained=pretrained, weights_path=weights_path, strict_load=strict_load,
@@ -188,8 +188,8 @@ class ResNet50DepthNet(ResNetDepthNet):
     for files you trust).
     """
 
-    def __init__(self, pretrained: bool = False, weights_path: Optional[Union[str, list[str]]] = None,
-                 strict_load: Optional[bool] = None,
+    def __init__(self, pretrained: bool = False, weights_path: str | list[str] | None = None,
+                 strict_load: bool | None = None,
                  upsample_mode: Literal["bilinear", "nearest"] = "bilinear",
                  trust_pickled_weights: bool = False) -> None:
         super().__init__(num_layers=50, pretrained=pretrained, weights_path=weights_path, strict_load=strict_load,

@@ -57,8 +57,9 @@ import pickle
 import re
 import warnings
 from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Optional, Sequence, TypeVar, Union
+from typing import Any, TypeVar, Union
 
 import torch
 from torch import Tensor, nn
@@ -253,7 +254,7 @@ def resolve_weight_files(weights_path: WeightsPath, release_files: Sequence[str]
             if not release_files:
                 raise ValueError(f"weights_path {p!r} is a folder; this network loads a single checkpoint file")
             files = [os.path.join(p, n) for n in release_files]
-            absent = [n for n, f in zip(release_files, files) if not os.path.isfile(f)]
+            absent = [n for n, f in zip(release_files, files, strict=True) if not os.path.isfile(f)]
             if absent:
                 present = sorted(os.listdir(p))
                 raise FileNotFoundError(
@@ -288,7 +289,7 @@ def _map_keys(keys: Sequence[str], target: Mapping[str, Any], prefixes: Sequence
     return mapping
 
 
-def _guess_strip_prefix(keys: Sequence[str], target: Mapping[str, Any], prefixes: Sequence[str]) -> Optional[str]:
+def _guess_strip_prefix(keys: Sequence[str], target: Mapping[str, Any], prefixes: Sequence[str]) -> str | None:
     """Most common leading dotted prefix whose removal makes keys match the target."""
     votes: Counter[str] = Counter()
     for k in keys:
@@ -306,7 +307,7 @@ def _plan(
     state_dict: Mapping[str, Tensor],
     source: str,
     prefixes: Sequence[str],
-    adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]],
+    adapt: Callable[[str, Tensor, Tensor], Tensor | None] | None,
 ) -> tuple[LoadReport, dict[str, Tensor]]:
     """Match ``state_dict`` against ``module``: the report and the tensors to load (nothing loaded)."""
     target = module.state_dict()
@@ -349,7 +350,7 @@ def load_state_dict_into(
     *,
     source: str = "state dict",
     prefixes: Sequence[str] = ("", "encoder."),
-    adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
+    adapt: Callable[[str, Tensor, Tensor], Tensor | None] | None = None,
 ) -> LoadReport:
     """Non-strict load of ``state_dict`` into ``module``; returns a :class:`LoadReport`.
 
@@ -367,7 +368,7 @@ def load_checkpoint(
     path: str,
     *,
     prefixes: Sequence[str] = ("", "encoder."),
-    adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
+    adapt: Callable[[str, Tensor, Tensor], Tensor | None] | None = None,
     trust_pickled_weights: bool = False,
 ) -> LoadReport:
     """Non-strict load of the local checkpoint file ``path`` into ``module``."""
@@ -379,14 +380,14 @@ def load_weights(
     module: nn.Module,
     weights_path: WeightsPath,
     *,
-    strict: Optional[bool] = None,
+    strict: bool | None = None,
     release_files: Sequence[str] = (),
-    convert: Optional[Callable[[dict[str, Tensor]], Conversion]] = None,
-    is_release_layout: Optional[Callable[[dict[str, Tensor]], bool]] = None,
+    convert: Callable[[dict[str, Tensor]], Conversion] | None = None,
+    is_release_layout: Callable[[dict[str, Tensor]], bool] | None = None,
     layout_is_release_form: bool = False,
     prefixes: Sequence[str] = ("", "encoder."),
-    adapt: Optional[Callable[[str, Tensor, Tensor], Optional[Tensor]]] = None,
-    what: Optional[str] = None,
+    adapt: Callable[[str, Tensor, Tensor], Tensor | None] | None = None,
+    what: str | None = None,
     trust_pickled_weights: bool = False,
 ) -> LoadReport:
     """Load a file, a release folder or a list of files into ``module`` (see the module docstring).

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 from .constants import (
     DEFAULT_EXT,
@@ -19,7 +19,7 @@ from .constants import (
 from .write import generate
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m dcpi.data.synthetic",
                                 description=sys.modules[__package__].__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="output folder")

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-from typing import Union
 
 GENERATOR_VERSION = "1.0.0"
 #: Default sizes (what ``configs/synthetic.yaml`` uses): 8 train + 2 val + 2 test scenes of
@@ -37,4 +36,4 @@ SAMPLING = "quincunx"
 _INCOMPLETE = ".synthetic_incomplete"
 _NEAR = 0.05  # rays hitting closer than this are ignored (nothing is ever that close)
 _SPLITS = {"train": 0, "val": 1, "test": 2}
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike

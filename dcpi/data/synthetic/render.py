@@ -142,7 +142,7 @@ def _shade(scene: Scene, i: int, K: np.ndarray, R: np.ndarray, c: np.ndarray, d,
     ends = np.append(starts[1:], hit.size)
     col_h = np.empty((hit.size, 3))
     flat_h = np.zeros(hit.size, bool)
-    for k, s0, s1 in zip(ks, starts, ends):
+    for k, s0, s1 in zip(ks, starts, ends, strict=True):
         ob, axk = int(k // 3), int(k % 3)
         mat = scene.ground if ob == 1 else scene.boxes[ob - 2].mats[axk]
         col_h[s0:s1] = mat(a_[s0:s1], b_[s0:s1], ja[s0:s1], jb[s0:s1]) * shade[s0:s1, None]

@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Optional
 
 import numpy as np
 
@@ -27,8 +27,8 @@ class Box:
     hi: np.ndarray
     mats: tuple
     kind: str
-    traj: Optional[np.ndarray] = None
-    origin: Optional[np.ndarray] = None  # static boxes: world position of the local origin
+    traj: np.ndarray | None = None
+    origin: np.ndarray | None = None  # static boxes: world position of the local origin
 
     @property
     def moving(self) -> bool:
@@ -184,7 +184,7 @@ def _vehicle_dims(rng, kind: str) -> tuple[float, float, float]:
     return rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9), rng.uniform(1.35, 1.6)
 
 
-def _make_vehicle(rng, kind: str, along: int, traj: Optional[np.ndarray]) -> Box:
+def _make_vehicle(rng, kind: str, along: int, traj: np.ndarray | None) -> Box:
     L, Wd, Hh = _vehicle_dims(rng, kind)
     if along == 2:
         lo, hi = np.array([-Wd / 2, -Hh, -L / 2]), np.array([Wd / 2, 0.0, L / 2])
@@ -280,7 +280,7 @@ def make_scene(seed: int, split: str = "train", index: int = 0, frames: int = DE
                   c * np.array([1.0, 0.0, 1.0]))
     movers: list[Box] = []
 
-    def try_add(make: Callable[[], Box], tries: int = 20) -> Optional[Box]:
+    def try_add(make: Callable[[], Box], tries: int = 20) -> Box | None:
         for _ in range(tries):
             box = make()
             if not any(_overlap(box, o, M) for o in movers + [ego_box]):

@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -114,13 +114,13 @@ class Rect:
     a1: float
     b0: float
     b1: float
-    pa: Optional[float] = None
-    pb: Optional[float] = None
-    ra: Optional[tuple] = None
-    rb: Optional[tuple] = None
+    pa: float | None = None
+    pb: float | None = None
+    ra: tuple | None = None
+    rb: tuple | None = None
     invert: bool = False  # paint outside the rectangle (e.g. mortar between blocks)
 
-    def support(self, a, b, ja, jb) -> Optional[np.ndarray]:
+    def support(self, a, b, ja, jb) -> np.ndarray | None:
         """Boolean preselection of the samples the rectangle can touch (None = all)."""
         if self.invert:
             return None

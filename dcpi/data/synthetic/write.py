@@ -230,7 +230,7 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
     (out / "val.txt").write_text("".join(n + "\n" for n in names["val"]))
     meta = _params(scenes, frames, height, width, seed, ext, test_scenes, val_scenes, texture_contrast, purpose)
     stats = {}
-    for j, s in zip(jobs, summaries):
+    for j, s in zip(jobs, summaries, strict=True):
         name = f"{j[2]}_{j[3]:03d}"
         scene = make_scene(seed, j[2], j[3], frames)
         stats[name] = dict(scene.info, K=scene.K(height, width).round(6).tolist(),
