@@ -6,5 +6,6 @@ init_args:
   data_root: data/kitti_raw
   split_dir: data/splits/eigen_zhou
   test_split_dir: data/splits/eigen
+  batch_size: 8  # the release's scripts/training.sh; the paper states 12
   num_workers: 8
   pseudo_depth: leres_depth
