@@ -1,16 +1,17 @@
-"""Behaviour is unchanged by refactoring (issue #16): a fixed-seed synthetic ``fast_dev_run``
-(2 training steps of batch 1 with CGDC, DPC and BSCA on, 2 validation and 2 test batches, on
-the session's tiny synthetic set of ``tests/conftest.py``) gives the losses, validation metrics
-and test metrics of the code at commit c93a79c (before the #16 refactoring), within 1e-5
-relative.
+"""A fixed-seed synthetic ``fast_dev_run`` against stored golden values: 2 training steps of batch 1
+with CGDC, DPC and BSCA on, 2 validation and 2 test batches, on the session's tiny synthetic set of
+``tests/conftest.py``; the losses, validation metrics and test metrics must match
+``tests/data/fixed_seed_golden.json`` within ``REL`` relative.
 
-The reference run is made live, on this CPU, by c93a79c's own ``dcpi`` (``tests/reference.py``:
-unpacked from git and run in a subprocess), since float32 rounding differs between CPUs by about
-this much. Without git history the stored values of ``tests/data/fixed_seed_losses.json`` are
-used, one set per CPU they were written on; the run must equal one of them. Add this CPU's with
-``git worktree add /tmp/ref16 c93a79c`` and
-``PYTHONPATH=/tmp/ref16:. python tests/test_fixed_seed_losses.py --write --store``. If a change
-is *meant* to change the numbers, add it to ``CHANGED`` and say why in the commit message.
+How the golden file was made: ``python -m tests.test_fixed_seed_losses --write --store`` at commit
+4b5b455 (the code before issue 37 item 6; its values were those of c93a79c within 1e-5, except
+``val/abs_rel``, see ``CHANGED``), on an AMD EPYC (AVX2), torch 2.14.1, 2 threads, the fused C++
+photometric kernel; the file's ``made`` field records this.
+
+Tolerance: float32 rounding differs between CPUs (the networks' convolutions, ``grid_sample``), between
+the fused kernel and the torch reference of eq. (2) and with the order of a gradient's sum; after an
+AdamW step that moves the second step's values by some 1e-5 relative, so ``REL`` is 1e-4. If a change
+is *meant* to change the numbers, rewrite the golden file and say why in the commit message.
 """
 from __future__ import annotations
 
@@ -20,10 +21,9 @@ import sys
 from pathlib import Path
 
 from tests.conftest import TINY_SYNTHETIC, make_tiny_synthetic
-from tests.reference import cpu_fingerprint, dcpi_source, out_path, reference_tree, run_reference
 
-STORED = Path(__file__).resolve().parent / "data" / "fixed_seed_losses.json"
-REL = 1e-5
+GOLDEN = Path(__file__).resolve().parent / "data" / "fixed_seed_golden.json"
+REL = 1e-4
 #: values whose definition changed on purpose since c93a79c, with the tolerance they now meet
 CHANGED = {
     # validation goes through dcpi.eval's evaluator (issue #16): numpy's median (the mean of the two
@@ -34,19 +34,15 @@ CHANGED = {
 
 def _model():
     """ResNet18 from scratch, PoseNet, DIS + refiner (the synthetic config's networks), with the
-    CPG stream and DPC on from the first step."""
+    CPG stream and DPC on from the first step, and c93a79c's defaults: the paper's routing and the
+    mean over valid pixels (today's defaults are the release's routing and Monodepth2's mean over
+    all pixels, issue #14)."""
+    from dcpi.losses import LossConfig
     from dcpi.models import DISFlowNet, PoseNet, ResNet18DepthNet
     from dcpi.module import DCPIDepth
+    from dcpi.optim import CPGSchedule
 
     nets = dict(depth_net=ResNet18DepthNet(), pose_net=PoseNet(), flow_net=DISFlowNet(refine=True))
-    try:  # the #16 layout: typed dataclasses
-        from dcpi.optim import CPGSchedule
-    except ImportError:  # the reference (c93a79c): flat arguments
-        return DCPIDepth(**nets, cpg_warmup_epochs=0, dpc_start_epoch=0, log_images_every_n_steps=0)
-    from dcpi.losses import LossConfig
-
-    # c93a79c's defaults: the paper's routing and the mean over valid pixels (today's defaults are
-    # the release's routing and Monodepth2's mean over all pixels, issue #14)
     loss = LossConfig(cgdc_grad=["depth", "pose"], dpc_grad=["depth", "pose"], bsca_grad=["depth", "pose", "flow"],
                       photometric_mean="valid")
     return DCPIDepth(**nets, loss=loss, schedule=CPGSchedule(cpg_warmup_epochs=0, dpc_start_epoch=0))
@@ -88,56 +84,52 @@ def run(root: str | Path) -> dict[str, float]:
     return dict(sorted(values.items()))
 
 
-def references(tmp: Path) -> list[tuple[str, dict]]:
-    """``[(label, {"set", "values", ...})]``: the live run of c93a79c where git has it, else the stored ones."""
-    if reference_tree() is not None:
-        return [("c93a79c run live on this CPU", run_reference(Path(__file__), tmp / "fixed_seed.json"))]
-    return [(f"stored values written on {r['cpu']}", r) for r in json.loads(STORED.read_text())["references"]]
-
-
 def differences(got: dict[str, float], want: dict[str, float]) -> dict:
-    """Keys missing on either side, and values outside ``REL`` (``CHANGED``'s tolerance where given)."""
+    """Keys missing on either side, and values outside ``REL`` (``CHANGED``'s tolerance where larger)."""
     if sorted(got) != sorted(want):
         return {"keys": sorted(set(got) ^ set(want))}
-    return {k: (got[k], w) for k, w in want.items() if not math.isclose(got[k], w, rel_tol=CHANGED.get(k, REL),
-                                                                          abs_tol=1e-12)}
+    return {k: (got[k], w) for k, w in want.items()
+            if not math.isclose(got[k], w, rel_tol=max(REL, CHANGED.get(k, REL)), abs_tol=1e-12)}
 
 
-def test_fixed_seed_fast_dev_run_gives_the_reference_losses(tiny_synthetic, tmp_path):
-    refs = references(tmp_path)
-    got = run(tiny_synthetic)
-    report = {}
-    for label, ref in refs:
-        assert ref["set"] == TINY_SYNTHETIC, label
-        # the run exercises every CPG term (a zero here would make the comparison vacuous)
-        for term in ("photometric", "cgdc", "dpc", "bsca"):
-            assert ref["values"][f"train/{term}@1"] > 0, (label, term)
-        report[label] = differences(got, ref["values"])
-        if not report[label]:
-            return
-    raise AssertionError(f"losses changed (got, reference): {report}")
+def golden() -> dict:
+    return json.loads(GOLDEN.read_text())
+
+
+def test_fixed_seed_fast_dev_run_gives_the_golden_losses(tiny_synthetic):
+    ref = golden()
+    assert ref["set"] == TINY_SYNTHETIC
+    # the run exercises every CPG term (a zero here would make the comparison vacuous)
+    for term in ("photometric", "cgdc", "dpc", "bsca"):
+        assert ref["values"][f"train/{term}@1"] > 0, term
+    diff = differences(run(tiny_synthetic), ref["values"])
+    assert not diff, f"losses changed (got, golden): {diff}"
 
 
 def test_the_differences_are_caught():
-    stored = json.loads(STORED.read_text())["references"][0]["values"]
+    stored = golden()["values"]
     assert not differences(stored, stored)
     moved = dict(stored, **{"train/cgdc@1": stored["train/cgdc@1"] * (1 + 2 * REL)})
     assert list(differences(moved, stored)) == ["train/cgdc@1"]
+    near = dict(stored, **{"train/cgdc@1": stored["train/cgdc@1"] * (1 + REL / 2)})
+    assert not differences(near, stored)
     assert differences({k: v for k, v in stored.items() if k != "test/all/abs_rel"}, stored) == {"keys": ["test/all/abs_rel"]}
 
 
-if __name__ == "__main__":  # python tests/test_fixed_seed_losses.py --write [--out PATH] [--store]
+if __name__ == "__main__":  # python -m tests.test_fixed_seed_losses --write [--store]
     import tempfile
 
+    from tests.test_loss_equality import made
+
     if "--write" not in sys.argv:
-        sys.exit("usage: python tests/test_fixed_seed_losses.py --write [--out PATH] [--store]")
+        sys.exit("usage: python -m tests.test_fixed_seed_losses --write [--store]")
     with tempfile.TemporaryDirectory() as tmp:
         values = run(make_tiny_synthetic(Path(tmp) / "set"))
-    data = {"set": TINY_SYNTHETIC, "values": values, "source": dcpi_source(), "cpu": cpu_fingerprint()}
-    out = out_path(sys.argv, Path(tempfile.mkdtemp()) / "fixed_seed_losses.json")
-    out.write_text(json.dumps(data, indent=1) + "\n")
-    print(f"wrote {len(values)} values to {out}")
-    if "--store" in sys.argv:  # add to the stored values, replacing those of the same CPU
-        refs = [r for r in json.loads(STORED.read_text())["references"] if r["cpu"] != data["cpu"]]
-        STORED.write_text(json.dumps({"references": refs + [data]}, indent=1) + "\n")
-        print(f"stored in {STORED}: {len(refs) + 1} references")
+    info = dict(made(), command="python -m tests.test_fixed_seed_losses --write --store")
+    data = {"made": info, "set": TINY_SYNTHETIC, "values": values}
+    text = json.dumps(data, indent=1) + "\n"
+    if "--store" in sys.argv:
+        GOLDEN.write_text(text)
+        print(f"wrote {len(values)} values to {GOLDEN}: {info}")
+    else:
+        print(text)

@@ -1,40 +1,40 @@
-"""The loss code's values and gradients are pinned to those of commit c93a79c (before the speed
-work of issue 17): every loss value and the gradient with respect to each input of
-``dcpi_objective`` (disparities at 4 scales, poses, flow) on fixed, seeded batches must stay
-equal within 1e-6 relative.
+"""The objective's loss values and gradients against stored golden values.
 
-Inputs are regenerated from a seed (``make_inputs``); a reference holds only the outputs: each
-loss term, mask sizes, and per gradient its norm, sum, max |g| and 256 entries at fixed random
-positions. A checksum of the inputs guards against a change of the generator itself. A last
-case runs the networks of the synthetic config (ResNet18, PoseNet, DIS + refiner) and compares
-the gradient norm of every parameter tensor; it is skipped (not failed) when the networks'
-outputs themselves changed, since that is not the loss code's doing.
+Every loss term, mask size and map of ``dcpi_objective``, and the gradient with respect to each of
+its inputs (disparities at 4 scales, poses, flow), on fixed seeded batches (``make_inputs``), must
+match ``tests/data/loss_golden.json`` within the tolerances below. A golden case holds only outputs:
+each term, mask sizes, the maps' absolute sums, and per gradient its norm, sum, max |g| and 256
+entries at fixed random positions; a checksum of the inputs guards against a change of the
+generator itself. A last case runs the networks of the synthetic config (ResNet18, PoseNet, DIS +
+refiner) and compares the gradient norm of every parameter tensor; it is skipped (not failed) when
+the networks' outputs themselves differ (not the loss code's doing).
 
-The reference is computed live, on this CPU, by c93a79c's own ``dcpi`` (``tests/reference.py``:
-unpacked from git, run in a subprocess), because float32 rounding differs between CPUs by more
-than 1e-6. Without git history the test compares against ``tests/data/loss_reference.json``,
-which stores one reference per CPU it was written on; the code must equal one of them. Add this
-CPU's (from a tree that defines the maths, e.g. a worktree of the reference commit)::
+How the golden file was made: ``python tests/test_loss_equality.py --write --store`` at commit
+4b5b455 (the code before issue 37 item 6, which kept the values of c93a79c bit for bit: the
+hand-written photometric backward, the sources stacked in reverse, the fused C++ kernel on), on an
+AMD EPYC (AVX2), torch 2.14.1, 2 threads; the file's ``made`` field records this.
 
-    git worktree add /tmp/ref17 c93a79c
-    PYTHONPATH=/tmp/ref17:. python tests/test_loss_equality.py --write --store
+Tolerances (not bits): float32 rounding differs between CPUs (an AVX2 EPYC and the earlier
+machine differed by ~4e-6 relative on the loss), between the fused kernel and the torch reference
+of eq. (2), and with the order in which a gradient's contributions are summed. Values: ``RTOL``
+relative. Gradient norms and max |g|: ``RTOL`` relative; a gradient's sum and sampled entries:
+``GRAD_TOL`` of the tensor's max |g| (one entry is a long float32 sum; its own relative error is
+not meaningful).
 """
 from __future__ import annotations
 
 import json
 import math
 import sys
-import tempfile
 from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from tests.reference import cpu_fingerprint, dcpi_source, out_path, reference_tree, run_reference
-
-REF = Path(__file__).resolve().parent / "data" / "loss_reference.json"
-RTOL = 1e-6
+GOLDEN = Path(__file__).resolve().parent / "data" / "loss_golden.json"
+RTOL = 2e-5
+GRAD_TOL = 1e-4
 B, H, W = 2, 96, 320
 N_SAMPLES = 256
 
@@ -172,6 +172,7 @@ def run_networks() -> dict:
             "terms": {k: float(v.detach()) for k, v in out["terms"].items()}, "param_grad_norms": grads}
 
 
+
 # --------------------------------------------------------------------------- comparison
 def _close(a: float, b: float, rtol: float = RTOL, scale: float | None = None) -> bool:
     ref = abs(b) if scale is None else scale
@@ -179,36 +180,32 @@ def _close(a: float, b: float, rtol: float = RTOL, scale: float | None = None) -
 
 
 def _check_scalars(got: dict, ref: dict, where: str) -> list[str]:
-    errs = []
-    for k, v in ref.items():
-        if not _close(got[k], v):
-            errs.append(f"{where}.{k}: {got[k]!r} vs reference {v!r} (rel {abs(got[k] - v) / max(abs(v), 1e-30):.2e})")
-    return errs
+    return [f"{where}.{k}: {got[k]!r} vs golden {v!r} (rel {abs(got[k] - v) / max(abs(v), 1e-30):.2e})"
+            for k, v in ref.items() if not _close(got[k], v)]
 
 
 def compare_case(got: dict, ref: dict) -> list[str]:
-    errs = []
+    """The differences of a :func:`run_case` result from its golden case beyond the tolerances."""
     if not all(_close(a, b) for a, b in zip(got["checksum"], ref["checksum"], strict=True)):
-        return ["inputs differ from the reference's (make_inputs or dcpi.geometry's pose/warp changed)"]
-    errs += _check_scalars({"loss": got["loss"]}, {"loss": ref["loss"]}, "")
+        return ["inputs differ from the golden case's (make_inputs or dcpi.geometry's pose/warp changed)"]
+    errs = _check_scalars({"loss": got["loss"]}, {"loss": ref["loss"]}, "")
     errs += _check_scalars(got["terms"], ref["terms"], "terms")
     errs += _check_scalars(got["maps"], ref["maps"], "maps")
     if got["masks"] != ref["masks"]:
-        errs.append(f"mask sizes {got['masks']} vs reference {ref['masks']}")
+        errs.append(f"mask sizes {got['masks']} vs golden {ref['masks']}")
     if set(got["grads"]) != set(ref["grads"]):
-        errs.append(f"gradients of {sorted(got['grads'])} vs reference {sorted(ref['grads'])}")
+        errs.append(f"gradients of {sorted(got['grads'])} vs golden {sorted(ref['grads'])}")
     for k, r in ref["grads"].items():
         if k not in got["grads"]:
             continue
         g = got["grads"][k]
         for q in ("norm", "absmax"):
             if not _close(g[q], r[q]):
-                errs.append(f"grad {k} {q}: {g[q]!r} vs reference {r[q]!r}")
-        # sum and entries: relative to the tensor's largest entry (a single small entry is a
-        # float32 sum of many terms; its own relative error is not meaningful)
-        if not _close(g["sum"], r["sum"], scale=r["absmax"] * math.sqrt(len(r["samples"]))):
-            errs.append(f"grad {k} sum: {g['sum']!r} vs reference {r['sum']!r}")
-        bad = [i for i, (a, b) in enumerate(zip(g["samples"], r["samples"], strict=True)) if not _close(a, b, scale=r["absmax"])]
+                errs.append(f"grad {k} {q}: {g[q]!r} vs golden {r[q]!r}")
+        if not _close(g["sum"], r["sum"], GRAD_TOL, scale=r["absmax"] * math.sqrt(len(r["samples"]))):
+            errs.append(f"grad {k} sum: {g['sum']!r} vs golden {r['sum']!r}")
+        bad = [i for i, (a, b) in enumerate(zip(g["samples"], r["samples"], strict=True))
+               if not _close(a, b, GRAD_TOL, scale=r["absmax"])]
         if bad:
             i = bad[0]
             errs.append(f"grad {k}: {len(bad)} of {len(r['samples'])} sampled entries differ, e.g. "
@@ -216,126 +213,92 @@ def compare_case(got: dict, ref: dict) -> list[str]:
     return errs
 
 
-def load_references(tmp: Path) -> list[tuple[str, dict]]:
-    """``[(label, reference)]``: the live reference alone where git has the commit, else the
-    stored ones. (The session fixture ``loss_references`` of ``tests/conftest.py`` calls this once.)"""
-    if reference_tree() is not None:
-        label = f"c93a79c computed live on this CPU ({cpu_fingerprint()['cpu']})"
-        return [(label, run_reference(Path(__file__), tmp / "loss_reference.json"))]
-    return [(f"stored reference written on {r['cpu']}", r) for r in json.loads(REF.read_text())["references"]]
-
-
-def _equal_to_one(got: dict, references: list[tuple[str, dict]], key: str, compare) -> list[str]:
-    """No errors if ``got`` equals one reference; else the errors against each."""
-    report = []
-    for label, ref in references:
-        errs = compare(got, ref[key]) if key else compare(got, ref)
-        if not errs:
-            return []
-        report.append(f"against the {label}:")
-        report += ["  " + e for e in errs]
-    return report
-
-
-@pytest.mark.parametrize("name", list(CASES))
-def test_losses_and_gradients_equal_reference(name, loss_references):
-    errs = _equal_to_one(run_case(name), [(lbl, r["cases"]) for lbl, r in loss_references], name, compare_case)
-    assert not errs, "\n".join(errs)
-
-
 def compare_networks(got: dict, ref: dict) -> list[str] | None:
-    """Errors of the networks case; None when the networks' outputs themselves differ."""
+    """Differences of the networks case; None when the networks' outputs themselves differ."""
     if not all(_close(a, b) for a, b in zip(got["net_outputs"], ref["net_outputs"], strict=True)):
         return None
     errs = _check_scalars({"loss": got["loss"]}, {"loss": ref["loss"]}, "")
     errs += _check_scalars(got["terms"], ref["terms"], "terms")
     if set(got["param_grad_norms"]) != set(ref["param_grad_norms"]):
         return errs + ["the networks' parameter names differ"]
-    # a parameter's gradient is a long float32 sum through the networks' backward: compared at 1e-6 of the
-    # largest gradient norm of its network
+    # a parameter's gradient is a long float32 sum through the networks' backward: compared at RTOL of its
+    # own norm or GRAD_TOL of the largest gradient norm of its network
     for k, v in ref["param_grad_norms"].items():
         net = k.split(".")[0]
         scale = max(x for kk, x in ref["param_grad_norms"].items() if kk.startswith(net + "."))
-        if not (_close(got["param_grad_norms"][k], v) or _close(got["param_grad_norms"][k], v, scale=scale)):
-            errs.append(f"grad norm {k}: {got['param_grad_norms'][k]!r} vs reference {v!r}")
+        if not (_close(got["param_grad_norms"][k], v) or _close(got["param_grad_norms"][k], v, GRAD_TOL, scale=scale)):
+            errs.append(f"grad norm {k}: {got['param_grad_norms'][k]!r} vs golden {v!r}")
     return errs
 
 
-def test_networks_gradients_equal_reference(loss_references):
+def golden() -> dict:
+    return json.loads(GOLDEN.read_text())
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_losses_and_gradients_match_the_golden_values(name):
+    errs = compare_case(run_case(name), golden()["cases"][name])
+    assert not errs, "\n".join(errs)
+
+
+def test_networks_gradients_match_the_golden_values():
     got = run_networks()
-    comparable = [(lbl, r) for lbl, r in loss_references if compare_networks(got, r["networks"]) is not None]
-    if not comparable:
-        pytest.skip("the networks' outputs differ from every reference's (not the loss code's doing)")
-    errs = _equal_to_one(got, comparable, "networks", compare_networks)
+    errs = compare_networks(got, golden()["networks"])
+    if errs is None:
+        pytest.skip("the networks' outputs differ from the golden run's (not the loss code's doing)")
     assert not errs, "\n".join(errs)
 
 
 def test_the_comparison_can_fail():
-    """A 2e-6 relative change of one loss term, or of one gradient entry, is caught; so is a
-    change of the networks' loss."""
-    stored = json.loads(REF.read_text())["references"][0]
-    ref = stored["cases"]["full"]
-    got = json.loads(json.dumps(ref))
-    got["terms"]["dpc"] *= 1 + 2e-6
-    assert any("terms.dpc" in e for e in compare_case(got, ref))
-    got = json.loads(json.dumps(ref))
-    got["grads"]["flow"]["samples"][3] += 2e-6 * ref["grads"]["flow"]["absmax"]
-    assert any("grad flow" in e for e in compare_case(got, ref))
-    assert not compare_case(json.loads(json.dumps(ref)), ref)
-    net = json.loads(json.dumps(stored["networks"]))
-    net["loss"] *= 1 + 2e-6
-    assert compare_networks(net, stored["networks"])
-    assert not compare_networks(stored["networks"], stored["networks"])
-    # one of several references suffices, and a miss reports each
-    refs = [("a", {"x": ref}), ("b", {"x": got})]
-    assert not _equal_to_one(got, refs, "x", compare_case)
-    bad = json.loads(json.dumps(got))
-    bad["loss"] *= 1.1
-    report = _equal_to_one(bad, refs, "x", compare_case)
-    assert "against the a:" in report and "against the b:" in report
+    """A change of a loss term by 3 RTOL, or of one gradient entry by 3 GRAD_TOL of its max, is
+    caught; half of each is not; so is a change of the networks' loss."""
+    data = golden()
+    ref = data["cases"]["full"]
+
+    def changed(term: float, entry: float) -> list[str]:
+        got = json.loads(json.dumps(ref))
+        got["terms"]["dpc"] *= 1 + term
+        got["grads"]["flow"]["samples"][3] += entry * ref["grads"]["flow"]["absmax"]
+        return compare_case(got, ref)
+
+    errs = changed(3 * RTOL, 3 * GRAD_TOL)
+    assert any("terms.dpc" in e for e in errs) and any("grad flow: 1 of" in e for e in errs)
+    assert not changed(RTOL / 2, GRAD_TOL / 2)
+    net = json.loads(json.dumps(data["networks"]))
+    net["loss"] *= 1 + 3 * RTOL
+    assert compare_networks(net, data["networks"])
+    assert not compare_networks(data["networks"], data["networks"])
 
 
-def test_without_git_history_the_stored_references_are_used(monkeypatch, tmp_path):
-    import tests.reference as reference
+def made() -> dict:
+    """How a golden file is made: the commit, the CPU, torch, threads and the photometric kernel."""
+    import platform
+    import subprocess
 
-    assert reference.reference_tree("0" * 40) is None  # a commit this checkout does not hold
-    monkeypatch.setattr(sys.modules[__name__], "reference_tree", lambda: None)
-    refs = load_references(tmp_path)
-    assert len(refs) == len(json.loads(REF.read_text())["references"]) >= 2
-    assert all(label.startswith("stored reference written on") for label, _ in refs)
-    assert not list(tmp_path.iterdir())  # nothing was run
+    from dcpi import settings
+    from dcpi.losses import _fused_cpu
 
-
-def test_stored_references_hold_for_the_cpu_they_were_written_on():
-    """The stored fallback is only as good as its match to a CPU: where this CPU has one, the
-    code equals it (the full cases)."""
-    here = cpu_fingerprint()
-    mine = [r for r in json.loads(REF.read_text())["references"] if r["cpu"] == here]
-    if not mine:
-        pytest.skip(f"no stored reference for this CPU {here}")
-    for name in CASES:
-        errs = compare_case(run_case(name), mine[0]["cases"][name])
-        assert not errs, "\n".join(errs)
-
-
-def write_reference(path: Path) -> dict:
-    data = {"source": dcpi_source(), "cpu": cpu_fingerprint(), "cases": {name: run_case(name) for name in CASES},
-            "networks": run_networks()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=None, separators=(",", ":")) + "\n")
-    return data
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    cpu = platform.processor()
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
+        if line.startswith("model name"):
+            cpu = line.split(":", 1)[1].strip()
+            break
+    kernel = "cpp" if _fused_cpu.applies(torch.zeros(1, 3, 2, 2)) else "torch"
+    return {"command": "python tests/test_loss_equality.py --write --store", "commit": commit, "cpu": cpu,
+            "capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "kernel": kernel, "setting": settings.get().photometric_kernel}
 
 
 if __name__ == "__main__":
-    if "--write" in sys.argv:  # --write [--out PATH] [--store]
-        out = out_path(sys.argv, Path(tempfile.mkdtemp()) / "loss_reference.json")
-        data = write_reference(out)
-        print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB) from {data['source']}")
-        if "--store" in sys.argv:  # add to the stored references, replacing one of the same CPU
-            refs = [r for r in json.loads(REF.read_text())["references"] if r["cpu"] != data["cpu"]]
-            REF.write_text(json.dumps({"references": refs + [data]}, indent=None, separators=(",", ":")) + "\n")
-            print(f"stored in {REF}: {len(refs) + 1} references")
+    if "--write" not in sys.argv:
+        sys.exit("usage: python tests/test_loss_equality.py --write [--store]  (prints, or stores in tests/data)")
+    torch.set_num_threads(2)
+    data = {"made": made(), "cases": {name: run_case(name) for name in CASES}, "networks": run_networks()}
+    text = json.dumps(data, separators=(",", ":")) + "\n"
+    if "--store" in sys.argv:
+        GOLDEN.write_text(text)
+        print(f"wrote {GOLDEN} ({len(text) / 1024:.0f} KiB): {data['made']}")
     else:
-        ref = json.loads(REF.read_text())["references"]
-        for name in CASES:
-            print(name, [compare_case(run_case(name), r["cases"][name]) or "equal" for r in ref])
+        print(text)
