@@ -19,7 +19,7 @@ Format written by ``export-gt`` (a plain ``.npz``, no pickle; ``np.load(path)`` 
 Formats read by :func:`read_gt_file`
     * the two layouts above;
     * a file without ``layout`` whose ``data`` is a plain numeric array ((N,H,W), or (N,M,3));
-    * the legacy files: ``data`` an object array, as Monodepth2's ``export_gt_depth.py`` writes
+    * object-array files: ``data`` an object array, as Monodepth2's ``export_gt_depth.py`` writes
       (``np.savez_compressed(p, data=np.array(maps, dtype=object))``, maps of different sizes)
       and earlier versions of ``export-gt`` did (one dict of arrays per sample).  These are
       unpickled by :class:`ArrayOnlyUnpickler`, which rebuilds numpy arrays and dtypes and refuses
@@ -110,13 +110,13 @@ def _read_npy(fp: IO[bytes], source: str, encoding: str) -> np.ndarray:
             return np.lib.format.read_array(fp, allow_pickle=False)
     except GTFileError:
         raise
-    except Exception as e:  # noqa: BLE001 - any reader failure: name the file
+    except Exception as e:  # any reader failure: name the file
         raise GTFileError(f"cannot read {source} as .npy data ({type(e).__name__}: {e})") from e
     try:
         arr = ArrayOnlyUnpickler(fp, source, encoding=encoding).load()
     except GTFileError:
         raise
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         raise GTFileError(f"cannot unpickle the object array {source} ({type(e).__name__}: {e})") from e
     if not isinstance(arr, np.ndarray) or arr.shape != tuple(shape):
         got = f"shape {arr.shape}" if isinstance(arr, np.ndarray) else type(arr).__name__
@@ -186,7 +186,7 @@ def read_gt_file(path: str | os.PathLike, encoding: str = "latin1") -> list[GTIt
     """The samples of a GT file (see the module docstring), in file order.
 
     Each is an array -- an (H,W) depth map or an (M,3) point list -- or, when the file holds
-    masks (or a legacy object array holds dicts), a dict with ``depth_gt`` and the masks.
+    masks (or an object array holds dicts), a dict with ``depth_gt`` and the masks.
     Raises :class:`GTFileError` (:class:`RefusedPickleError` for a pickle that names anything but
     numpy arrays), always naming the file; ``FileNotFoundError`` for a missing file.
     """

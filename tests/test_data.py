@@ -1021,7 +1021,7 @@ def test_train_loader_seed_sources_and_order_mixing(resumable_root, monkeypatch)
     assert _keys(resumable_root, 3, 1) != _keys(resumable_root, 4, 0)
     # two replicas split one epoch: disjoint halves that together cover it (padded by repetition)
     ds = _train_loader(resumable_root).dataset.ds
-    from dcpi.data.datamodules import EpochSampler
+    from dcpi.data.sampling import EpochSampler
 
     r0, r1 = EpochSampler(ds, 3, num_replicas=2, rank=0), EpochSampler(ds, 3, num_replicas=2, rank=1)
     k0, k1 = [i for _, i in r0], [i for _, i in r1]

@@ -115,7 +115,7 @@ def test_layout(png_set, jpg_set):
         assert (meta["seed"], meta["frames"], meta["height"], meta["width"], meta["ext"]) == (SEED, FRAMES, H, W, ext)
         assert (root / "train.txt").read_text() == "train_000\n"
         assert (root / "val.txt").read_text() == "val_000\n"
-        assert not (root / S._INCOMPLETE).exists()
+        assert not (root / S.INCOMPLETE_MARKER).exists()
         assert sorted(os.listdir(root / "training")) == ["train_000", "val_000"]
         for scene in _scenes(root):
             d = root / "training" / scene

@@ -32,7 +32,7 @@ _EXPORTS = {
     "FolderDataset": "folder",
     "FolderTestDataset": "folder",
     "Make3DDataset": "make3d",
-    "worker_init_fn": "datamodules",
+    "worker_init_fn": "sampling",
     "KittiDataModule": "datamodules",
     "FolderDataModule": "datamodules",
     "SyntheticDataModule": "datamodules",

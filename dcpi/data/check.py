@@ -77,7 +77,7 @@ def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], tuple | None]
                 ds.check_intrinsics(item, once=False)  # a data warning (collected below) if K does not fit
         except DatasetError as e:
             out += _from_error(e, where, ds.split)
-        except Exception as e:  # noqa: BLE001 - anything a loader raises is a problem of this sample
+        except Exception as e:  # anything a loader raises is a problem of this sample
             out.append(DataProblem(where, f"{ds.describe(index)}: {type(e).__name__}: {e}"))
     out += [DataProblem(p or where, m, "warning") for p, m in msgs]
     return out, gt_hw

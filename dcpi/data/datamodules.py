@@ -41,22 +41,12 @@ from torch.utils.data import Dataset
 from .folder import FolderDataset, FolderTestDataset
 from .io import DatasetError, check_dir
 from .kitti import KittiRawDataset, KittiTestDataset
-from .loaders import GTSizeCollate, _DataModuleBase  # noqa: F401 - GTSizeCollate re-exported
+from .loaders import DataModuleBase
 from .make3d import MAKE3D_GT_SIZE, Make3DDataset
-from .sampling import (  # noqa: F401 - re-exported: they lived here before dcpi.data.sampling
-    EpochSampler,
-    KeyedAugment,
-    ResumableLoader,
-    _mix,
-    _train_seed,
-    _worker_context,
-    worker_init_fn,
-)
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "worker_init_fn",
     "KittiDataModule",
     "FolderDataModule",
     "SyntheticDataModule",
@@ -67,7 +57,7 @@ __all__ = [
 # ---------------------------------------------------------------------------------------------
 # KITTI raw
 # ---------------------------------------------------------------------------------------------
-class KittiDataModule(_DataModuleBase):
+class KittiDataModule(DataModuleBase):
     """KITTI raw (Monodepth2 layout).
 
     Args:
@@ -147,7 +137,7 @@ class KittiDataModule(_DataModuleBase):
 # ---------------------------------------------------------------------------------------------
 # Preprocessed folder format
 # ---------------------------------------------------------------------------------------------
-class FolderDataModule(_DataModuleBase):
+class FolderDataModule(DataModuleBase):
     """The preprocessed folder format (SC-Depth / official DCPI); see :mod:`dcpi.data.folder`.
 
     Args:
@@ -298,14 +288,12 @@ class SyntheticDataModule(FolderDataModule):
             root.resolve() == Path(DEFAULT_SYNTHETIC_ROOT).resolve())
 
     def prepare_data(self) -> None:
-        import inspect
-
         from dcpi.data import synthetic  # lazy: the generator is only needed once
 
         root = Path(self.data_root)
         if root.exists() and not root.is_dir():
             check_dir(root, "synthetic set root (data_root)")  # says what it is instead
-        marker = root / getattr(synthetic, "_INCOMPLETE", ".synthetic_incomplete")
+        marker = root / synthetic.INCOMPLETE_MARKER
         if root.exists() and (not root.is_dir() or any(root.iterdir())) and not marker.exists():
             self._check_meta(root)
             return
@@ -317,22 +305,17 @@ class SyntheticDataModule(FolderDataModule):
                 root,
             )
 
-        accepted = inspect.signature(synthetic.generate).parameters
-        kw: dict = {}
-        for name in ("scenes", "val_scenes", "test_scenes", "frames", "height", "width"):
-            val = getattr(self, name)
-            if val is None:
-                val = getattr(synthetic, f"DEFAULT_{name.upper()}", None)
-            if val is not None and name in accepted:
-                kw[name] = int(val)
+        defaults = {"scenes": synthetic.DEFAULT_SCENES, "val_scenes": synthetic.DEFAULT_VAL_SCENES,
+                    "test_scenes": synthetic.DEFAULT_TEST_SCENES, "frames": synthetic.DEFAULT_FRAMES,
+                    "height": synthetic.DEFAULT_HEIGHT, "width": synthetic.DEFAULT_WIDTH}
+        kw: dict = {name: int(default if getattr(self, name) is None else getattr(self, name))
+                    for name, default in defaults.items()}
         if self.texture_contrast is not None:
             kw["texture_contrast"] = self.texture_contrast
-        if "progress" in accepted:
-            kw["progress"] = True  # first use on a fresh machine: show the generator's progress bar
-        log.warning("generating the synthetic set in %s (%s)", root, ", ".join(f"{k}={v}" for k, v in kw.items()
-                                                                               if k != "progress"))
+        log.warning("generating the synthetic set in %s (%s)", root, ", ".join(f"{k}={v}" for k, v in kw.items()))
         seed = synthetic.DEFAULT_SEED if self.gen_seed is None else int(self.gen_seed)
-        synthetic.generate(out=str(root), seed=seed, **kw)
+        # progress: first use on a fresh machine shows the generator's progress bar
+        synthetic.generate(out=str(root), seed=seed, progress=True, **kw)
 
     def _check_meta(self, root: Path) -> None:
         """An existing set of this generator must have been made with the parameters asked for
@@ -393,7 +376,7 @@ class SyntheticDataModule(FolderDataModule):
 # ---------------------------------------------------------------------------------------------
 # Make3D
 # ---------------------------------------------------------------------------------------------
-class Make3DDataModule(_DataModuleBase):
+class Make3DDataModule(DataModuleBase):
     """Make3D Test134 (zero-shot evaluation only: test / predict loaders)."""
 
     eval_protocol = "make3d"

@@ -66,11 +66,11 @@ class GTExtras:
                 raise DatasetError(listing(f"{len(msgs)} missing GT extra(s) for {self.root}", msgs), problems[0][0],
                                    problems)
             # "<scene>/<frame stem>" of a problem file "<scene>/<kind>/<frame stem>.<ext>"
-            frame = lambda p: f"{os.path.dirname(os.path.dirname(p))}/{os.path.splitext(os.path.basename(p))[0]}"  # noqa: E731
+            frame = lambda p: f"{os.path.dirname(os.path.dirname(p))}/{os.path.splitext(os.path.basename(p))[0]}"
             broken = {frame(p) for p, _ in problems}
             # a sample needs its target's files, and with poses_gt frame t-1's pose file too
             broken_pose = {frame(p) for p, _ in problems if os.path.basename(os.path.dirname(p)) == "pose"}
-            stem = lambda smp, j: f"{smp[0]}/{os.path.splitext(smp[1][j])[0]}"  # noqa: E731
+            stem = lambda smp, j: f"{smp[0]}/{os.path.splitext(smp[1][j])[0]}"
             self.samples = [smp for smp in self.samples if stem(smp, 0) not in broken
                             and (prev is None or stem(smp, prev) not in broken_pose)]
         return common

@@ -141,7 +141,7 @@ def _pil_reports_truncation(data: bytes) -> str | None:
     try:
         with Image.open(_io.BytesIO(data)) as im:
             im.load()
-    except Exception as e:  # noqa: BLE001 - any decoder failure means the data is incomplete
+    except Exception as e:  # any decoder failure means the data is incomplete
         return f"no JPEG end-of-image marker at its end, and PIL: {e}"
     return None
 

@@ -1,6 +1,6 @@
 """The DataModule base shared by every dataset's DataModule (:mod:`dcpi.data.datamodules`).
 
-:class:`_DataModuleBase` builds the datasets per stage, runs the optional data check and makes
+:class:`DataModuleBase` builds the datasets per stage, runs the optional data check and makes
 the loaders: the resumable training loader (:mod:`dcpi.data.sampling`) and the evaluation
 loaders, whose test / predict batches go through :class:`GTSizeCollate`.
 """
@@ -12,9 +12,9 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader, Dataset, default_collate
 
 from .io import DatasetError
-from .sampling import EpochSampler, KeyedAugment, ResumableLoader, _train_seed, _worker_context, worker_init_fn
+from .sampling import EpochSampler, KeyedAugment, ResumableLoader, train_seed, worker_context, worker_init_fn
 
-__all__ = ["GTSizeCollate"]
+__all__ = ["DataModuleBase", "GTSizeCollate"]
 
 
 class GTSizeCollate:
@@ -38,7 +38,7 @@ class GTSizeCollate:
         return default_collate(samples)
 
 
-class _DataModuleBase(L.LightningDataModule):
+class DataModuleBase(L.LightningDataModule):
     """Loader plumbing shared by the DataModules (not meant to be used directly).
 
     Class attributes read by the rest of the framework:
@@ -134,7 +134,7 @@ class _DataModuleBase(L.LightningDataModule):
             # Workers are started by a clean server process, not forked from this one: a fork
             # inherits OpenCV's and OpenMP's thread pools mid-state (the DIS prior runs OpenCV
             # threads here), which deadlocked forked workers in cv2 calls.
-            multiprocessing_context=_worker_context() if self.num_workers > 0 else None,
+            multiprocessing_context=worker_context() if self.num_workers > 0 else None,
             worker_init_fn=worker_init_fn,
         )
 
@@ -158,7 +158,7 @@ class _DataModuleBase(L.LightningDataModule):
         ds = self._need("train_set", "fit")
         # a resumed run keeps the seed of its checkpoint (load_state_dict), also when Lightning
         # rebuilds the loader (reload_dataloaders_every_n_epochs)
-        seed = self._resumed_seed if self._resumed_seed is not None else _train_seed(self.seed)
+        seed = self._resumed_seed if self._resumed_seed is not None else train_seed(self.seed)
         self._train_seed = seed
         trainer = self.trainer  # None outside a Trainer: one replica, or the process group's
         replicas = dict(num_replicas=trainer.world_size, rank=trainer.global_rank) if trainer is not None else {}

@@ -40,10 +40,10 @@ def data_path_problems(data_cfg: Mapping[str, Any] | None, key: str = "data") ->
     if not data_cfg or not hasattr(data_cfg, "get"):
         return []
     from .datamodules import SyntheticDataModule
-    from .loaders import _DataModuleBase
+    from .loaders import DataModuleBase
 
     cls = _data_module_class(str(data_cfg.get("class_path") or ""))
-    if cls is None or not issubclass(cls, _DataModuleBase):
+    if cls is None or not issubclass(cls, DataModuleBase):
         return []  # another kind of DataModule (e.g. dcpi.flow's): its fields may mean other things
     generates = issubclass(cls, SyntheticDataModule)  # makes a missing data_root itself
     args = data_cfg.get("init_args") or {}

@@ -19,13 +19,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-# the logger these classes used before they moved out of dcpi.data.datamodules (log filters keep working)
-log = logging.getLogger("dcpi.data.datamodules")
+log = logging.getLogger(__name__)
 
-__all__ = ["worker_init_fn", "EpochSampler", "KeyedAugment", "ResumableLoader"]
+__all__ = ["worker_context", "worker_init_fn", "train_seed", "EpochSampler", "KeyedAugment", "ResumableLoader"]
 
 
-def _worker_context() -> str:
+def worker_context() -> str:
+    """The multiprocessing start method of loader workers: forkserver where it exists, else spawn."""
     import multiprocessing as mp
 
     return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
@@ -39,7 +39,8 @@ def worker_init_fn(worker_id: int) -> None:
     random.seed(seed)
 
 
-def _train_seed(seed: int | None) -> int:
+def train_seed(seed: int | None) -> int:
+    """The training loader's seed: ``seed`` if given, else ``seed_everything``'s (``PL_GLOBAL_SEED``), else 0."""
     if seed is not None:
         return int(seed)
     return int(os.environ.get("PL_GLOBAL_SEED", 0))

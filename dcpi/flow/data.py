@@ -228,7 +228,7 @@ class SyntheticFlowDataModule(FlowDataModule):
                 raise DatasetError(f"gen_seed {self.gen_seed} is the seed of the depth set {dpath}: the flow set "
                                    f"{root} would repeat its scenes; choose another gen_seed", dpath)
         default = os.path.normpath(str(root)) == os.path.normpath(DEFAULT_FLOW_ROOT)
-        if root.exists() and any(root.iterdir()) and not (root / write._INCOMPLETE).exists():
+        if root.exists() and any(root.iterdir()) and not (root / write.INCOMPLETE_MARKER).exists():
             raise DatasetError(f"{root} holds files but no synthetic set (no meta.json); point data_root elsewhere", root)
         if not (self.generate or default):
             raise DatasetError(f"no synthetic flow set in {root}: set generate: true to generate one there", root)
@@ -288,7 +288,7 @@ class SintelFlowDataModule(FlowDataModule):
         **kwargs: :class:`FlowDataModule`'s.
     """
 
-    def __init__(self, data_root: str, pass_name: str = "clean", val_scenes: list[str] = SINTEL_VAL_SCENES,  # noqa: B006
+    def __init__(self, data_root: str, pass_name: str = "clean", val_scenes: list[str] = SINTEL_VAL_SCENES,
                  crop: list[int] | None = [368, 768], **kwargs: Any) -> None:  # noqa: B006
         super().__init__(crop=crop, **kwargs)
         if pass_name not in ("clean", "final"):

@@ -113,7 +113,6 @@ from __future__ import annotations
 
 from .cli import main
 from .constants import (
-    _INCOMPLETE,
     CAMERA_HEIGHT,
     DEFAULT_EXT,
     DEFAULT_FRAMES,
@@ -130,6 +129,7 @@ from .constants import (
     FADE_LO_PX,
     FPS,
     GENERATOR_VERSION,
+    INCOMPLETE_MARKER,
     JPEG_QUALITY,
     PNG_COMPRESSION,
     SAMPLING,

@@ -33,7 +33,7 @@ EDGE_FILTER_PX = 2.0
 #: over half-pixel-spaced rays, 4 rays per pixel).
 SAMPLING = "quincunx"
 
-_INCOMPLETE = ".synthetic_incomplete"
+INCOMPLETE_MARKER = ".synthetic_incomplete"
 _NEAR = 0.05  # rays hitting closer than this are ignored (nothing is ever that close)
 _SPLITS = {"train": 0, "val": 1, "test": 2}
 PathLike = str | os.PathLike

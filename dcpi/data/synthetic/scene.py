@@ -245,7 +245,7 @@ def make_scene(seed: int, split: str = "train", index: int = 0, frames: int = DE
     road_half = lanes * lane_w + park
     walk_w = rng.uniform(2.5, 4.0)
     ego_lane = int(rng.integers(lanes))  # 0 = inner lane
-    x_lane = lambda k, side=1: side * (k + 0.5) * lane_w  # noqa: E731
+    x_lane = lambda k, side=1: side * (k + 0.5) * lane_w
 
     # --- ego trajectory ------------------------------------------------------------------
     nk = max(2, M // 8 + 2)

@@ -11,7 +11,6 @@ import cv2
 import numpy as np
 
 from .constants import (
-    _INCOMPLETE,
     CAMERA_HEIGHT,
     DEFAULT_EXT,
     DEFAULT_FRAMES,
@@ -25,6 +24,7 @@ from .constants import (
     DYNAMIC_THRESHOLD_PX,
     FPS,
     GENERATOR_VERSION,
+    INCOMPLETE_MARKER,
     JPEG_QUALITY,
     PNG_COMPRESSION,
     SKY_DEPTH,
@@ -171,7 +171,7 @@ def generate(out: PathLike, scenes: int = DEFAULT_SCENES, frames: int = DEFAULT_
         raise ValueError(f"generate: bad sizes scenes={scenes} val={val_scenes} test={test_scenes} "
                          f"frames={frames} size={height}x{width} (need frames >= 2, sizes >= 8)")
     out = Path(out)
-    meta_path, marker = out / "meta.json", out / _INCOMPLETE
+    meta_path, marker = out / "meta.json", out / INCOMPLETE_MARKER
     ours = marker.exists()
     if meta_path.exists():
         try:
