@@ -276,7 +276,7 @@ def test_a_data_root_that_is_a_file_is_reported_as_a_file_by_every_datamodule(tm
     with pytest.raises(DatasetError, match="missing dataset root"):
         FolderDataset(str(tmp_path / "nope"), "train", FH, FW)
     kroot = make_kitti(tmp_path / "k")
-    assert len(KittiDataModule(str(kroot), str(sd), 16, 48, num_workers=0)._make("train")) == 1
+    assert len(KittiDataModule(str(kroot), str(sd), 16, 48, num_workers=0).make_dataset("train")) == 1
 
 
 # ---------------------------------------------------------------------------------------------

@@ -25,10 +25,13 @@ import logging
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .base import lenient_index
 from .io import DatasetError, collect_data_warnings, listing
+
+if TYPE_CHECKING:
+    from .loaders import DataModuleBase
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +119,7 @@ def _dedupe(problems: Iterable[DataProblem]) -> list[DataProblem]:
     return out
 
 
-def check_data(datamodule: Any, stages: Sequence[str] = ("fit", "test"), num_workers: int = 2) -> list[DataProblem]:
+def check_data(datamodule: DataModuleBase, stages: Sequence[str] = ("fit", "test"), num_workers: int = 2) -> list[DataProblem]:
     """Every problem with the files ``datamodule`` would read in ``stages`` (``"fit"``:
     train + val, ``"validate"``: val, ``"test"`` / ``"predict"``: test), as a list of
     :class:`DataProblem` (empty: all good). Reads in ``num_workers`` threads.
@@ -132,14 +135,12 @@ def check_data(datamodule: Any, stages: Sequence[str] = ("fit", "test"), num_wor
     splits: list[str] = []
     for s in stages:
         splits += [sp for sp in STAGE_SPLITS[s] if sp not in splits]
-    root = str(getattr(datamodule, "data_root", ""))
+    root = str(datamodule.data_root)
     problems: list[DataProblem] = []
-    prepare = getattr(datamodule, "prepare_data", None)
-    if prepare is not None:
-        try:
-            prepare()
-        except DatasetError as e:
-            return _from_error(e, root, "")
+    try:
+        datamodule.prepare_data()
+    except DatasetError as e:
+        return _from_error(e, root, "")
     for split in splits:
         ds = getattr(datamodule, f"{split}_set", None)
         failed = False
@@ -147,7 +148,7 @@ def check_data(datamodule: Any, stages: Sequence[str] = ("fit", "test"), num_wor
             # a lenient index: bad scenes, dates or lines are recorded and left out, the rest is checked
             with lenient_index() as index_problems, collect_data_warnings() as msgs:
                 try:
-                    ds = datamodule._make(split)
+                    ds = datamodule.make_dataset(split)
                 except DatasetError as e:
                     problems += _from_error(e, root, split)
                     failed = True
@@ -158,10 +159,10 @@ def check_data(datamodule: Any, stages: Sequence[str] = ("fit", "test"), num_wor
             problems += [DataProblem(p or root, m, "warning") for p, m in msgs]
         if ds is None:
             if split == "val" and not failed:
-                reason = getattr(datamodule, "_val_off_reason", None) or "no validation set"
+                reason = datamodule.val_off_reason or "no validation set"
                 problems.append(DataProblem(root, f"{reason}: validation is switched off", "warning"))
             continue
-        bs = int(getattr(datamodule, "test_batch_size", 1)) if split == "test" else 1
+        bs = datamodule.test_batch_size if split == "test" else 1
         problems += check_dataset(ds, num_workers, bs)
     return _dedupe(problems)
 

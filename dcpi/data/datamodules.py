@@ -117,14 +117,14 @@ class KittiDataModule(DataModuleBase):
         self.eval_protocol = "kitti_eigen_benchmark" if bench else "kitti_eigen"
         self.gt_depths_path = gt_depths_path
 
-    def _make(self, split: str) -> Dataset | None:
+    def make_dataset(self, split: str) -> Dataset | None:
         check_dir(self.data_root, "KITTI raw root (data_root)")
         if split == "train":
             return KittiRawDataset(self.data_root, str(self.split_dir / "train_files.txt"), "train", **self.ds_kwargs)
         if split == "val":
             f = self.split_dir / "val_files.txt"
             if not f.is_file():
-                self._val_off_reason = f"no {f}"
+                self.val_off_reason = f"no {f}"
                 return None
             return KittiRawDataset(self.data_root, str(f), "val", **self.ds_kwargs)
         d = self.test_split_dir or self.split_dir
@@ -212,18 +212,18 @@ class FolderDataModule(DataModuleBase):
     def _size(self) -> tuple[int, int]:
         return int(self.height), int(self.width)
 
-    def _make(self, split: str) -> Dataset | None:
+    def make_dataset(self, split: str) -> Dataset | None:
         root = check_dir(self.data_root, "dataset root (data_root)")
         split_file = {"train": self.train_split, "val": self.val_split, "test": self.test_split}[split]
         if split == "val" and split_file is None:
             lists = [p for p in (root / "val.txt", root / "training" / "val.txt") if p.is_file()]
             if not lists:
-                self._val_off_reason = f"no val.txt in {root} (nor in {root / 'training'})"
+                self.val_off_reason = f"no val.txt in {root} (nor in {root / 'training'})"
                 return None
             from .io import read_text_file
 
             if not read_text_file(lists[0], "scene list").strip():
-                self._val_off_reason = f"empty scene list {lists[0]}"
+                self.val_off_reason = f"empty scene list {lists[0]}"
                 return None
         h, w = self._size()
         if split == "test":
@@ -398,7 +398,7 @@ class Make3DDataModule(DataModuleBase):
         self.data_root, self.split_file = data_root, split_file
         self.height, self.width, self.crop = height, width, crop
 
-    def _make(self, split: str) -> Dataset | None:
+    def make_dataset(self, split: str) -> Dataset | None:
         if split != "test":
             return None
         check_dir(self.data_root, "Make3D root (data_root)")

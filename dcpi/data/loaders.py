@@ -53,6 +53,7 @@ class DataModuleBase(L.LightningDataModule):
     val_has_depth_gt: bool = False
     has_val_set: bool | None = None
 
+    data_root: str
     train_set: Dataset | None
     val_set: Dataset | None
     test_set: Dataset | None
@@ -70,7 +71,7 @@ class DataModuleBase(L.LightningDataModule):
         super().__init__()
         self.check = bool(check)
         self._checked: set = set()
-        self._val_off_reason: str | None = None
+        self.val_off_reason: str | None = None
         self.batch_size = int(batch_size)
         self.val_batch_size = int(val_batch_size) if val_batch_size is not None else self.batch_size
         self.test_batch_size = int(test_batch_size)
@@ -90,7 +91,7 @@ class DataModuleBase(L.LightningDataModule):
             self._resumed_seed = int(state_dict["train_seed"])
 
     # subclasses build the datasets
-    def _make(self, split: str) -> Dataset | None:  # pragma: no cover - abstract
+    def make_dataset(self, split: str) -> Dataset | None:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def setup(self, stage: str | None = None) -> None:
@@ -98,21 +99,21 @@ class DataModuleBase(L.LightningDataModule):
             self._run_check(stage)
         if stage in (None, "fit"):
             if self.train_set is None:
-                self.train_set = self._make("train")
+                self.train_set = self.make_dataset("train")
         if stage in (None, "fit", "validate"):
             if self.val_set is None and self.has_val_set is None:
-                self.val_set = self._make("val")
+                self.val_set = self.make_dataset("val")
                 self.has_val_set = self.val_set is not None
                 if not self.has_val_set:
                     self.val_has_depth_gt = False
                     rank_zero_warn(
-                        f"{self._val_off_reason or 'no validation set'}: validation is switched off "
+                        f"{self.val_off_reason or 'no validation set'}: validation is switched off "
                         "(no val/... metric is logged)",
                         category=UserWarning,
                     )
         if stage in (None, "test", "predict"):
             if self.test_set is None:
-                self.test_set = self._make("test")
+                self.test_set = self.make_dataset("test")
 
     def _run_check(self, stage: str | None) -> None:
         """``check=True``: read every file of the stage first, raise all problems at once."""
