@@ -6,6 +6,9 @@
   module ends.
 * ``synthetic_cli_args``: the command-line arguments that point ``configs/synthetic.yaml`` at a
   set and a log folder with no workers and batch 2.
+* ``kitti_root``: a module-scoped tiny KITTI raw tree (``tests.datatrees.make_kitti``; read-only).
+* ``autocast_scene``, ``bf16_autocast``: the analytic scene and the CPU bf16 autocast of the
+  mixed-precision tests (``tests/test_robustness_*.py``).
 """
 from __future__ import annotations
 
@@ -85,3 +88,11 @@ def loss_references(tmp_path_factory):
     from tests.test_loss_equality import load_references
 
     return load_references(tmp_path_factory.mktemp("loss_reference"))
+
+
+@pytest.fixture(scope="module")
+def kitti_root(tmp_path_factory) -> Path:
+    """A tiny KITTI raw tree (``tests.datatrees.make_kitti``), one per test module (read-only)."""
+    from tests.datatrees import make_kitti
+
+    return make_kitti(tmp_path_factory.mktemp("kitti"))

@@ -23,7 +23,7 @@ from dcpi.data import (
 from dcpi.data.io import DataWarning, read_image, read_intrinsics_txt, read_kitti_calib, read_velodyne
 from dcpi.data.splits import read_scene_list, read_split_file
 from dcpi.eval import DepthEvaluator, EvalInputError, evaluate_saved_predictions
-from tests.test_data import DATE, FH, FOLDER, FOLDER_K, FW, VELO_POINTS, _texture, make_folder, make_kitti, write_lines
+from tests.datatrees import DATE, FH, FOLDER, FOLDER_K, FW, VELO_POINTS, make_folder, make_kitti, texture, write_lines
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def test_truncated_jpeg_is_an_error_naming_the_file_in_train_and_test(tmp_path):
 
 
 def test_truncated_png_and_empty_image_name_the_file(tmp_path):
-    img = _texture(np.random.default_rng(0), 20, 30)
+    img = texture(np.random.default_rng(0), 20, 30)
     p = tmp_path / "a.png"
     cv2.imwrite(str(p), img)
     assert read_image(p).shape == (20, 30, 3)
@@ -73,7 +73,7 @@ def test_truncated_png_and_empty_image_name_the_file(tmp_path):
 
 
 def test_complete_jpegs_with_padding_or_trailing_data_still_load(tmp_path):
-    img = _texture(np.random.default_rng(1), 24, 40)
+    img = texture(np.random.default_rng(1), 24, 40)
     p = tmp_path / "a.jpg"
     cv2.imwrite(str(p), img)
     ref = read_image(p)
@@ -135,7 +135,7 @@ def test_frame_names_that_do_not_sort_numerically_are_an_error(tmp_path):
     d.mkdir(parents=True)
     np.savetxt(d / "cam.txt", FOLDER_K)
     for i in (1, 2, 9, 10, 11):
-        cv2.imwrite(str(d / f"{i}.jpg"), _texture(np.random.default_rng(i), FH, FW))
+        cv2.imwrite(str(d / f"{i}.jpg"), texture(np.random.default_rng(i), FH, FW))
     write_lines(tmp_path / "r/train.txt", ["s"])
     with pytest.raises(DatasetError, match="zero-pad") as ei:
         FolderDataset(str(tmp_path / "r"), "train", FH, FW)

@@ -1,12 +1,14 @@
 """The data check (issue 18): every file a run would read, every problem at once."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from dcpi.data import DatasetError, FolderDataModule, KittiDataModule, SyntheticDataModule
 from dcpi.data.check import DataProblem, check_data
-from tests.test_data import FH, FOLDER, FW, make_folder, make_kitti, write_lines
+from tests.datatrees import FH, FOLDER, FW, make_folder, make_kitti, restore_at, write_lines
 
 
 def _break_folder(root):
@@ -116,3 +118,32 @@ def test_check_and_generate_are_lightningcli_arguments():
         assert cfg.data.check is True
         if cls is SyntheticDataModule:
             assert cfg.data.generate is True
+
+
+def test_cli_check_prints_each_of_these_problems(tiny_synthetic, tmp_path, capsys):
+    import shutil
+
+    from dcpi import cli
+    from tests.conftest import synthetic_data_args
+
+    config = str(Path(__file__).resolve().parents[1] / "configs" / "synthetic.yaml")
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_synthetic, bad)
+    train = write_lines(bad / "train.txt", ["train_000", "train_000"])  # a duplicate line
+    val = write_lines(bad / "val.txt", ["val_000", "../../elsewhere/val_000"])  # outside data_root
+    shutil.copytree(bad / "training/val_000", tmp_path / "elsewhere/val_000")
+    scene = bad / "training/val_000"
+    for p in sorted(scene.glob("*.jpg"))[2:]:  # 2 frames left: shorter than a snippet
+        p.unlink()
+    h, w = restore_at(bad / "training/train_000", 2.0)  # stored at 2x, cam.txt as it was
+    assert cli.main(["check", "--config", config, *synthetic_data_args(bad)]) == 1
+    cap = capsys.readouterr()
+    lines = cap.out.splitlines()
+    assert any(ln.startswith(f"warning: scene list {train}: 1 duplicate line(s) dropped") for ln in lines), cap.out
+    assert "line 2 ('train_000') repeats line 1 ('train_000')" in cap.out
+    assert f"scene list {val}, line 2: '../../elsewhere/val_000' resolves to" in cap.out
+    assert any(ln.startswith(f"warning: scene {scene} has 2 frame(s)") for ln in lines), cap.out
+    assert f"warning: intrinsics {bad / 'training/train_000/cam.txt'} do not fit the {h}x{w} (HxW)" in cap.out
+    # val.txt has no scene left that gives a snippet: what a run would stop at
+    assert f"no training snippets from scene list {val}" in cap.out
+    assert "check: 2 error(s), 3 warning(s)" in cap.err, cap.out

@@ -25,7 +25,7 @@ from dcpi.eval.external import load_gt_source
 from dcpi.gt_file import RefusedPickleError, read_gt_file, write_gt_file
 from dcpi.models.weights import UntrustedPickleError
 from tests.conftest import SYNTHETIC_CONFIG, synthetic_data_args
-from tests.test_data import FOLDER, make_kitti, write_lines
+from tests.datatrees import FOLDER, make_kitti, write_lines
 
 torch.set_num_threads(2)
 

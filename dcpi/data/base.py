@@ -24,7 +24,7 @@ loaded sample's K against (``W x H`` the stored image size, ``cx, cy, fx, fy`` f
 
 The intrinsics of KITTI (all dates), DDAD, nuScenes, Waymo, Cityscapes and NYU pass at their
 native size and at any size they are resized to with K scaled along; the same K on an image 2x
-or 0.5x the size fails rule 2 (``tests/test_data_issue39.py``). A sample whose K fails is used
+or 0.5x the size fails rule 2 (``tests/test_data_base.py``). A sample whose K fails is used
 as it is (K scaled to the network size as always), with a :class:`~dcpi.data.io.DataWarning`
 that names the K's file, the image and its size, once per (K file, image size) and process; the
 data check reports it for every such scene.
