@@ -6,16 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dcpi.data import (
-    FolderDataset,
-)
-from tests.datatrees import (
-    FH,
-    FOLDER_K,
-    FW,
-    texture,
-    write_lines,
-)
+from dcpi.data import FolderDataset
+from tests.datatrees import FH, FOLDER_K, FW, texture, write_lines
 
 
 def _K(fx, fy, cx, cy) -> np.ndarray:

@@ -6,15 +6,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from dcpi.data import (
-    DatasetError,
-    FolderDataset,
-)
+from dcpi.data import DatasetError, FolderDataset
 from dcpi.geometry import rigid_flow, warp
-from tests.datatrees import (
-    SH,
-    SW,
-)
+from tests.datatrees import SH, SW
 
 
 def test_folder_gt_extras_flip_consistently(tiny_synthetic):

@@ -10,14 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from dcpi.data import (
-    DatasetError,
-    KittiCalib,
-    KittiRawDataset,
-    KittiTestDataset,
-    export_gt_depths,
-    generate_depth_map,
-)
+from dcpi.data import DatasetError, KittiCalib, KittiRawDataset, KittiTestDataset, export_gt_depths, generate_depth_map
 from dcpi.data.io import DataWarning
 from dcpi.geometry import flip_intrinsics, scale_intrinsics
 from tests.datatrees import (
@@ -192,8 +185,6 @@ def test_missing_neighbour_raises_or_falls_back(kitti_root, tmp_path, caplog):
 
 
 def test_kitti_duplicate_split_lines_are_dropped_with_a_warning(kitti_root, tmp_path):
-    from dcpi.data.kitti import KittiRawDataset
-
     split = write_lines(tmp_path / "train_files.txt", [f"{FOLDER} 2 l", f"{FOLDER} 3 l", f"{FOLDER} 0000000002 l"])
     with pytest.warns(DataWarning, match=r"(?s)train_files\.txt.*line 3 .* repeats line 1"):
         ds = KittiRawDataset(str(kitti_root), str(split), "train", 16, 48, augment=False)
@@ -206,16 +197,12 @@ def test_kitti_duplicate_split_lines_are_dropped_with_a_warning(kitti_root, tmp_
 
 @pytest.mark.parametrize("entry", ["../elsewhere/2011_09_26_drive_0001_sync", "/abs/2011_09_26_drive_0001_sync"])
 def test_kitti_split_entries_outside_the_root_are_errors_naming_the_line(kitti_root, tmp_path, entry):
-    from dcpi.data.kitti import KittiRawDataset
-
     split = write_lines(tmp_path / "train_files.txt", [f"{FOLDER} 2 l", f"{entry} 2 l"])
     with pytest.raises(DatasetError, match=r"(?s)train_files\.txt: 1 entr.* outside .*line 2: "):
         KittiRawDataset(str(kitti_root), str(split), "train", 16, 48, augment=False)
 
 
 def test_a_kitti_root_that_is_a_file_says_so(tmp_path):
-    from dcpi.data.kitti import KittiRawDataset
-
     f = tmp_path / "kitti_raw"
     f.write_text("not a folder")
     split = write_lines(tmp_path / "train_files.txt", [f"{FOLDER} 2 l"])

@@ -5,16 +5,8 @@ import cv2
 import pytest
 import torch
 
-from dcpi.data import (
-    DatasetError,
-    Make3DDataset,
-)
-from tests.datatrees import (
-    TEST_KEYS,
-    aa_resize,
-    make_make3d,
-    write_lines,
-)
+from dcpi.data import DatasetError, Make3DDataset
+from tests.datatrees import TEST_KEYS, aa_resize, make_make3d, write_lines
 
 
 def test_make3d_crop_and_gt(tmp_path):

@@ -4,9 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dcpi.data import (
-    SyntheticDataModule,
-)
+from dcpi.data import SyntheticDataModule
 
 
 @pytest.fixture(scope="module")

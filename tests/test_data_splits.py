@@ -3,15 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from dcpi.data import (
-    DatasetError,
-    read_split_file,
-)
-from tests.datatrees import (
-    SPLITS,
-    data_warnings,
-    write_lines,
-)
+from dcpi.data import DatasetError, read_split_file
+from tests.datatrees import SPLITS, data_warnings, write_lines
 
 REAL_COUNTS = {
     "eigen/test_files.txt": 697,
