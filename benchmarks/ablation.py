@@ -29,12 +29,9 @@ The oracle prior (the synthetic set's GT flow as the FlowNet) is a config for th
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import re
 import sys
 import time
-import typing
 from pathlib import Path
 
 from dcpi.experiments import staged
@@ -43,31 +40,6 @@ from dcpi.experiments.records import Budget, write_json
 from dcpi.experiments.runs import build
 
 PCG = "pcg"  # the family with no config of its own: the PCG stream of the data set's config
-
-
-def _field_help(cls) -> dict[str, str]:
-    """The ``Args:`` entries of a dataclass's docstring, by field name."""
-    doc = (cls.__doc__ or "").split("Args:", 1)[-1]
-    out: dict[str, str] = {}
-    for m in re.finditer(r"^\s{8}(\w+): (.*?)(?=^\s{8}\w+: |\Z)", doc, re.M | re.S):
-        out[m.group(1)] = " ".join(m.group(2).split())
-    return out
-
-
-def add_protocol_arguments(ap: argparse.ArgumentParser) -> None:
-    """One option per :class:`dcpi.experiments.staged.StagedProtocol` field, its default the field's."""
-    helps, hints = _field_help(staged.StagedProtocol), typing.get_type_hints(staged.StagedProtocol)
-    for f in dataclasses.fields(staged.StagedProtocol):
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        flag, hint = "--" + f.name.replace("_", "-"), hints[f.name]
-        kw: dict = {"default": default, "dest": f.name, "help": f"{helps.get(f.name, '')} (default: %(default)s)"}
-        if hint is bool:
-            ap.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        elif typing.get_origin(hint) is list:
-            ap.add_argument(flag, nargs="+", type=typing.get_args(hint)[0], **kw)
-        else:
-            base = next(t for t in (typing.get_args(hint) or (hint,)) if t is not type(None))
-            ap.add_argument(flag, type=base, **kw)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -86,7 +58,7 @@ def parser() -> argparse.ArgumentParser:
                     help="config files for the rows with the CPG stream only (e.g. configs/ablation/prior/gt_flow.yaml)")
     ap.add_argument("--cpg-set", nargs="+", default=[], metavar="KEY=VALUE",
                     help="dotted overrides of the rows with the CPG stream only (the baseline row's record is reused)")
-    add_protocol_arguments(ap)
+    staged.add_protocol_arguments(ap)
     ap.add_argument("--budget-minutes", type=float, default=None,
                     help="stop cleanly between units once this wall time is spent (a rerun goes on)")
     ap.add_argument("--cache-dir", default="data_cache/ablation", help="Stage A's weights and checkpoints (not committed)")
@@ -118,10 +90,6 @@ def experiment(args: argparse.Namespace, family: str = PCG) -> staged.Experiment
                              a_overrides=args.a_set, cpg_configs=args.cpg_config, cpg_overrides=args.cpg_set, family=name)
 
 
-def protocol(args: argparse.Namespace) -> staged.StagedProtocol:
-    return staged.StagedProtocol(**{f.name: getattr(args, f.name) for f in dataclasses.fields(staged.StagedProtocol)})
-
-
 def slim(fam: dict) -> dict:
     """A family's report without the per-image scores (they stay in the per-row files)."""
     out = json.loads(json.dumps(fam, default=float))
@@ -134,7 +102,7 @@ def slim(fam: dict) -> dict:
 
 
 def main_staged(args: argparse.Namespace, argv: list[str]) -> int:
-    proto, budget, t0 = protocol(args), Budget(args.budget_minutes), time.perf_counter()
+    proto, budget, t0 = staged.StagedProtocol.from_namespace(args), Budget(args.budget_minutes), time.perf_counter()
     out = Path(args.out)
     report = json.loads(out.read_text()) if out.is_file() else {}
     families = report.get("families", {})  # the families of earlier runs that this one does not touch stay

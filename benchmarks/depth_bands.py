@@ -8,23 +8,25 @@ is weighted by its pixels, unlike the protocol's mean over images) and the mean 
 (below 1: too near). The last row pools every band; its Abs Rel is the pixel-weighted one, which
 differs from the protocol's per-image mean.
 
+The model is the ``baseline`` row of ``configs/ablation/`` on the data set's config (``--config``,
+default ``configs/synthetic.yaml``; its data, resolution and depth range), with dotted overrides
+(``--set data.init_args.data_root=...``) and the weights of a Stage A file of the staged ablation
+(``stageA-<key>.pt``, or any Lightning checkpoint of such a model)::
+
     python benchmarks/depth_bands.py --weights data_cache/ablation/stageA-<key>.pt \\
-        --data-root data_cache/synthetic-tc3-s32 --height 64 --width 224
+        --set data.init_args.data_root=data_cache/synthetic-s32 data.init_args.scenes=32
 """
 from __future__ import annotations
 
 import argparse
 import itertools
-import sys
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from dcpi.eval.evaluate import evaluate_sample  # noqa: E402
+from dcpi.eval.evaluate import evaluate_sample
 
 DEFAULT_BANDS = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 80.0)
 
@@ -80,29 +82,26 @@ def table(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    import ablation as ab
-
-    from dcpi.data import SyntheticDataModule
+    from dcpi.experiments.claims import BASELINE
+    from dcpi.experiments.runs import build, load_nets, net_weights
+    from dcpi.experiments.staged import rows_in
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--weights", required=True, help="a Stage A file of benchmarks/ablation.py (stageA-<key>.pt)")
-    ap.add_argument("--data-root", required=True)
-    ap.add_argument("--height", type=int, default=None)
-    ap.add_argument("--width", type=int, default=None)
+    ap.add_argument("--weights", required=True, help="a Stage A file of the staged ablation (stageA-<key>.pt) or a .ckpt")
+    ap.add_argument("--config", nargs="+", default=["configs/synthetic.yaml"], help="the data set's config file(s)")
+    ap.add_argument("--rows-dir", default="configs/ablation", help=f"where the {BASELINE!r} row's config is")
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="dotted overrides of the configs")
     ap.add_argument("--bands", type=float, nargs="+", default=list(DEFAULT_BANDS))
-    ap.add_argument("--batch-size", type=int, default=8)
     args = ap.parse_args(argv)
     bands = tuple(args.bands)
     if len(bands) < 2 or any(b >= a for b, a in itertools.pairwise(bands)):
         raise SystemExit(f"--bands must be at least two increasing edges, got {list(bands)}")
-    dm = SyntheticDataModule(args.data_root, batch_size=args.batch_size, num_workers=0, height=args.height,
-                             width=args.width)
-    dm.setup("test")
-    model = ab.build(ab.ROWS["baseline"], 0, prior="none")
-    ab.load_stage_a(model, Path(args.weights))
-    model.eval()
+    unit = build([*args.config, rows_in(args.rows_dir)[BASELINE]], args.set)
+    load_nets(unit.model, net_weights(Path(args.weights)))
+    unit.datamodule.setup("test")
+    unit.model.eval()
     with torch.no_grad():
-        rows = band_stats(model, dm.test_dataloader(), bands)
+        rows = band_stats(unit.model, unit.datamodule.test_dataloader(), bands)
     print(table(rows))
     return 0
 

@@ -19,9 +19,12 @@ budget stops between units, or at Stage A's next curve point, from where a rerun
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import os
+import re
 import time
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,6 +86,30 @@ class StagedProtocol:
 
     def stage_b_lr(self) -> float:
         return OptimConfig().lr if self.b_lr is None else float(self.b_lr)
+
+    @classmethod
+    def from_namespace(cls, ns: argparse.Namespace) -> StagedProtocol:
+        """The protocol of a namespace parsed with :func:`add_protocol_arguments`'s options."""
+        return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)})
+
+
+def add_protocol_arguments(ap: argparse.ArgumentParser) -> None:
+    """One option per :class:`StagedProtocol` field (``--a-steps``, ``--b-anneal/--no-b-anneal``,
+    ...), its default the field's and its help the field's ``Args:`` entry: a driver restates none."""
+    doc = (StagedProtocol.__doc__ or "").split("Args:", 1)[-1]
+    helps = {m.group(1): " ".join(m.group(2).split())
+             for m in re.finditer(r"^ {8}(\w+): (.*?)(?=^ {8}\w+: |\Z)", doc, re.M | re.S)}
+    hints = typing.get_type_hints(StagedProtocol)
+    for f in dataclasses.fields(StagedProtocol):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        flag, hint = "--" + f.name.replace("_", "-"), hints[f.name]
+        kw: dict = {"default": default, "dest": f.name, "help": f"{helps.get(f.name, '')} (default: %(default)s)"}
+        if hint is bool:
+            ap.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        elif typing.get_origin(hint) is list:
+            ap.add_argument(flag, nargs="+", type=typing.get_args(hint)[0], **kw)
+        else:
+            ap.add_argument(flag, type=next(t for t in typing.get_args(hint) or (hint,) if t is not type(None)), **kw)
 
 
 @dataclass
