@@ -62,7 +62,7 @@ class DCPICheckpoint(ModelCheckpoint):
         return self.last.best_model_path if self.last is not None else None
 
     def setup(self, trainer, pl_module, stage: str) -> None:
-        dm = getattr(trainer, "datamodule", None)
+        dm = trainer.datamodule
         if self._auto and getattr(dm, "has_val_set", None) is False:
             # no validation set: nothing val/... is logged, so there is no best; last.ckpt only
             self.monitor, self.save_top_k = None, 0
@@ -177,7 +177,7 @@ class GracefulInterrupt(Callback):
 
     def on_train_start(self, trainer, pl_module) -> None:
         # a SIGTERM during data preparation or the sanity check went to Lightning's own handler
-        if getattr(trainer, "received_sigterm", False) and self.signum is None:
+        if trainer.received_sigterm and self.signum is None:
             self.signum = signal.SIGTERM
         self._install()
 
@@ -290,7 +290,7 @@ class DepthTestEvaluation(Callback):
 
         name = self.protocol
         if name is None:
-            name = getattr(getattr(trainer, "datamodule", None), "eval_protocol", None) or "kitti_eigen"
+            name = getattr(trainer.datamodule, "eval_protocol", None) or "kitti_eigen"
         self.evaluator = DepthEvaluator(name, pred_kind="disp", num_vis=self.num_vis)
 
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:

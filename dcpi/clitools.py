@@ -27,7 +27,7 @@ class CheckpointError(CLIError):
     """A checkpoint that cannot be read, written, or does not fit the configured model."""
 
 
-def _known_errors() -> tuple[type[BaseException], ...]:
+def known_errors() -> tuple[type[BaseException], ...]:
     """The project's own error types: reported in one line at the CLI boundary."""
     from dcpi.data.io import DatasetError
     from dcpi.eval.external import EvalInputError
@@ -72,7 +72,7 @@ def is_depth_model(model_cfg: Any) -> bool:
     return isinstance(cls, type) and issubclass(cls, DCPIDepth)
 
 
-def _one_line(exc: BaseException) -> str:
+def one_line(exc: BaseException) -> str:
     """The message of ``exc`` without a DataLoader worker's embedded traceback."""
     msg = str(exc).strip()
     if "Original Traceback" in msg:  # re-raised from a DataLoader worker
@@ -121,9 +121,9 @@ def read_checkpoint(path: str | Path) -> dict:
             ckpt = torch.load(p, map_location="cpu", weights_only=True, mmap=True)
         except RuntimeError:  # an old, non-zip torch file cannot be memory-mapped
             ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any reader failure: not a checkpoint
+    except Exception as e:  # any reader failure: not a checkpoint
         raise CheckpointError(f"{p} is not a PyTorch checkpoint ({type(e).__name__}: "
-                              f"{_one_line(e)[:160]})") from e
+                              f"{one_line(e)[:160]})") from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         keys = sorted(ckpt)[:6] if isinstance(ckpt, dict) else type(ckpt).__name__
         raise CheckpointError(f"{p} is not a dcpi-depth (Lightning) checkpoint: it has no 'state_dict' "
@@ -180,8 +180,6 @@ def load_weights(model, ckpt_path: str | None) -> None:
     model.load_state_dict(ckpt["state_dict"], strict=True)
 
 
-_load_weights = load_weights  # the name the tests and benchmarks used
-
 
 def _ckpt_score(p: Path) -> float | None:
     m = re.search(r"(?:absrel|photo)(-?[0-9.]+?)(?:-v\d+)?\.ckpt$", p.name)
@@ -209,7 +207,7 @@ def resolve_run_checkpoint(root: Path, which: str) -> Path:
     return max(found, key=lambda f: f.stat().st_mtime)
 
 
-def _run_dir_of(ckpt: Path) -> Path | None:
+def run_dir_of(ckpt: Path) -> Path | None:
     """The run folder ``<save_dir>/<name>/<version>`` of a checkpoint in its ``checkpoints/``."""
     ckpt = ckpt.resolve()
     if ckpt.parent.name != "checkpoints":
@@ -220,7 +218,7 @@ def _run_dir_of(ckpt: Path) -> Path | None:
     return None
 
 
-class _GuardedCheckpointIO(CheckpointIO):
+class GuardedCheckpointIO(CheckpointIO):
     """Wraps the strategy's CheckpointIO: a local checkpoint is written to ``<path>.partial`` in
     its own folder and then renamed over ``<path>`` (atomic on one file system), so a failed write
     (a full disk, permissions) leaves no truncated ``.ckpt`` and any previous file at that path
@@ -307,7 +305,7 @@ def join_negative_numbers(argv: Sequence[str]) -> list[str]:
     return out
 
 
-def _typed_keys(argv: Sequence[str], prefix: str) -> list[str]:
+def typed_keys(argv: Sequence[str], prefix: str) -> list[str]:
     """Config keys the user typed on the command line under ``prefix`` (``model``, ``trainer``...)."""
     keys = []
     for tok in argv:
@@ -319,7 +317,7 @@ def _typed_keys(argv: Sequence[str], prefix: str) -> list[str]:
     return keys
 
 
-def _resolve_key(ns: Namespace, key: str) -> str | None:
+def resolve_key(ns: Namespace, key: str) -> str | None:
     """``model.depth_net`` -> ``model.init_args.depth_net`` (subclass-mode shorthand)."""
     cur: Any = ns
     out: list[str] = []
@@ -335,25 +333,7 @@ def _resolve_key(ns: Namespace, key: str) -> str | None:
     return ".".join(out)
 
 
-def _pop_option(argv: list[str], name: str) -> tuple[list[str], str | None]:
-    """Remove ``name VALUE`` / ``name=VALUE`` from argv; return (argv, VALUE)."""
-    out, value, skip = [], None, False
-    for i, tok in enumerate(argv):
-        if skip:
-            skip = False
-            continue
-        if tok == name:
-            if i + 1 >= len(argv):
-                raise CLIError(f"{name} needs a value")
-            value, skip = argv[i + 1], True
-        elif tok.startswith(name + "="):
-            value = tok.split("=", 1)[1]
-        else:
-            out.append(tok)
-    return out, value
-
-
-def _check_not_file(path: str | None, what: str) -> None:
+def check_not_file(path: str | None, what: str) -> None:
     if path is None:
         return
     p = Path(path)
@@ -364,13 +344,12 @@ def _check_not_file(path: str | None, what: str) -> None:
             return
 
 
-def _check_output_file(path: str, what: str) -> Path:
+def check_output_file(path: str, what: str) -> Path:
     p = Path(path)
     if p.is_dir():
         raise CLIError(f"{what} {p} is a folder; give a file name")
-    _check_not_file(str(p.parent), f"the folder of {what}")
+    check_not_file(str(p.parent), f"the folder of {what}")
     return p
-
 
 
 # ----------------------------------------------------------------------------- config files

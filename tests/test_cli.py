@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from dcpi import cli
+from dcpi.clitools import load_weights
 from tests.conftest import synthetic_data_args
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,9 +69,8 @@ def test_reload_from_saved_config_and_checkpoint(trained, tmp_path, capsys):
     assert "Abs Rel" in printed and "full image" in printed
     metrics = json.loads(next(out_dir.rglob("metrics.json")).read_text())
     # the model that was tested is the checkpoint's: rebuild it by hand and compare one prediction
-    from jsonargparse import ArgumentParser  # noqa: F401  (jsonargparse is what rebuilt it)
-    built = cli.make_cli(["--config", str(cfg), "--ckpt_path", str(ckpt)], run=False)
-    cli._load_weights(built.model, str(ckpt))
+    built = cli.DCPICLI(args=["--config", str(cfg), "--ckpt_path", str(ckpt)], run=False)
+    load_weights(built.model, str(ckpt))
     state = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
     for k, v in built.model.state_dict().items():
         assert torch.equal(v, state[k]), k
@@ -136,8 +136,8 @@ def test_onnx_export_parity(trained, tmp_path):
     path = tmp_path / "depth.onnx"
     assert cli.main(["export", "--config", str(cfg), "--ckpt_path", str(ckpt), "--output", str(path),
                      "--dynamic_batch"]) == 0
-    built = cli.make_cli(["--config", str(cfg)], run=False)
-    cli._load_weights(built.model, str(ckpt))
+    built = cli.DCPICLI(args=["--config", str(cfg)], run=False)
+    load_weights(built.model, str(ckpt))
     net = built.model.depth_net.eval()
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     for B in (1, 3):  # dynamic batch

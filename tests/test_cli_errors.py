@@ -133,7 +133,7 @@ def test_original_error_finds_the_constructors_exception_under_jsonargparse():
     p.add_argument("--loss", type=LossConfig)
     cfg = p.parse_object({"loss": {"cpg_weight": 0.5}})
     cfg.loss.cpg_weight = -2.0
-    with pytest.raises(Exception) as e:  # noqa: B017 - jsonargparse's wrapper type is its own business
+    with pytest.raises(Exception) as e:
         p.instantiate_classes(cfg)
     cause = original_error(e.value)
     assert isinstance(cause, ValueError) and str(cause) == "LossConfig.cpg_weight must be in [0, inf), got -2.0"

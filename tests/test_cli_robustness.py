@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from dcpi import cli
+from dcpi import cli, settings
+from dcpi.clitools import join_negative_numbers, one_line
 from tests.conftest import synthetic_data_args
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,8 +65,9 @@ def test_dataset_error_is_one_line_with_the_full_trace_on_request(tmp_path, caps
 
     with pytest.raises(DatasetError):
         cli.main([*args, "--traceback"])
-    monkeypatch.setenv("DCPI_DEBUG", "1")
-    with pytest.raises(DatasetError):
+    # DCPI_DEBUG=1 is the setting debug (read once per process by dcpi.settings)
+    assert settings.from_env({"DCPI_DEBUG": "1"}).debug
+    with settings.overridden(debug=True), pytest.raises(DatasetError):
         cli.main(args)
 
 
@@ -74,7 +76,7 @@ def test_a_worker_traceback_is_reduced_to_its_message():
 
     e = DatasetError("Caught DatasetError in DataLoader worker process 0.\nOriginal Traceback (most recent call "
                      "last):\n  File \"x.py\", line 1, in f\ndcpi.data.io.DatasetError: corrupt image /d/a.jpg\n")
-    assert cli._one_line(e) == "corrupt image /d/a.jpg"
+    assert one_line(e) == "corrupt image /d/a.jpg"
 
 
 # ------------------------------------------------------------------ predict never overwrites
@@ -236,7 +238,7 @@ def test_a_full_disk_while_writing_a_checkpoint_is_one_clear_line(tiny_root, tmp
 
 # ------------------------------------------------------------------ the command line itself
 def test_negative_numbers_after_a_space(capsys):
-    assert cli.join_negative_numbers(["--a", "-1e-3", "--b", "-1", "-x", "-2", "--c=-3", "--d", "-inf", "--e", "x"]) == \
+    assert join_negative_numbers(["--a", "-1e-3", "--b", "-1", "-x", "-2", "--c=-3", "--d", "-inf", "--e", "x"]) == \
         ["--a=-1e-3", "--b=-1", "-x", "-2", "--c=-3", "--d=-inf", "--e", "x"]
     with pytest.raises(SystemExit):
         cli.main(["fit", "--config", CONFIG, "--model.init_args.loss.cpg_weight", "-1e-3", "--trainer.max_epochs", "-1",

@@ -21,6 +21,7 @@ import pytest
 import torch
 
 from dcpi import cli
+from dcpi.clitools import quiet_third_party
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
@@ -109,9 +110,9 @@ def test_a_terminal_keeps_the_rich_progress_bar(monkeypatch):
     from dcpi.progress import LineProgress
 
     monkeypatch.setattr(sys.stdout, "isatty", lambda: True, raising=False)
-    assert any(isinstance(cb, RichProgressBar) for cb in cli._default_callbacks())
+    assert any(isinstance(cb, RichProgressBar) for cb in cli.default_callbacks())
     monkeypatch.setattr(sys.stdout, "isatty", lambda: False, raising=False)
-    assert any(isinstance(cb, LineProgress) for cb in cli._default_callbacks())
+    assert any(isinstance(cb, LineProgress) for cb in cli.default_callbacks())
 
 
 # ------------------------------------------------------------------ 5. outputs where the README says
@@ -284,10 +285,10 @@ def test_known_third_party_notices_are_filtered_and_ours_are_kept(job):
         assert text not in job["err"] + job["out"], text
     import warnings
 
-    cli.quiet_third_party()
+    quiet_third_party()
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("default")
-        cli.quiet_third_party()
+        quiet_third_party()
         warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated, use ...", FutureWarning, stacklevel=2)
         warnings.warn("a warning of our own", UserWarning, stacklevel=2)
     assert [str(w.message) for w in rec] == ["a warning of our own"]
@@ -421,8 +422,7 @@ def test_documented_run_commands(job, tmp_path, monkeypatch, capsys):
     imgs.mkdir()
     for p in sorted((d / "data_cache" / "synthetic" / "testing" / "color").glob("*.jpg"))[:2]:
         cv2.imwrite(str(imgs / p.name), cv2.imread(str(p)))
-    sys.path.insert(0, str(ROOT))
-    from tests.test_data import make_kitti, write_lines
+    from tests.datatrees import make_kitti, write_lines
 
     kitti = make_kitti(tmp_path / "kitti")
     split = write_lines(tmp_path / "test_files.txt", ["2011_09_26/2011_09_26_drive_0001_sync 2 l"])

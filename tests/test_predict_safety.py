@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dcpi import cli, commands
+from dcpi import cli
 from dcpi import predict as media
 from tests.test_cli_robustness import digest, one_error_line
 
@@ -44,7 +44,7 @@ def no_model(monkeypatch):
     def build(*a, **k):
         raise AssertionError("the model was built before the check")
 
-    monkeypatch.setattr(commands, "_build", build)
+    monkeypatch.setattr(cli.DCPICLI, "instantiate_classes", build)
 
 
 # ------------------------------------------------------------------ 1. no file replaced without --overwrite
@@ -57,7 +57,7 @@ def test_existing_outputs_are_refused_before_the_model_and_replaced_with_overwri
     (out / "notes.txt").write_text("not predict's")
     before = digest(out)
     with monkeypatch.context() as m:
-        m.setattr(commands, "_build", lambda *a, **k: pytest.fail("the model was built before the check"))
+        m.setattr(cli.DCPICLI, "instantiate_classes", lambda *a, **k: pytest.fail("the model was built before the check"))
         assert predict("--input", str(folder), "--output", str(out)) == 2
         line = one_error_line(capsys)
         assert str(out) in line and "b.png, photo.npy" in line and "--overwrite" in line
