@@ -96,3 +96,19 @@ def kitti_root(tmp_path_factory) -> Path:
     from tests.datatrees import make_kitti
 
     return make_kitti(tmp_path_factory.mktemp("kitti"))
+
+
+def bf16_autocast():
+    """CPU autocast to bfloat16: the mixed precision of the robustness tests."""
+    import torch
+
+    return torch.autocast("cpu", dtype=torch.bfloat16)
+
+
+@pytest.fixture(scope="module")
+def autocast_scene() -> dict:
+    """The analytic scene of the mixed-precision tests (``tests.analytic.make_scene``: 2 samples at
+    64x96, a small forward motion with rotation), one per test module."""
+    from tests.analytic import make_scene
+
+    return make_scene(B=2, H=64, W=96, t=(0.05, 0.02, -0.4), rot=(0.01, 0.02, -0.01))

@@ -1,20 +1,20 @@
-"""Robustness (issue 10): degenerate-geometry fuzz and mixed precision.
+"""Robustness of the losses (issue 10): degenerate-geometry fuzz and mixed precision.
 
 1. Fuzz: every loss and geometry function, and its gradient, on >= 10k random cases that mix
    the degenerate configurations (t = 0; R = I with F = 0; points behind the target or the
    source camera; flows far outside the image; depth 0, 1e-8, 1e6; extreme but NaN-free
-   values) with ordinary ones. Every value and every gradient must be finite.
-2. AMP: losses and geometry stay float32 under autocast (bf16 on the CPU here), with values that
-   match a float32 run; the LightningModule trains under ``precision="bf16-mixed"``.
+   values) with ordinary ones, directly and through ``dcpi_objective``. Every value and every
+   gradient must be finite; so must they in the exact degenerate configurations the fuzz only
+   approaches.
+2. AMP: the losses called directly under autocast (bf16 on the CPU) are float32 and match a float32
+   run (the objective: ``tests/test_robustness_objective.py``; geometry:
+   ``tests/test_robustness_geometry.py``; the module and the Trainer: ``tests/test_robustness_module.py``).
 """
 from __future__ import annotations
 
-import math
 import time
 
-import pytest
 import torch
-import torch.nn.functional as F
 
 from dcpi import geometry as geo
 from dcpi.losses import (
@@ -28,11 +28,10 @@ from dcpi.losses import (
     normal_loss,
     photometric_error,
 )
-from dcpi.optim import CPGSchedule
-from tests.analytic import make_scene
+from tests.conftest import bf16_autocast
 
 # ----------------------------------------------------------------------------------------------
-# 1. degenerate geometry fuzz
+# degenerate geometry fuzz
 # ----------------------------------------------------------------------------------------------
 
 H, W = 8, 12
@@ -467,157 +466,9 @@ def test_exact_degenerate_configurations_are_finite():
             assert g is None or torch.isfinite(g).all()
 
 
-def test_warp_with_non_finite_flow_stays_finite():
-    """warp keeps its sampling grid finite even for NaN / inf flows (placeholders, masked out)."""
-    img = torch.rand(1, 3, 8, 12)
-    flow = torch.zeros(1, 2, 8, 12)
-    flow[0, 0, 0, :4] = torch.tensor([float("nan"), float("inf"), -float("inf"), 1e38])
-    out, inb = geo.warp(img, flow)
-    assert torch.isfinite(out).all()
-    assert not inb[0, 0, 0, :4].any() and inb[0, 0, 1:].all()
-
-
 # ----------------------------------------------------------------------------------------------
-# 2. mixed precision (autocast)
+# mixed precision (autocast)
 # ----------------------------------------------------------------------------------------------
-
-BF16 = torch.bfloat16
-
-
-def autocast():
-    return torch.autocast("cpu", dtype=BF16)
-
-
-def _bf(x: torch.Tensor) -> torch.Tensor:
-    """x rounded to bf16 and back: the float32 reference of a bf16 input."""
-    return x.to(BF16).float()
-
-
-@pytest.fixture(scope="module")
-def scene():
-    return make_scene(B=2, H=64, W=96, t=(0.05, 0.02, -0.4), rot=(0.01, 0.02, -0.01))
-
-
-def _geometry_outputs(D, K, T, flow, img, vec):
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    out = {}
-    out["pose_vec2mat"] = geo.pose_vec2mat(vec)
-    out["invert_pose"] = geo.invert_pose(T)
-    X = geo.backproject(D, K)
-    out["backproject"] = X
-    out["transform_points"] = geo.transform_points(X, T)
-    out["project"] = geo.project(geo.transform_points(X, T), K)[0]
-    out["rigid_flow"] = geo.rigid_flow(D, K, T)[0]
-    out["rotational_flow"] = geo.rotational_flow(K, R, D.shape[-2], D.shape[-1])[0]
-    out["derotate_flow"] = geo.derotate_flow(flow, K, R)[0]
-    out["warp"] = geo.warp(img, flow)[0]
-    out["triangulate_depth(lsq)"] = geo.triangulate_depth(flow, K, T, method="lsq")[0]
-    out["triangulate_depth(paper)"] = geo.triangulate_depth(flow, K, T, method="paper")[0]
-    out["flow_divergence"] = geo.flow_divergence(flow)
-    out["depth_gradient"] = geo.depth_gradient(D)
-    frot = geo.rotational_flow(K, R, *D.shape[-2:])[0]
-    out["dpc_terms C_F"], out["dpc_terms C_D"], _ = geo.dpc_terms(D, flow - frot, K, t)
-    return out
-
-
-@pytest.mark.parametrize("input_dtype", [torch.float32, BF16], ids=["float32", "bfloat16"])
-def test_geometry_is_float32_under_autocast(scene, input_dtype):
-    """Under autocast every geometry function returns float32 and equals the float32 result (for
-    bf16 inputs: the float32 result on the same bf16-rounded values)."""
-    D, K, T = scene["depth"], scene["K"], scene["poses"][1]
-    img = scene["frames"][:, 2]
-    flow, _ = geo.rigid_flow(D, K, T)
-    vec = torch.tensor([[0.01, 0.02, -0.01, 0.05, 0.02, -0.4], [0.3, -0.2, 0.1, 1.0, -2.0, 3.0]])
-    args = (D, K, T, flow, img, vec)
-    if input_dtype == BF16:
-        args = tuple(_bf(a) for a in args)
-    ref = _geometry_outputs(*args)
-    with autocast():
-        out = _geometry_outputs(*(a.to(input_dtype) for a in args))
-    bad = {}
-    for k, v in out.items():
-        if v.dtype != torch.float32:
-            bad[k] = f"dtype {v.dtype}"
-            continue
-        err = (v - ref[k]).abs().max().item()
-        tol = 1e-4 * max(1.0, ref[k].abs().max().item())
-        if not err <= tol:
-            bad[k] = f"max |diff| {err:.3g} > {tol:.3g}"
-    assert not bad, f"geometry under autocast(bf16) with {input_dtype} inputs: {bad}"
-
-
-def test_autocast_rigid_flow_and_triangulation_precision(scene):
-    """The sub-pixel precision the CPG stream depends on survives autocast: rigid_flow matches
-    float32 within 1e-3 px and triangulating the exact rigid flow recovers the depth to float32
-    precision."""
-    D, K, T = scene["depth"], scene["K"], scene["poses"][1]
-    ref, _ = geo.rigid_flow(D, K, T)
-    with autocast():
-        fl, v = geo.rigid_flow(D, K, T)
-        dg, tv = geo.triangulate_depth(ref, K, T)
-        dgp, tvp = geo.triangulate_depth(ref, K, T, method="paper")
-    assert fl.dtype == torch.float32 and dg.dtype == torch.float32
-    assert (fl - ref).abs().max() < 1e-3
-    assert tv.float().mean() > 0.9 and tvp.float().mean() > 0.5
-    rel = ((dg - D).abs() / D)[tv]
-    assert rel.max() < 1e-3, rel.max()
-    relp = ((dgp - D).abs() / D)[tvp]
-    assert relp.median() < 1e-3, relp.median()
-
-
-def _depth_to_disp(depth, min_depth=0.1, max_depth=100.0):
-    lo, hi = 1 / max_depth, 1 / min_depth
-    return ((1 / depth) - lo) / (hi - lo)
-
-
-def _objective_inputs(scene):
-    disp = _depth_to_disp(scene["depth"])
-    disps = {s: F.interpolate(disp, scale_factor=1 / 2**s, mode="bilinear") if s else disp for s in range(4)}
-    flow, _ = geo.rigid_flow(scene["depth"], scene["K"], scene["poses"][1])
-    flow = flow + 0.05 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0))
-    pseudo = scene["depth"] * 3.0
-    return disps, flow, pseudo
-
-
-@pytest.mark.parametrize("derotation", ["subtract", "homography"])
-def test_objective_identical_inputs_autocast_matches_float32(scene, derotation):
-    """dcpi_objective on identical float32 inputs: every term is float32 and equals the float32
-    run (tight), inside and outside autocast(bf16)."""
-    disps, flow, pseudo = _objective_inputs(scene)
-    cfg = LossConfig(normal_weight=0.1, dpc_outlier=None, derotation=derotation)
-    kw = dict(flow=flow, cpg_on=True, dpc_on=True, pseudo_depth=pseudo)
-    ref = dcpi_objective(scene["frames"], scene["frame_ids"], disps, scene["poses"], scene["K"], cfg, **kw)
-    with autocast():
-        out = dcpi_objective(scene["frames"], scene["frame_ids"], disps, scene["poses"], scene["K"], cfg, **kw)
-    bad = {}
-    for k in ("loss", *ref["terms"]):
-        r = ref["loss"] if k == "loss" else ref["terms"][k]
-        v = out["loss"] if k == "loss" else out["terms"][k]
-        if v.dtype != torch.float32 or not torch.isfinite(v):
-            bad[k] = f"{v.dtype} {v.item()}"
-        elif abs(v.item() - r.item()) > 1e-5 * abs(r.item()) + 1e-7:
-            bad[k] = f"{v.item():.6g} vs float32 {r.item():.6g}"
-    assert not bad, bad
-    assert ref["terms"]["cgdc"] > 0 and ref["terms"]["bsca"] > 0 and ref["terms"]["dpc"] > 0
-    assert out["maps"]["depth"].dtype == torch.float32
-
-
-def test_objective_bf16_network_outputs_are_computed_in_float32(scene):
-    """Under autocast the networks return bf16 disparities: the objective upcasts them, so each
-    term is float32 and equals the float32 objective of the same (bf16-rounded) disparities."""
-    disps, flow, pseudo = _objective_inputs(scene)
-    disps_bf = {s: d.to(BF16) for s, d in disps.items()}
-    disps_ref = {s: d.float() for s, d in disps_bf.items()}
-    cfg = LossConfig(normal_weight=0.1, dpc_outlier=None)
-    kw = dict(flow=flow, cpg_on=True, dpc_on=True, pseudo_depth=pseudo)
-    ref = dcpi_objective(scene["frames"], scene["frame_ids"], disps_ref, scene["poses"], scene["K"], cfg, **kw)
-    with autocast():
-        out = dcpi_objective(scene["frames"], scene["frame_ids"], disps_bf, scene["poses"], scene["K"], cfg, **kw)
-    for k, r in ref["terms"].items():
-        v = out["terms"][k]
-        assert v.dtype == torch.float32, (k, v.dtype)
-        assert torch.isfinite(v), k
-        assert abs(v.item() - r.item()) <= 1e-5 * abs(r.item()) + 1e-7, (k, v.item(), r.item())
 
 
 def test_losses_are_float32_under_autocast():
@@ -642,109 +493,8 @@ def test_losses_are_float32_under_autocast():
         }
 
     ref = run()
-    with autocast():
+    with bf16_autocast():
         out = run()
     for k, v in out.items():
         assert v.dtype == torch.float32, (k, v.dtype)
         torch.testing.assert_close(v, ref[k], rtol=1e-5, atol=1e-7, msg=k)
-
-
-# ------------------------------------------------------------------ module under autocast / Trainer
-
-def _make_module(**kw):
-    from dcpi.models import PoseNet, create_depth_net, create_flow_net
-    from dcpi.module import DCPIDepth
-
-    torch.manual_seed(0)
-    return DCPIDepth(depth_net=create_depth_net("resnet18"), pose_net=PoseNet(),
-                     flow_net=create_flow_net("opencv_dis", refine=True), log_images_every_n_steps=0, **kw)
-
-
-def _batch(scene):
-    Bn = scene["frames"].shape[0]
-    return {"frames": scene["frames"], "frames_aug": scene["frames"].clone(), "K": scene["K"],
-            "frame_ids": torch.tensor([scene["frame_ids"]] * Bn)}
-
-
-def test_module_compute_losses_under_bf16_autocast(scene):
-    """DCPIDepth.compute_losses under autocast(bf16): every term is float32 and finite and agrees
-    with the float32 run to 5e-2 (the bf16 networks change disparities and poses slightly)."""
-    # Wide outlier masks: with a random DepthNet every pixel would be an L_d / L_b outlier at the
-    # default thresholds (terms exactly 0). L_d is not unmasked completely: |C^D| ~ 0 on the nearly
-    # flat random depth makes its unmasked mean ill-conditioned (bf16 network noise alone moves it
-    # by ~50%); below 50 it is stable to ~1%.
-    m = _make_module(loss=LossConfig(cgdc_outlier=None, dpc_outlier=50.0, bsca_outlier=None, normal_weight=0.1))
-    m.train()
-    batch = _batch(scene)
-    batch["pseudo_depth"] = 2.0 * scene["depth"]
-    with torch.no_grad():
-        ref = m.compute_losses(batch, cpg_on=True, dpc_on=True)
-        with autocast():
-            out = m.compute_losses(batch, cpg_on=True, dpc_on=True)
-    bad = {}
-    for k in ("loss", *ref["terms"]):
-        r = ref["loss"] if k == "loss" else ref["terms"][k]
-        v = out["loss"] if k == "loss" else out["terms"][k]
-        if v.dtype != torch.float32 or not torch.isfinite(v):
-            bad[k] = f"{v.dtype} {v.item()}"
-        elif abs(v.item() - r.item()) > 5e-2 * abs(r.item()) + 1e-6:
-            bad[k] = f"{v.item():.5g} vs float32 {r.item():.5g}"
-    assert not bad, bad
-    assert all(ref["terms"][k] > 0 for k in ("photometric", "cgdc", "dpc", "bsca", "normal"))
-    # and the backward pass under autocast is finite
-    with autocast():
-        out = m.compute_losses(batch, cpg_on=True, dpc_on=True)
-    out["loss"].backward()
-    grads = [p.grad for p in m.parameters() if p.grad is not None]
-    assert grads and all(torch.isfinite(g).all() for g in grads)
-
-
-class _SceneDataset(torch.utils.data.Dataset):
-    def __init__(self, n: int = 4, H: int = 64, W: int = 96) -> None:
-        s = make_scene(B=n, H=H, W=W)
-        self.s = s
-
-    def __len__(self) -> int:
-        return self.s["frames"].shape[0]
-
-    def __getitem__(self, i: int) -> dict:
-        return {"frames": self.s["frames"][i], "frames_aug": self.s["frames"][i].clone(), "K": self.s["K"][i],
-                "frame_ids": torch.tensor(self.s["frame_ids"])}
-
-
-def test_trainer_bf16_mixed_fit_is_finite():
-    """A 2-step Lightning fit with precision="bf16-mixed" on the CPU, CPG stream on from step 0."""
-    import lightning as L
-
-    m = _make_module(schedule=CPGSchedule(cpg_warmup_epochs=0))  # CPG on at once; DPC too (step-based run: max_epochs=-1)
-    seen = []
-
-    class Record(L.Callback):
-        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-            loss = outputs["loss"] if isinstance(outputs, dict) else outputs
-            seen.append((loss.dtype, loss.item()))
-
-    orig = m.compute_losses
-    terms = []
-
-    def spy(batch, cpg_on, dpc_on):
-        out = orig(batch, cpg_on, dpc_on)
-        terms.append({k: (v.dtype, v.item()) for k, v in out["terms"].items()}
-                     | {"_cpg_on": cpg_on, "_autocast": torch.is_autocast_enabled("cpu")})
-        return out
-
-    m.compute_losses = spy
-    dl = torch.utils.data.DataLoader(_SceneDataset(), batch_size=2, num_workers=0)
-    trainer = L.Trainer(precision="bf16-mixed", accelerator="cpu", devices=1, max_steps=2, logger=False,
-                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-                        num_sanity_val_steps=0, callbacks=[Record()])
-    trainer.fit(m, dl)
-    assert len(seen) == 2
-    assert all(math.isfinite(v) for _, v in seen), seen
-    assert all(tm["_cpg_on"] and tm["_autocast"] for tm in terms), terms
-    for tm in terms:
-        for k, dv in tm.items():
-            if not k.startswith("_"):
-                assert dv[0] == torch.float32 and math.isfinite(dv[1]), (k, dv)
-    for p in m.parameters():
-        assert torch.isfinite(p).all()
