@@ -1,17 +1,22 @@
 """A fixed-seed synthetic ``fast_dev_run`` against stored golden values: 2 training steps of batch 1
 with CGDC, DPC and BSCA on, 2 validation and 2 test batches, on the session's tiny synthetic set of
 ``tests/conftest.py``; the losses, validation metrics and test metrics must match
-``tests/data/fixed_seed_golden.json`` within ``REL`` relative.
+``tests/data/fixed_seed_golden.json`` within the tolerances below.
 
 How the golden file was made: ``python -m tests.test_fixed_seed_losses --write --store`` at commit
-4b5b455 (the code before issue 37 item 6; its values were those of c93a79c within 1e-5, except
-``val/abs_rel``, see ``CHANGED``), on an AMD EPYC (AVX2), torch 2.14.1, 2 threads, the fused C++
+4b5b455 (the code before issue 37 item 6; its values were those of c93a79c bit for bit on this CPU,
+except ``val/abs_rel``, which issue #16's median changed by 2.7e-5), on an AMD EPYC (AVX2), torch 2.14.1, 2 threads, the fused C++
 photometric kernel; the file's ``made`` field records this.
 
 Tolerance: float32 rounding differs between CPUs (the networks' convolutions, ``grid_sample``), between
-the fused kernel and the torch reference of eq. (2) and with the order of a gradient's sum; after an
-AdamW step that moves the second step's values by some 1e-5 relative, so ``REL`` is 1e-4. If a change
-is *meant* to change the numbers, rewrite the golden file and say why in the commit message.
+the fused kernel and the torch reference of eq. (2) and with the order of a gradient's sum. The first
+step's values (``train/*@0``) come before any update: ``REL`` (1e-5) relative. Everything after the
+first AdamW step (``train/*@1``, ``val/*``, ``test/*``): ``AFTER_STEP_REL`` (1e-2). AdamW divides each
+gradient entry by its own magnitude, so entries near zero, whose sign rounding decides, move their
+parameters by a full learning rate: measured on the golden CPU, the fused kernel and the torch
+reference (gradients within ~1e-6 of each other) give second-step losses 2.6e-3 apart and
+validation values up to 7.5e-4 apart, while the first step's are equal. If a change is *meant* to
+change the numbers, rewrite the golden file and say why in the commit message.
 """
 from __future__ import annotations
 
@@ -23,13 +28,11 @@ from pathlib import Path
 from tests.conftest import TINY_SYNTHETIC, make_tiny_synthetic
 
 GOLDEN = Path(__file__).resolve().parent / "data" / "fixed_seed_golden.json"
-REL = 1e-4
-#: values whose definition changed on purpose since c93a79c, with the tolerance they now meet
-CHANGED = {
-    # validation goes through dcpi.eval's evaluator (issue #16): numpy's median (the mean of the two
-    # middle values, as in the test protocols) instead of torch's (the lower one): 2.7e-5 relative
-    "val/abs_rel": 1e-4,
-}
+REL = 1e-5
+AFTER_STEP_REL = 1e-2
+#: values whose definition changed on purpose, with the tolerance they meet (none at present: the golden
+#: file was written after the last such change, issue #16's median in validation)
+CHANGED: dict[str, float] = {}
 
 
 def _model():
@@ -85,11 +88,15 @@ def run(root: str | Path) -> dict[str, float]:
 
 
 def differences(got: dict[str, float], want: dict[str, float]) -> dict:
-    """Keys missing on either side, and values outside ``REL`` (``CHANGED``'s tolerance where larger)."""
+    """Keys missing on either side, and values outside their tolerance (module docstring)."""
     if sorted(got) != sorted(want):
         return {"keys": sorted(set(got) ^ set(want))}
-    return {k: (got[k], w) for k, w in want.items()
-            if not math.isclose(got[k], w, rel_tol=max(REL, CHANGED.get(k, REL)), abs_tol=1e-12)}
+    return {k: (got[k], w) for k, w in want.items() if not math.isclose(got[k], w, rel_tol=tolerance(k), abs_tol=1e-12)}
+
+
+def tolerance(key: str) -> float:
+    """``REL`` before the first optimiser step, ``AFTER_STEP_REL`` after it (``CHANGED``'s where larger)."""
+    return max(REL if key.endswith("@0") else AFTER_STEP_REL, CHANGED.get(key, 0.0))
 
 
 def golden() -> dict:
@@ -109,10 +116,11 @@ def test_fixed_seed_fast_dev_run_gives_the_golden_losses(tiny_synthetic):
 def test_the_differences_are_caught():
     stored = golden()["values"]
     assert not differences(stored, stored)
-    moved = dict(stored, **{"train/cgdc@1": stored["train/cgdc@1"] * (1 + 2 * REL)})
-    assert list(differences(moved, stored)) == ["train/cgdc@1"]
-    near = dict(stored, **{"train/cgdc@1": stored["train/cgdc@1"] * (1 + REL / 2)})
-    assert not differences(near, stored)
+    for key, tol in (("train/cgdc@0", REL), ("train/cgdc@1", AFTER_STEP_REL), ("val/dpc", AFTER_STEP_REL)):
+        moved = dict(stored, **{key: stored[key] * (1 + 2 * tol)})
+        assert list(differences(moved, stored)) == [key]
+        near = dict(stored, **{key: stored[key] * (1 + tol / 2)})
+        assert not differences(near, stored)
     assert differences({k: v for k, v in stored.items() if k != "test/all/abs_rel"}, stored) == {"keys": ["test/all/abs_rel"]}
 
 

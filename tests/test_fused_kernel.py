@@ -1,6 +1,14 @@
-"""The fused CPU photometric kernel (dcpi/losses/csrc/photometric.cpp, issue #17) gives the torch
-formulation's bits: forward and gradient of the per-pair error, and every loss value and gradient
-of the whole objective; plus the kernel choice and its fallback."""
+"""The fused CPU kernels (dcpi/losses/csrc/photometric.cpp, issue #17) against the torch code they
+accelerate, at stated tolerances on values and gradients (not bits): the per-pair photometric error
+against the reference of eq. (2) (``dcpi.losses.photometric.photometric_error`` with the kernel
+``torch``), the rigid warp's grid against ``geometry.rigid_flow`` + ``geometry.warp``, and every
+loss value and gradient of the objective; plus the setting that chooses the kernel and its fallback.
+
+Tolerances: the kernel computes the same float32 operations as the reference, but the gradient's
+sums are ordered differently. Errors lie in [0, 1]: ``ATOL`` absolute; gradients: ``GRAD_TOL`` of
+the tensor's max |g|. Measured on an AVX2 EPYC: values within 1e-6 relative; the objective's input
+gradients within 1.1e-5 of their max |g| (the per-pair ones closer).
+"""
 from __future__ import annotations
 
 import os
@@ -10,19 +18,23 @@ import warnings
 import pytest
 import torch
 
+from dcpi import settings
 from dcpi.losses import _fused_cpu as fz
 from dcpi.losses import photometric as ph
 
 pytestmark = pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
                                 reason="no C++ compiler: the fused kernel cannot be built here")
 
+ATOL = 1e-6
+GRAD_TOL = 3e-5
 
-@pytest.fixture
-def kernel():
-    """Restores the kernel choice after a test."""
-    before = fz.get_kernel()
-    yield fz.set_kernel
-    fz.set_kernel(before)
+
+def assert_close_to(got: torch.Tensor, want: torch.Tensor, what: str, tol: float = GRAD_TOL) -> None:
+    """``got`` within ``tol`` of ``want``'s max |entry| (NaN where ``want`` has NaN)."""
+    assert torch.equal(got.isnan(), want.isnan()), what
+    scale = float(want.nan_to_num().abs().max())
+    err = float((got - want).nan_to_num().abs().max())
+    assert err <= tol * scale + 1e-12, f"{what}: max deviation {err:.3e}, {err / max(scale, 1e-30):.2e} of max |{what}|"
 
 
 def _pair(seed: int, B: int, H: int, W: int):
@@ -45,21 +57,26 @@ def _error_and_grad(x0, y, gout, stats=None):
 
 
 @pytest.mark.parametrize("seed,B,H,W", [(0, 2, 20, 36), (1, 1, 7, 9), (2, 3, 2, 2), (3, 2, 33, 65)])
-def test_fused_kernel_equals_the_torch_formulation_bit_for_bit(kernel, seed, B, H, W):
+def test_fused_kernel_matches_the_reference(seed, B, H, W):
     x0, y, gout = _pair(seed, B, H, W)
-    kernel("torch")
-    ref_out, ref_grad = _error_and_grad(x0, y, gout)
-    ref_fwd = ph.photometric_error(x0, y)
-    kernel("cpp")
-    assert fz.applies(x0)
-    out, grad = _error_and_grad(x0, y, gout)
-    assert torch.equal(out, ref_out), float((out - ref_out).abs().max())
-    assert torch.equal(grad, ref_grad), float((grad - ref_grad).abs().max())
-    with torch.no_grad():  # the forward-only path (identity errors)
-        assert torch.equal(ph.photometric_error(x0, y), ref_fwd)
+    with settings.overridden(photometric_kernel="torch"):
+        assert not fz.applies(x0)
+        ref_out, ref_grad = _error_and_grad(x0, y, gout)
+        ref_fwd = ph.photometric_error(x0, y)
+    with settings.overridden(photometric_kernel="cpp"):
+        assert fz.applies(x0)
+        out, grad = _error_and_grad(x0, y, gout)
+        with torch.no_grad():  # the forward-only path (identity errors)
+            fwd = ph.photometric_error(x0, y)
+    torch.testing.assert_close(out, ref_out, rtol=0, atol=ATOL)
+    torch.testing.assert_close(fwd, ref_fwd, rtol=0, atol=ATOL)
+    assert_close_to(grad, ref_grad, "gradient")
+    if H >= 6 and W >= 7:  # x = y over every window that reaches these pixels: SSIM exactly 1, whose
+        # clamp passes no gradient, and |x - y| = 0, whose sign is 0: none in either
+        assert not ref_grad[0, :, :3, :4].any() and not grad[0, :, :3, :4].any()
 
 
-def test_fused_kernel_takes_strided_views_and_shared_stats(kernel):
+def test_fused_kernel_takes_strided_views_and_shared_stats():
     """A frame of a (B,F,3,H,W) clip is a strided view; the target's statistics are shared."""
     g = torch.Generator().manual_seed(5)
     clip = torch.rand(2, 3, 3, 18, 30, generator=g)
@@ -67,27 +84,31 @@ def test_fused_kernel_takes_strided_views_and_shared_stats(kernel):
     gout = torch.rand(2, 1, 18, 30, generator=g)
     results = []
     for k in ("torch", "cpp"):
-        kernel(k)
-        results.append(_error_and_grad(x0, y, gout, ph.target_stats(y)))
-    assert torch.equal(results[0][0], results[1][0])
-    assert torch.equal(results[0][1], results[1][1])
+        with settings.overridden(photometric_kernel=k):
+            results.append(_error_and_grad(x0, y, gout, ph.target_stats(y)))
+    torch.testing.assert_close(results[1][0], results[0][0], rtol=0, atol=ATOL)
+    assert_close_to(results[1][1], results[0][1], "gradient")
 
 
-def test_fused_kernel_is_not_a_copy_of_its_input():
-    """Guards the comparison above: the kernel's output moves with its input, as eq. (2) says
-    (zero error for x = y; for x = y + 0.1 at least the L1 part, 0.15 * 0.1)."""
-    fz.set_kernel("cpp")
-    try:
+def test_the_comparison_can_fail():
+    """Guards the comparisons above: the kernel's output moves with its input, as eq. (2) says
+    (zero error for x = y; for x = y + 0.1 at least the L1 part, 0.15 * 0.1), and a gradient off by
+    twice the tolerance is caught."""
+    with settings.overridden(photometric_kernel="cpp"):
         y = torch.rand(1, 3, 10, 12, generator=torch.Generator().manual_seed(0))
         assert float(ph.photometric_error(y, y).abs().max()) == 0.0
         e = ph.photometric_error(y + 0.1, y)
         assert float(e.min()) >= 0.15 * 0.1 - 1e-6
-    finally:
-        fz.set_kernel("auto")
+    g = torch.rand(2, 3, 4, 5, generator=torch.Generator().manual_seed(1))
+    bad = g.clone()
+    bad[1, 2, 3, 4] += 2 * GRAD_TOL * float(g.abs().max())
+    with pytest.raises(AssertionError, match="max deviation"):
+        assert_close_to(bad, g, "gradient")
+    assert_close_to(g + 0.5 * GRAD_TOL * float(g.abs().max()), g, "gradient")
 
 
 @pytest.mark.parametrize("case", ["pcg", "full", "full_variants"])
-def test_objective_with_the_fused_kernel_equals_the_torch_formulation(kernel, case):
+def test_objective_with_the_fused_kernel_matches_the_reference(case):
     """Every loss term, mask and input gradient of ``dcpi_objective`` on the loss-equality batch."""
     from dcpi.losses import LossConfig, dcpi_objective
     from tests.test_loss_equality import CASES, make_inputs
@@ -98,59 +119,51 @@ def test_objective_with_the_fused_kernel_equals_the_torch_formulation(kernel, ca
     leaves = list(inp["disps"].values()) + list(inp["poses"].values()) + [inp["flow"]]
     results = []
     for k in ("torch", "cpp"):
-        kernel(k)
         for leaf in leaves:
             leaf.grad = None
-        out = dcpi_objective(inp["frames"], inp["frame_ids"], inp["disps"], inp["poses"], inp["K"], cfg,
-                             flow=inp["flow"], pseudo_depth=inp["pseudo_depth"] if spec.get("pseudo_depth") else None,
-                             **spec["kw"])
-        out["loss"].backward()
+        with settings.overridden(photometric_kernel=k):
+            out = dcpi_objective(inp["frames"], inp["frame_ids"], inp["disps"], inp["poses"], inp["K"], cfg,
+                                 flow=inp["flow"], pseudo_depth=inp["pseudo_depth"] if spec.get("pseudo_depth") else None,
+                                 **spec["kw"])
+            out["loss"].backward()
         results.append((out, [leaf.grad.clone() for leaf in leaves if leaf.grad is not None]))
     (a, ga), (b, gb) = results
     assert a["terms"].keys() == b["terms"].keys()
     for name in a["terms"]:
-        assert torch.equal(a["terms"][name], b["terms"][name]), name
+        torch.testing.assert_close(b["terms"][name], a["terms"][name], rtol=1e-6, atol=0, msg=name)
     for name in a["masks"]:
         assert torch.equal(a["masks"][name], b["masks"][name]), name
     assert len(ga) == len(gb) == (6 if case == "pcg" else 7)
-    for x, y in zip(ga, gb, strict=True):
-        assert torch.equal(x, y)
+    for i, (x, y) in enumerate(zip(ga, gb, strict=True)):
+        assert_close_to(y, x, f"gradient of input {i}")
 
 
-def test_kernel_choice_is_validated(kernel, monkeypatch):
-    with pytest.raises(ValueError, match="auto.*cpp.*torch"):
-        kernel("fast")
-    monkeypatch.setattr(fz, "_kernel", "bogus")
-    with pytest.raises(ValueError, match="DCPI_PHOTOMETRIC_KERNEL"):
-        fz.get_kernel()
+def test_the_setting_chooses_the_kernel():
+    with settings.overridden(photometric_kernel="cpp"):
+        assert fz.applies(torch.zeros(1, 3, 4, 4))
+        assert not fz.applies(torch.zeros(1, 3, 4, 4, dtype=torch.float64))
+    with settings.overridden(photometric_kernel="torch"):
+        assert not fz.applies(torch.zeros(1, 3, 4, 4))
 
 
-def test_non_float32_or_torch_choice_takes_the_torch_formulation(kernel):
-    kernel("cpp")
-    assert fz.applies(torch.zeros(1, 3, 4, 4))
-    assert not fz.applies(torch.zeros(1, 3, 4, 4, dtype=torch.float64))
-    kernel("torch")
-    assert not fz.applies(torch.zeros(1, 3, 4, 4))
-
-
-def test_a_failed_build_falls_back_with_a_warning_or_raises_when_asked(kernel, monkeypatch):
+def test_a_failed_build_falls_back_with_a_warning_or_raises_when_asked(monkeypatch):
     monkeypatch.setattr(fz, "_ext", False)
     monkeypatch.setattr(fz, "_error", "OSError: no compiler")
     monkeypatch.setattr(fz, "_warned", False)
-    kernel("auto")
     x, y, _ = _pair(0, 1, 8, 10)
-    with warnings.catch_warnings(record=True) as w:
-        warnings.simplefilter("always")
-        assert not fz.applies(x)
-        out = ph.photometric_error(x, y)  # the torch formulation
-    assert any("photometric.cpp" in str(m.message) and "no compiler" in str(m.message) for m in w)
-    assert out.shape == (1, 1, 8, 10)
-    with warnings.catch_warnings(record=True) as w:  # said once per process, not at every call
-        warnings.simplefilter("always")
-        assert not fz.applies(x)
-    assert not w
-    with pytest.raises(RuntimeError, match="photometric.cpp.*no compiler"):
-        kernel("cpp")
+    with settings.overridden(photometric_kernel="auto"):
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            assert not fz.applies(x)
+            out = ph.photometric_error(x, y)  # the torch formulation
+        assert any("photometric.cpp" in str(m.message) and "no compiler" in str(m.message) for m in w)
+        assert out.shape == (1, 1, 8, 10)
+        with warnings.catch_warnings(record=True) as w:  # said once per process, not at every call
+            warnings.simplefilter("always")
+            assert not fz.applies(x)
+        assert not w
+    with settings.overridden(photometric_kernel="cpp"), pytest.raises(RuntimeError, match="photometric.cpp.*no compiler"):
+        fz.applies(x)
 
 
 def test_the_ninja_package_binary_is_put_on_path(monkeypatch):
@@ -202,42 +215,42 @@ def _warp_and_grads(depth0, T0, K, src, gout, fused: bool, depth_grad: bool = Tr
 
 
 @pytest.mark.parametrize("seed,B,H,W", [(0, 2, 20, 36), (1, 1, 7, 9), (2, 3, 2, 2), (3, 4, 33, 65)])
-def test_rigid_grid_equals_the_geometry_warp_bit_for_bit(kernel, seed, B, H, W):
+def test_rigid_grid_matches_the_geometry_warp(seed, B, H, W):
     """The fused warp gives ``geometry.rigid_flow`` + ``geometry.warp``'s warped image and its
-    gradients with respect to depth and pose, the same bits, NaN and clamped pixels included."""
-    kernel("cpp")
-    depth, T, K, src, gout = _rigid_scene(seed, B, H, W)
-    ref = _warp_and_grads(depth, T, K, src, gout, fused=False)
-    got = _warp_and_grads(depth, T, K, src, gout, fused=True)
-    for name, a, b in zip(("warped", "depth grad", "pose grad"), got, ref, strict=True):
-        assert torch.equal(a.isnan(), b.isnan()), name
-        assert torch.equal(a.nan_to_num(), b.nan_to_num()), (name, float((a - b).abs().nan_to_num().max()))
-    assert ref[1].nan_to_num().abs().sum() > 0 and ref[2].nan_to_num().abs().sum() > 0  # the gradients exist
+    gradients with respect to depth and pose, NaN and clamped pixels included."""
     from dcpi import geometry as geo
 
+    depth, T, K, src, gout = _rigid_scene(seed, B, H, W)
+    with settings.overridden(photometric_kernel="cpp"):
+        ref = _warp_and_grads(depth, T, K, src, gout, fused=False)
+        got = _warp_and_grads(depth, T, K, src, gout, fused=True)
+        with torch.no_grad():  # the forward-only path
+            grid = fz.rigid_grid(depth, geo.pixel_rays(K, H, W), T, K)
+    for name, a, b in zip(("warped", "depth grad", "pose grad"), got, ref, strict=True):
+        assert_close_to(a, b, name)
+    assert_close_to(geo.sample(src, grid), ref[0], "forward-only warped")
+    assert ref[1].nan_to_num().abs().sum() > 0 and ref[2].nan_to_num().abs().sum() > 0  # the gradients exist
     if seed == 0:  # the scene has each case
         flow, valid = geo.rigid_flow(depth, K, T)
-        grid = geo._sample_grid(geo.pixel_grid(B, H, W) + flow)[0]
-        assert (~valid).any() and (grid.abs() == 2).any() and depth.isnan().any()
-    with torch.no_grad():  # the forward-only path
-        grid = fz.rigid_grid(depth, geo.pixel_rays(K, H, W), T, K)
-        assert torch.equal(geo.sample(src, grid).nan_to_num(), ref[0].nan_to_num())
+        pix = geo.pixel_grid(B, H, W) + flow
+        outside = (pix[:, 0] < -W / 2) | (pix[:, 0] > 1.5 * W) | (pix[:, 1] < -H / 2) | (pix[:, 1] > 1.5 * H)
+        assert (~valid).any() and outside.any() and depth.isnan().any()
 
 
-def test_rigid_grid_with_the_pose_or_the_depth_fixed(kernel):
+def test_rigid_grid_with_the_pose_or_the_depth_fixed():
     """Only the inputs that need a gradient get one, and each is the geometry's."""
-    kernel("cpp")
     depth, T, K, src, gout = _rigid_scene(5, 2, 12, 16)
-    for d_grad, t_grad in ((True, False), (False, True)):
-        (_, d0, t0), (_, d1, t1) = (_warp_and_grads(depth, T, K, src, gout, fused, d_grad, t_grad)
-                                    for fused in (False, True))
-        assert (d1 is None) == (not d_grad) and (t1 is None) == (not t_grad)
-        for a, b in ((d0, d1), (t0, t1)):
-            if a is not None:
-                assert torch.equal(a.nan_to_num(), b.nan_to_num())
+    with settings.overridden(photometric_kernel="cpp"):
+        for d_grad, t_grad in ((True, False), (False, True)):
+            (_, d0, t0), (_, d1, t1) = (_warp_and_grads(depth, T, K, src, gout, fused, d_grad, t_grad)
+                                        for fused in (False, True))
+            assert (d1 is None) == (not d_grad) and (t1 is None) == (not t_grad)
+            for name, a, b in (("depth grad", d0, d1), ("pose grad", t0, t1)):
+                if a is not None:
+                    assert_close_to(b, a, name)
 
 
-def test_rigid_grid_applies_only_where_it_computes_the_same(kernel):
+def test_rigid_grid_applies_only_where_it_computes_the_same():
     import inspect
 
     from dcpi import geometry as geo
@@ -247,27 +260,10 @@ def test_rigid_grid_applies_only_where_it_computes_the_same(kernel):
 
     depth, T, K, _, _ = _rigid_scene(0, 2, 8, 10)
     rays = geo.pixel_rays(K, 8, 10)
-    kernel("cpp")
-    assert fz.rigid_grid_applies(rays, T, K)
-    assert not fz.rigid_grid_applies(rays.double(), T.double(), K.double())
-    assert not fz.rigid_grid_applies(rays, T[:1], K)  # batch sizes differ
-    assert not fz.rigid_grid_applies(rays, T, K.clone().requires_grad_(True))  # K's gradient: none here
-    kernel("torch")
-    assert not fz.rigid_grid_applies(rays, T, K)
-
-
-def test_rigid_grid_takes_the_poses_of_stacked_sources_separately(kernel):
-    """A list of poses (the objective's sources stacked along the batch) gives the grid of their
-    concatenation, and each pose the gradient of its own rows."""
-    from dcpi import geometry as geo
-
-    kernel("cpp")
-    depth, T, K, src, gout = _rigid_scene(7, 4, 10, 14)
-    rays = geo.pixel_rays(K, 10, 14)
-    parts = [T[:1].clone().requires_grad_(True), T[1:].clone().requires_grad_(True)]
-    assert fz.rigid_grid_applies(rays, parts, K) and not fz.rigid_grid_applies(rays, parts[1:], K)
-    geo.sample(src, fz.rigid_grid(depth, rays, parts, K)).backward(gout)
-    _, _, ref = _warp_and_grads(depth, T, K, src, gout, fused=False)
-    assert torch.equal(torch.cat([p.grad for p in parts]).nan_to_num(), ref.nan_to_num())
-    with torch.no_grad():
-        assert torch.equal(fz.rigid_grid(depth, rays, parts, K), fz.rigid_grid(depth, rays, T, K))
+    with settings.overridden(photometric_kernel="cpp"):
+        assert fz.rigid_grid_applies(rays, T, K)
+        assert not fz.rigid_grid_applies(rays.double(), T.double(), K.double())
+        assert not fz.rigid_grid_applies(rays, T[:1], K)  # batch sizes differ
+        assert not fz.rigid_grid_applies(rays, T, K.clone().requires_grad_(True))  # K's gradient: none here
+    with settings.overridden(photometric_kernel="torch"):
+        assert not fz.rigid_grid_applies(rays, T, K)

@@ -16,10 +16,12 @@ AMD EPYC (AVX2), torch 2.14.1, 2 threads; the file's ``made`` field records this
 
 Tolerances (not bits): float32 rounding differs between CPUs (an AVX2 EPYC and the earlier
 machine differed by ~4e-6 relative on the loss), between the fused kernel and the torch reference
-of eq. (2), and with the order in which a gradient's contributions are summed. Values: ``RTOL``
+of eq. (2) (``DCPI_PHOTOMETRIC_KERNEL=torch``), and with the order in which a gradient's
+contributions are summed (issue 37 stacks the sources in their natural order). Values: ``RTOL``
 relative. Gradient norms and max |g|: ``RTOL`` relative; a gradient's sum and sampled entries:
 ``GRAD_TOL`` of the tensor's max |g| (one entry is a long float32 sum; its own relative error is
-not meaningful).
+not meaningful). Measured on the golden CPU after issue 37 item 6: values equal; gradient entries
+within 1e-7 of max |g| with the fused kernel, 3.5e-6 with the torch reference.
 """
 from __future__ import annotations
 
@@ -33,8 +35,8 @@ import torch
 import torch.nn.functional as F
 
 GOLDEN = Path(__file__).resolve().parent / "data" / "loss_golden.json"
-RTOL = 2e-5
-GRAD_TOL = 1e-4
+RTOL = 1e-5
+GRAD_TOL = 3e-5
 B, H, W = 2, 96, 320
 N_SAMPLES = 256
 

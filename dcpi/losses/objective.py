@@ -290,15 +290,12 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
 
     Shared across scales and sources (same values, less work): the target's SSIM statistics,
     the identity errors' minimum (auto-mask) and the back-projection rays. The source frames
-    of a scale go through eq. (1), the warp and eq. (2) as one batch of ``S*B`` (issue 17): every
-    operation there is per sample, so each source's values are those of a call of its own, in half
-    the calls for S = 2. The batch holds the sources in reverse order (rows ``i*B:(i+1)*B`` are
-    ``stacked[i]``) and the depth as S separate inputs of a ``cat``: each source's gradient then
-    reaches the depth and its pose separately and in the order in which autograd summed them with
-    one call per source, so the gradients keep their bits (``tests/test_loss_equality.py``)."""
+    of a scale go through eq. (1), the warp and eq. (2) as one batch of ``S*B`` (issue 17), in the
+    order of ``frame_ids`` (rows ``i*B:(i+1)*B`` are the i-th source): every operation there is per
+    sample, so each source's values are those of a call of its own, in half the calls for S = 2."""
     H, W = target.shape[-2:]
     B = target.shape[0]
-    stacked = list(sources)[::-1]
+    stacked = list(sources)
     S = len(stacked)
     stats = target_stats(target)
     min_idt = None
@@ -306,13 +303,13 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
         min_idt = min_identity_error([photometric_error(src, target, cfg.ssim_alpha, stats) for src in sources.values()])
     # the sources stacked along the batch, with what each of their samples is compared with
     src_all = torch.cat([sources[f] for f in stacked])
-    T_list = [poses[f] for f in stacked]
+    T_all = torch.cat([poses[f] for f in stacked])
     K_all, rays_all = K.repeat(S, 1, 1), rays.repeat(S, 1, 1)
     stats_all = type(stats)(*(t.repeat(S, 1, 1, 1) for t in stats))
     # the fused rigid warp gives only the warped sources: not where the out-of-view mask or the
     # maps need the flow and its masks
     fused_warp = (not cfg.mask_out_of_bounds and not return_maps
-                  and _fused.rigid_grid_applies(rays_all, T_list, K_all))
+                  and _fused.rigid_grid_applies(rays_all, T_all, K_all))
     photo = _zero(target)
     smooth = _zero(target)
     masks: dict[str, Tensor] = {}
@@ -327,26 +324,23 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
         _, depth = geo.disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
         if s == 0:
             depth0 = depth
-        depth_all = torch.cat([depth] * S)
-        if fused_warp:  # eq. (1) and the warp's grid in one pass (the same bits as the lines below)
-            warped = geo.sample(src_all, _fused.rigid_grid(depth_all, rays_all, T_list, K_all))
+        depth_all = depth.repeat(S, 1, 1, 1)
+        if fused_warp:  # eq. (1) and the warp's grid in one pass (the maths of the lines below)
+            warped = geo.sample(src_all, _fused.rigid_grid(depth_all, rays_all, T_all, K_all))
         else:
-            # the poses' cat per scale, as the depth's: each scale's gradient reaches each pose on its own
-            rflow, rvalid = geo.rigid_flow(depth_all, K_all, torch.cat(T_list), rays=rays_all)
+            rflow, rvalid = geo.rigid_flow(depth_all, K_all, T_all, rays=rays_all)
             warped, inb = geo.warp(src_all, rflow, with_in_bounds=cfg.mask_out_of_bounds)
         err = photometric_error(warped, target, cfg.ssim_alpha, stats_all)
         if return_maps and s == 0:
             for name, t in (("pcg_warped", warped), ("pcg_flow_rigid", rflow), ("pcg_error", err)):
-                by_src = _rows(t.detach(), stacked, B)
-                maps[name].update((fid, by_src[fid]) for fid in sources)
+                maps[name].update(_rows(t.detach(), stacked, B))
         oob = None
         if cfg.mask_out_of_bounds:
             # out-of-view pixels cannot win the minimum
             seen = inb & rvalid
             err = torch.where(seen, err, torch.full_like(err, 1e3))
             oob = seen.unflatten(0, (S, B)).any(0)
-        by_src = _rows(err, stacked, B)
-        errors = [by_src[fid] for fid in sources]  # in the sources' order: the minimum's ties go to the first
+        errors = list(err.split(B))  # in the sources' order: the minimum's ties go to the first
         loss_s, min_rep, automask = min_reprojection_loss(errors, mean_over=cfg.photometric_mean, min_identity=min_idt)
         if oob is not None:
             automask = automask & oob
