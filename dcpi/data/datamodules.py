@@ -354,7 +354,7 @@ class SyntheticDataModule(FolderDataModule):
     def _size(self) -> tuple[int, int]:
         if self.height is not None and self.width is not None:
             return int(self.height), int(self.width)
-        from .folder import _images_in, find_scene_list
+        from .folder import find_scene_list, images_in
         from .io import read_image
         from .splits import entry_outside, read_scene_list
 
@@ -364,7 +364,7 @@ class SyntheticDataModule(FolderDataModule):
         if not inside:  # (the dataset reports each entry outside, with its line)
             raise DatasetError(f"no scene of scene list {lst} is a folder inside {root / 'training'}", lst)
         d = root / "training" / inside[0]
-        names = _images_in(d)
+        names = images_in(d)
         if not names:
             raise DatasetError(f"no images in {d}")
         h, w = read_image(d / names[0]).shape[:2]

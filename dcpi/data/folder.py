@@ -106,7 +106,8 @@ def find_scene_list(root: Path, name: str) -> Path:
     raise DatasetError(f"missing scene list {root / name} (also looked for {root / 'training' / name})")
 
 
-def _images_in(d: Path) -> list[str]:
+def images_in(d: Path) -> list[str]:
+    """The image files of folder ``d`` (by extension, :data:`IMAGE_EXTS`), sorted by name."""
     return sorted(n for n in list_dir(d) if os.path.splitext(n)[1].lower() in IMAGE_EXTS)
 
 
@@ -250,7 +251,7 @@ class FolderDataset(GTExtras, _FolderData):
         d = self.root / "training" / name
         if not d.is_dir():
             raise DatasetError(f"missing scene folder {d}")
-        names = _images_in(d)
+        names = images_in(d)
         K = read_intrinsics_txt(d / "cam.txt")
         info = {"dir": d, "names": names, "K": K}
         cache[name] = info
@@ -401,7 +402,7 @@ class FolderTestDataset(_FolderData):
         test = self.root / "testing"
         if self.split_file is None:
             color = test / "color"
-            entries = [(color, n) for n in _images_in(color)]
+            entries = [(color, n) for n in images_in(color)]
             if not entries:
                 raise DatasetError(f"empty test set: no images in {color}")
         else:
@@ -411,7 +412,7 @@ class FolderTestDataset(_FolderData):
             for ln in lines:
                 d = test / ln.folder
                 if ln.folder not in idx_cache:
-                    idx_cache[ln.folder] = _stem_index(_images_in(d), d)
+                    idx_cache[ln.folder] = _stem_index(images_in(d), d)
                 nm = idx_cache[ln.folder].get(ln.frame) if ln.frame is not None else None
                 if nm is None:
                     missing.append(f"{d / (ln.frame_str or '?')}.* ({self.split_file}:{ln.lineno})")

@@ -34,6 +34,7 @@ EDGE_FILTER_PX = 2.0
 SAMPLING = "quincunx"
 
 INCOMPLETE_MARKER = ".synthetic_incomplete"
-_NEAR = 0.05  # rays hitting closer than this are ignored (nothing is ever that close)
-_SPLITS = {"train": 0, "val": 1, "test": 2}
+MIN_HIT_DISTANCE = 0.05  # rays hitting closer than this are ignored (nothing is ever that close)
+#: the split's index in the per-scene seed (train / val / test scenes of one seed differ)
+SPLIT_INDEX = {"train": 0, "val": 1, "test": 2}
 PathLike = str | os.PathLike

@@ -4,17 +4,17 @@ from __future__ import annotations
 import numpy as np
 
 from .constants import (
-    _NEAR,
     DEFAULT_FRAMES,
     DEFAULT_HEIGHT,
     DEFAULT_SEED,
     DEFAULT_WIDTH,
     DYNAMIC_THRESHOLD_PX,
+    MIN_HIT_DISTANCE,
     SAMPLING,
     SKY_DEPTH,
 )
 from .scene import Scene, make_scene
-from .textures import _sky_colour
+from .textures import sky_colour
 
 # ----------------------------------------------------------------------------------------------
 # Rendering
@@ -48,15 +48,15 @@ def _cast(scene: Scene, i: int, K: np.ndarray, us: np.ndarray, vs: np.ndarray):
     axis = np.full((h, w), -1, np.int8)
     # ground plane y = 0 (the camera is above it: c_y < 0)
     s = -c[1] * inv[..., 1]
-    g = (d[..., 1] > 0) & (s > _NEAR)
+    g = (d[..., 1] > 0) & (s > MIN_HIT_DISTANCE)
     depth[g], oid[g], axis[g] = s[g], 1, 1
     # boxes: vectorised culling, then a slab test over each bounding rectangle
     lo_all, hi_all = scene.box_bounds(i)
     corners = np.where(_BITS[None], hi_all[:, None], lo_all[:, None])  # (B,8,3)
     Xc = (corners - c) @ R
     z = Xc[..., 2]
-    keep = (z.max(1) > _NEAR) & (z.min(1) <= SKY_DEPTH)
-    front = z > _NEAR
+    keep = (z.max(1) > MIN_HIT_DISTANCE) & (z.min(1) <= SKY_DEPTH)
+    front = z > MIN_HIT_DISTANCE
     zs = np.where(front, z, 1.0)
     pu = np.where(front, fx * Xc[..., 0] / zs + cx, np.nan)
     pv = np.where(front, fy * Xc[..., 1] / zs + cy, np.nan)
@@ -65,8 +65,8 @@ def _cast(scene: Scene, i: int, K: np.ndarray, us: np.ndarray, vs: np.ndarray):
         vmin, vmax = np.nanmin(np.where(keep[:, None], pv, 0.0), 1), np.nanmax(np.where(keep[:, None], pv, 0.0), 1)
     for bi in np.nonzero(keep & ~front.all(1))[0]:  # straddling the near plane: add edge crossings
         za, zb_ = z[bi, _EDGES[:, 0]], z[bi, _EDGES[:, 1]]
-        cross = (za > _NEAR) != (zb_ > _NEAR)
-        t = ((_NEAR - za) / (zb_ - za))[cross][:, None]
+        cross = (za > MIN_HIT_DISTANCE) != (zb_ > MIN_HIT_DISTANCE)
+        t = ((MIN_HIT_DISTANCE - za) / (zb_ - za))[cross][:, None]
         P = Xc[bi, _EDGES[cross, 0]] + t * (Xc[bi, _EDGES[cross, 1]] - Xc[bi, _EDGES[cross, 0]])
         qu, qv = fx * P[:, 0] / P[:, 2] + cx, fy * P[:, 1] / P[:, 2] + cy
         umin[bi], umax[bi] = np.fmin(umin[bi], qu.min()), np.fmax(umax[bi], qu.max())
@@ -87,7 +87,7 @@ def _cast(scene: Scene, i: int, K: np.ndarray, us: np.ndarray, vs: np.ndarray):
         tn = np.maximum(np.maximum(nx, ny), nz)
         tf = np.minimum(np.minimum(fx_, fy_), fz_)
         zb = depth[sl]
-        hit = (tn <= tf) & (tn > _NEAR) & (tn < zb)
+        hit = (tn <= tf) & (tn > MIN_HIT_DISTANCE) & (tn < zb)
         if hit.any():
             th = tn[hit]
             zb[hit] = th
@@ -114,7 +114,7 @@ def _shade(scene: Scene, i: int, K: np.ndarray, R: np.ndarray, c: np.ndarray, d,
     flat = np.zeros(N, bool)
     sky = oid == 0
     if sky.any():
-        col[sky] = _sky_colour(d[sky], scene.sky)
+        col[sky] = sky_colour(d[sky], scene.sky)
     hit = np.nonzero(~sky)[0]
     if hit.size == 0:
         return np.clip(col, 0.0, 1.0), flat

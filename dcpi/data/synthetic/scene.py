@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .constants import _SPLITS, CAMERA_HEIGHT, DEFAULT_FRAMES, SKY_DEPTH
+from .constants import CAMERA_HEIGHT, DEFAULT_FRAMES, SKY_DEPTH, SPLIT_INDEX
 from .textures import Ground, Material, Noise, Painted, Rect, Uniform
 
 
@@ -232,7 +232,7 @@ def make_scene(seed: int, split: str = "train", index: int = 0, frames: int = DE
     """Build the scene ``index`` of ``split`` for ``seed`` (independent of the image size)."""
     if frames < 2:
         raise ValueError(f"make_scene: need at least 2 frames, got {frames}")
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), _SPLITS[split], int(index)]))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), SPLIT_INDEX[split], int(index)]))
     M = frames
     n = M + 1
 

@@ -196,7 +196,7 @@ class Ground(Material):
         return col
 
 
-def _sky_colour(d: np.ndarray, params: dict) -> np.ndarray:
+def sky_colour(d: np.ndarray, params: dict) -> np.ndarray:
     """Sky albedo as a function of the (world) ray direction only (the sky is at infinity)."""
     n = d / np.linalg.norm(d, axis=-1, keepdims=True)
     elev = np.arcsin(np.clip(-n[..., 1], -1.0, 1.0))
