@@ -166,3 +166,35 @@ def test_the_generator_progress_is_lines_in_a_log():
     lines = out.getvalue().splitlines()
     assert "\r" not in out.getvalue() and len(lines) == 10
     assert lines[0] == "synthetic: 4/40 frames (10%)" and lines[-1] == "synthetic: 40/40 frames (100%)"
+
+
+# ------------------------------------------------------------------ the commands' own options
+def test_an_option_of_the_other_predict_mode_is_an_error_not_ignored(tmp_path, capsys):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    assert cli.main(["predict", "--config", CONFIG, "--input", str(folder), "--output", str(tmp_path / "o"),
+                     "--stack", str(tmp_path / "d.npy")]) == 2
+    assert "--stack is the output of predict on the test set" in error_lines(capsys)[0]
+    for extra in (["--output", str(tmp_path / "o")], ["--overwrite"], ["--no_video", "true"]):
+        assert cli.main(["predict", "--config", CONFIG, *extra]) == 2
+        assert f"{extra[0]} needs --input" in error_lines(capsys)[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_export_gt_needs_a_config_or_kitti_and_not_both(tmp_path, capsys):
+    out = str(tmp_path / "gt.npz")
+    assert cli.main(["export-gt", "--out", out]) == 2
+    assert "export-gt needs --config CFG" in error_lines(capsys)[0]
+    assert cli.main(["export-gt", "--data-root", str(tmp_path), "--out", out]) == 2
+    assert "--data-root needs --split-file" in error_lines(capsys)[0]
+    assert cli.main(["export-gt", "--config", CONFIG, "--data-root", str(tmp_path), "--split-file", "x.txt",
+                     "--out", out]) == 2
+    assert "not both" in error_lines(capsys)[0]
+    assert not (tmp_path / "gt.npz").exists()
+
+
+def test_a_value_the_parser_refuses_exits_with_status_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["export", "--config", CONFIG, "--output", "x.onnx", "--format", "tflite"])
+    assert e.value.code == 2
+    assert "Expected a typing.Literal['onnx', 'pt']. Got value: tflite" in capsys.readouterr().err
