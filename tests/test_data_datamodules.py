@@ -259,3 +259,25 @@ def test_a_data_root_that_is_a_file_is_reported_as_a_file_by_every_datamodule(tm
         FolderDataset(str(tmp_path / "nope"), "train", FH, FW)
     kroot = make_kitti(tmp_path / "k")
     assert len(KittiDataModule(str(kroot), str(sd), 16, 48, num_workers=0).make_dataset("train")) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# frames and GT missing from the synthetic set
+# ---------------------------------------------------------------------------------------------
+def test_missing_frame_in_the_synthetic_set_and_missing_gt_extras(tiny_synthetic, tmp_path):
+    import shutil
+
+    root = tmp_path / "set"
+    shutil.copytree(tiny_synthetic, root)
+    (root / "training/train_000/000002.jpg").unlink()
+    dm = SyntheticDataModule(str(root), num_workers=0)
+    with pytest.raises(DatasetError, match="000002.jpg missing between 000001.jpg and 000003.jpg") as ei:
+        dm.setup("fit")
+    assert str(root / "training/train_000") in str(ei.value)
+    shutil.rmtree(root)
+    shutil.copytree(tiny_synthetic, root)
+    gone = root / "training/train_000/depth/000002.npy"
+    gone.unlink()
+    with pytest.raises(DatasetError, match="missing GT") as ei:
+        SyntheticDataModule(str(root), num_workers=0).setup("fit")
+    assert str(gone) in str(ei.value)

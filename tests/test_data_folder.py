@@ -3,6 +3,7 @@ and its bad input, each case a tiny dataset in the real on-disk layout (``tests.
 with one thing broken: each is an error naming the file, or a warning where the data stays usable."""
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -40,6 +41,7 @@ from tests.datatrees import (
     make_kitti,
     make_make3d,
     restore_at,
+    texture,
     warnings_of,
     write_lines,
 )
@@ -351,3 +353,38 @@ def test_scene_folders_that_are_symlinks_elsewhere_still_work(tmp_path):
     link_root = tmp_path / "root_link"  # a data_root that is itself a symbolic link
     link_root.symlink_to(root, target_is_directory=True)
     assert len(FolderDataset(str(link_root), "train", FH, FW, split_file=str(split))) == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# frames missing from a scene (scene-list mode), frame names that do not sort
+# ---------------------------------------------------------------------------------------------
+def test_frame_missing_from_the_middle_of_a_scene_names_scene_and_frame(tmp_path, caplog):
+    root = make_folder(tmp_path / "f")
+    assert len(FolderDataset(str(root), "train", FH, FW)) == 4 + 2
+    (root / "training/scene_a/000003.jpg").unlink()
+    (root / "training/scene_b/000001.jpg").unlink()
+    with pytest.raises(DatasetError) as ei:
+        FolderDataset(str(root), "train", FH, FW)
+    msg = str(ei.value)
+    # both scenes are reported, each with its missing frame
+    assert str(root / "training/scene_a") in msg and "000003.jpg missing between 000002.jpg and 000004.jpg" in msg
+    assert str(root / "training/scene_b") in msg and "000001.jpg missing" in msg
+    assert len(ei.value.problems) == 2
+    # allow_missing_neighbors: the snippets that would bridge the gap are left out
+    with caplog.at_level(logging.WARNING):
+        ds = FolderDataset(str(root), "train", FH, FW, allow_missing_neighbors=True, augment=False)
+    assert "bridge a missing frame" in caplog.text
+    # scene_a 0,1,2,4,5: targets 1 (0,1,2) only; 2 (1,2,4) and 4 (2,4,5) bridge; scene_b 0,2,3: none
+    assert [names for _, names, _ in ds.samples] == [["000001.jpg", "000000.jpg", "000002.jpg"]]
+
+
+def test_frame_names_that_do_not_sort_numerically_are_an_error(tmp_path):
+    d = tmp_path / "r/training/s"
+    d.mkdir(parents=True)
+    np.savetxt(d / "cam.txt", FOLDER_K)
+    for i in (1, 2, 9, 10, 11):
+        cv2.imwrite(str(d / f"{i}.jpg"), texture(np.random.default_rng(i), FH, FW))
+    write_lines(tmp_path / "r/train.txt", ["s"])
+    with pytest.raises(DatasetError, match="zero-pad") as ei:
+        FolderDataset(str(tmp_path / "r"), "train", FH, FW)
+    assert "(11.jpg sorts before 2.jpg)" in str(ei.value)
