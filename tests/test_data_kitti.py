@@ -82,6 +82,28 @@ def test_export_gt_depths_eigen_and_benchmark(kitti_root, tmp_path):
     np.testing.assert_array_equal(ds[0]["depth_gt"][0].numpy(), data[0])
 
 
+def test_empty_and_cut_short_velodyne_files_name_the_file(tmp_path):
+    root = make_kitti(tmp_path / "k")
+    split = write_lines(tmp_path / "test_files.txt", [f"{FOLDER} 2 l"])
+    velo = root / FOLDER / "velodyne_points/data/0000000002.bin"
+    data = velo.read_bytes()
+    assert len(data) == 16 * len(VELO_POINTS)
+    export_gt_depths(root, split, tmp_path / "ok.npz")
+    for blob, match in ((b"", "empty velodyne file"), (data + b"\x01\x02", "not a multiple of 16")):
+        velo.write_bytes(blob)
+        with pytest.raises(DatasetError, match=match) as ei:
+            export_gt_depths(root, split, tmp_path / "gt.npz")
+        assert str(velo) in str(ei.value)
+        with pytest.raises(DatasetError, match=match):
+            KittiTestDataset(str(root), str(split), 16, 48, gt="velodyne")[0]
+    velo.write_bytes(data[:32] + data[32:48])  # a whole number of points: fine
+    assert read_velodyne(velo).shape == (3, 4)
+    np.asarray([[-5.0, 0.0, 0.0, 0.5]], np.float32).tofile(velo)  # one point, behind: an all-zero GT map
+    with pytest.raises(DatasetError, match="unusable test GT .*no valid depth") as ei:
+        export_gt_depths(root, split, tmp_path / "gt.npz")
+    assert str(velo) in str(ei.value)
+
+
 # ---------------------------------------------------------------------------------------------
 # samples, K, flip, augmentation
 # ---------------------------------------------------------------------------------------------
@@ -209,28 +231,3 @@ def test_a_kitti_root_that_is_a_file_says_so(tmp_path):
     split = write_lines(tmp_path / "train_files.txt", [f"{FOLDER} 2 l"])
     with pytest.raises(DatasetError, match=r"kitti_raw is a file, not a folder"):
         KittiRawDataset(str(f), str(split), "train", 16, 48, augment=False)
-
-
-# ---------------------------------------------------------------------------------------------
-# velodyne files
-# ---------------------------------------------------------------------------------------------
-def test_empty_and_cut_short_velodyne_files_name_the_file(tmp_path):
-    root = make_kitti(tmp_path / "k")
-    split = write_lines(tmp_path / "test_files.txt", [f"{FOLDER} 2 l"])
-    velo = root / FOLDER / "velodyne_points/data/0000000002.bin"
-    data = velo.read_bytes()
-    assert len(data) == 16 * len(VELO_POINTS)
-    export_gt_depths(root, split, tmp_path / "ok.npz")
-    for blob, match in ((b"", "empty velodyne file"), (data + b"\x01\x02", "not a multiple of 16")):
-        velo.write_bytes(blob)
-        with pytest.raises(DatasetError, match=match) as ei:
-            export_gt_depths(root, split, tmp_path / "gt.npz")
-        assert str(velo) in str(ei.value)
-        with pytest.raises(DatasetError, match=match):
-            KittiTestDataset(str(root), str(split), 16, 48, gt="velodyne")[0]
-    velo.write_bytes(data[:32] + data[32:48])  # a whole number of points: fine
-    assert read_velodyne(velo).shape == (3, 4)
-    np.asarray([[-5.0, 0.0, 0.0, 0.5]], np.float32).tofile(velo)  # one point, behind: an all-zero GT map
-    with pytest.raises(DatasetError, match="unusable test GT .*no valid depth") as ei:
-        export_gt_depths(root, split, tmp_path / "gt.npz")
-    assert str(velo) in str(ei.value)
