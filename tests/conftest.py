@@ -7,6 +7,8 @@
 * ``synthetic_cli_args``: the command-line arguments that point ``configs/synthetic.yaml`` at a
   set and a log folder with no workers and batch 2.
 * ``kitti_root``: a module-scoped tiny KITTI raw tree (``tests.datatrees.make_kitti``; read-only).
+* ``flow_sets``: (flow set, depth set): a synthetic flow set generated for ``tiny_synthetic``
+  (``tests.flowsets``), one per test module.
 * ``autocast_scene``, ``bf16_autocast``: the analytic scene and the CPU bf16 autocast of the
   mixed-precision tests (``tests/test_robustness_*.py``).
 """
@@ -112,3 +114,12 @@ def autocast_scene() -> dict:
     from tests.analytic import make_scene
 
     return make_scene(B=2, H=64, W=96, t=(0.05, 0.02, -0.4), rot=(0.01, 0.02, -0.01))
+
+
+@pytest.fixture(scope="module")
+def flow_sets(tiny_synthetic, module_tmp) -> tuple[Path, Path]:
+    """(flow set, depth set): the session's tiny synthetic set as the depth set (seed 0) and a flow
+    set of seed 1 generated for it (``tests.flowsets.FLOW_SET``)."""
+    from tests.flowsets import make_flow_set
+
+    return make_flow_set(module_tmp("flow_set") / "flow", tiny_synthetic), tiny_synthetic

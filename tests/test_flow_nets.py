@@ -1,0 +1,66 @@
+"""dcpi.flow.nets: RAFT with fewer correlation levels (runs at 64 px) and the weights files the flow nets load
+strictly."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dcpi.flow import FlowTraining, RAFTLevelsFlowNet, flow_predictions
+from dcpi.models import DISFlowNet, RAFTFlowNet
+from dcpi.models.weights import StrictLoadError
+
+
+def test_raft_levels_net_runs_at_64px_and_is_raftflownet_at_4_levels(tmp_path):
+    torch.manual_seed(0)
+    net = RAFTLevelsFlowNet(corr_levels=3, num_flow_updates=1).eval()
+    x = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        seq = flow_predictions(net, *x, num_flow_updates=2)
+    assert len(seq) == 2 and seq[-1].shape == (1, 2, 64, 96) and torch.isfinite(seq[-1]).all()
+    with pytest.raises(ValueError, match="at least 64x64"):
+        net(torch.rand(1, 3, 56, 96), torch.rand(1, 3, 56, 96))
+    # RAFTFlowNet: every iteration, the last one equal to its own forward (image padded: 130 -> 136 px)
+    raft = RAFTFlowNet("raft_small", weights=None, num_flow_updates=2).eval()
+    y = torch.rand(1, 3, 128, 130), torch.rand(1, 3, 128, 130)
+    with torch.no_grad():
+        seq = flow_predictions(raft, *y)
+        assert len(seq) == 2 and torch.equal(seq[-1], raft(*y))
+        four = RAFTLevelsFlowNet(corr_levels=4, num_flow_updates=2)
+        four.model.load_state_dict(raft.model.state_dict())
+        assert torch.equal(four.eval()(*y), raft(*y))
+
+
+def _perturbed(module: torch.nn.Module) -> torch.nn.Module:
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(0.01 * torch.randn(p.shape, generator=g))
+    return module
+
+
+def test_weights_file_loads_strictly_into_the_flow_nets(tmp_path):
+    # RAFT at 4 levels: the file is torchvision RAFT's state dict, RAFTFlowNet loads it strictly
+    m = FlowTraining(RAFTLevelsFlowNet(corr_levels=4))  # built frozen (trainable=False): switched on
+    assert m.flow_net.trainable and all(x.training for x in m.flow_net.modules())
+    _perturbed(m.flow_net)
+    path = m.save_flow_weights(tmp_path / "raft4.pth")
+    sd = torch.load(path, weights_only=True)
+    assert set(sd) == set(m.flow_net.model.state_dict())
+    loaded = RAFTFlowNet("raft_small", weights=None, weights_path=str(path), strict_load=True)
+    assert loaded.load_report.clean
+    assert all(torch.equal(v, sd[k]) for k, v in loaded.model.state_dict().items())
+    # 3 levels: its own class loads it strictly, RAFTFlowNet's 4-level network refuses it
+    m3 = FlowTraining(RAFTLevelsFlowNet(corr_levels=3))
+    p3 = m3.save_flow_weights(tmp_path / "raft3.pth")
+    assert RAFTLevelsFlowNet(corr_levels=3, weights_path=str(p3)).load_report.clean
+    with pytest.raises(StrictLoadError, match="convcorr1"):
+        RAFTFlowNet("raft_small", weights=None, weights_path=str(p3), strict_load=True)
+    # DIS + refiner: the refiner's keys, loaded strictly by DISFlowNet(refine=True)
+    d = FlowTraining(DISFlowNet(refine=True))
+    _perturbed(d.flow_net)
+    pd = d.save_flow_weights(tmp_path / "dis.pth")
+    dis = DISFlowNet(refine=True, weights_path=str(pd), strict_load=True)
+    assert dis.load_report.clean and all(k.startswith("refiner.") for k in torch.load(pd, weights_only=True))
+    assert all(torch.equal(a, b) for a, b in zip(dis.state_dict().values(), d.flow_net.state_dict().values(), strict=True))
+    with pytest.raises(ValueError, match="no trainable"):
+        FlowTraining(DISFlowNet())
