@@ -1,4 +1,4 @@
-"""The synthetic flow set of the flow tests (``tests/test_flow_data.py``, ``tests/test_flow_module.py``):
+"""The synthetic flow set of the flow tests (``tests/test_flow_data.py``, ``tests/test_flow_training.py``):
 its generation parameters, and its DataModule as the tests read it. The set itself is the
 ``flow_sets`` fixture of ``tests/conftest.py``."""
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""dcpi.flow.module: FlowTraining's checkpoints (they rebuild the module by themselves and export the weights
-file), a short fit that lowers the validation EPE, and the flow job through the CLI."""
+"""dcpi.flow.module, FlowTraining: its checkpoints (they rebuild the module by themselves and export the
+weights file), a short fit that lowers the validation EPE, and the flow job through the CLI (the name
+tests/test_first_hour.py cites for that job)."""
 from __future__ import annotations
 
 from pathlib import Path
