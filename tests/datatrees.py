@@ -1,5 +1,5 @@
-"""Tiny datasets in the real on-disk layouts, written by the data tests (``tests/test_data_*.py``,
-``tests/test_bad_input.py``, ``tests/test_data_check.py``) and the tests that need a dataset root.
+"""Tiny datasets in the real on-disk layouts, written by the data tests (``tests/test_data_*.py``)
+and the other tests that need a dataset root.
 
 * :func:`make_kitti`: KITTI raw (one drive, cameras 2 and 3, calibration with a known velodyne
   transform, one velodyne scan whose projection is :data:`VELO_EXPECTED`, one improved-GT png);
