@@ -25,17 +25,27 @@ import logging
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from .base import lenient_index
 from .io import DatasetError, collect_data_warnings, listing
 
-if TYPE_CHECKING:
-    from .loaders import DataModuleBase
-
 log = logging.getLogger(__name__)
 
 __all__ = ["DataProblem", "check_data", "check_dataset", "raise_problems", "STAGE_SPLITS"]
+
+class CheckedDataModule(Protocol):
+    """What :func:`check_data` reads of a DataModule (:class:`dcpi.data.loaders.DataModuleBase` has
+    it all; the loaders module runs the check, so this one does not import it)."""
+
+    data_root: str
+    val_off_reason: str | None
+    test_batch_size: int
+
+    def prepare_data(self) -> None: ...
+
+    def make_dataset(self, split: str) -> Any: ...
+
 
 #: The dataset splits each Lightning stage reads.
 STAGE_SPLITS = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
@@ -119,7 +129,7 @@ def _dedupe(problems: Iterable[DataProblem]) -> list[DataProblem]:
     return out
 
 
-def check_data(datamodule: DataModuleBase, stages: Sequence[str] = ("fit", "test"), num_workers: int = 2) -> list[DataProblem]:
+def check_data(datamodule: CheckedDataModule, stages: Sequence[str] = ("fit", "test"), num_workers: int = 2) -> list[DataProblem]:
     """Every problem with the files ``datamodule`` would read in ``stages`` (``"fit"``:
     train + val, ``"validate"``: val, ``"test"`` / ``"predict"``: test), as a list of
     :class:`DataProblem` (empty: all good). Reads in ``num_workers`` threads.
