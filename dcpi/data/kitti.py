@@ -256,6 +256,7 @@ class _KittiData(SequenceDataset):
         self._calib: dict[str, KittiCalib] = {}
         self._build_index()
         self._gt_maps = None
+        self.gt_depths_path: Path | None = None
         if self.gt_source == "npz":
             if gt_depths_path is None:
                 raise ValueError("gt='npz' needs gt_depths_path")
@@ -397,7 +398,7 @@ class KittiTestDataset(_KittiData):
         else:
             depth = np.zeros(image.shape[:2], np.float32)
         if depth.shape != image.shape[:2]:
-            src = gt_path if gt_path is not None else getattr(self, "gt_depths_path", "")
+            src = gt_path if gt_path is not None else self.gt_depths_path
             raise DatasetError(
                 f"GT {src} has size {depth.shape[0]}x{depth.shape[1]}, the image {paths[0]} "
                 f"{image.shape[0]}x{image.shape[1]}"
@@ -406,7 +407,7 @@ class KittiTestDataset(_KittiData):
 
     def sample_paths(self, index: int) -> list[str]:
         _, _, _, _, paths, gt_path = self.samples[index]
-        return [str(paths[0]), str(gt_path) if gt_path is not None else str(getattr(self, "gt_depths_path", ""))]
+        return [str(paths[0]), str(gt_path) if gt_path is not None else str(self.gt_depths_path or "")]
 
 
 def export_gt_depths(

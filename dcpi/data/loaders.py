@@ -11,6 +11,7 @@ import torch
 from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader, Dataset, default_collate
 
+from .base import SequenceDataset
 from .io import DatasetError
 from .sampling import EpochSampler, KeyedAugment, ResumableLoader, train_seed, worker_context, worker_init_fn
 
@@ -21,19 +22,18 @@ class GTSizeCollate:
     """Torch's default collate for test samples, after checking that every map of the batch
     (``depth_gt``, masks) has one size; otherwise a DatasetError naming the samples and sizes."""
 
-    def __init__(self, ds: Dataset) -> None:
+    def __init__(self, ds: SequenceDataset) -> None:
         self.ds = ds
 
     def __call__(self, samples: list) -> dict:
         for key in ("depth_gt", "eval_mask", "dynamic_mask"):
             shapes = [tuple(s[key].shape[-2:]) for s in samples if key in s]
             if len(set(shapes)) > 1:
-                describe = getattr(self.ds, "describe", lambda i: f"sample {i}")
-                rows = [f"{describe(int(s['index']))}: {h}x{w}" for s, (h, w) in zip(samples, shapes, strict=True)]
+                rows = [f"{self.ds.describe(int(s['index']))}: {h}x{w}" for s, (h, w) in zip(samples, shapes, strict=True)]
                 raise DatasetError(
                     f"{key} maps of different sizes in one test batch (HxW):\n  " + "\n  ".join(rows)
                     + "\nuse test_batch_size: 1 (the default) for test sets whose GT sizes differ",
-                    self.ds.sample_paths(int(samples[0]["index"]))[-1] if hasattr(self.ds, "sample_paths") else None,
+                    self.ds.sample_paths(int(samples[0]["index"]))[-1],
                 )
         return default_collate(samples)
 
