@@ -22,11 +22,18 @@ from dcpi import precision as _precision
 from dcpi._checks import config_copy
 from dcpi.eval.evaluate import validation_evaluator
 from dcpi.geometry import disp_to_depth
-from dcpi.losses import LossConfig, dcpi_objective
+from dcpi.losses import CPGSchedule, LossConfig, dcpi_objective
 from dcpi.models import DepthNet, FlowNet, PoseNet
-from dcpi.optim import CPGSchedule, OptimConfig
+from dcpi.models.record import NotRecordable, network_config
+from dcpi.optim import OptimConfig
 
 log = logging.getLogger(__name__)
+
+#: the network arguments of :class:`DCPIDepth`
+NETWORKS = ("depth_net", "pose_net", "flow_net")
+#: what ``load_from_checkpoint`` builds the module with: jsonargparse, as LightningCLI does, so the
+#: networks' ``class_path`` / ``init_args`` in the hyper-parameters become networks again
+INSTANTIATOR = "lightning.pytorch.cli.instantiate_module"
 
 
 def _with_legacy(legacy: dict[str, Any], *configs: Any) -> tuple:
@@ -64,10 +71,11 @@ class DCPIDepth(L.LightningModule):
             validation only); see :mod:`dcpi.vis`.
         num_vis: qualitative test images saved in the report grid.
         diagnostics_samples: N, the fixed validation samples of the diagnostics images (0: none).
-        compile: opt-in ``torch.compile`` for ``fit``: the DepthNet and PoseNet in place and the
-            photometric SSIM + L1 kernel (:mod:`dcpi.models.compile`; values equal to eager, the
-            first steps are slow while it compiles, and a C++ compiler must be installed). Only
-            ``fit`` compiles: the ``test``, ``predict`` and ``export`` commands run eager.
+        compile: opt-in ``torch.compile`` of the DepthNet and the PoseNet, in place, when ``fit``
+            sets the module up (:func:`dcpi.models.compile.compile_networks`; the first steps are
+            slow while it compiles, and a C++ compiler must be installed). It changes these two
+            modules only, nothing process-wide; ``test``, ``predict`` and ``export`` of a new
+            process run eager.
         cpu_precision: the networks' precision on the CPU (:mod:`dcpi.precision`): ``"32"``
             (default; an unquoted YAML ``32`` too) or ``"bf16-mixed"``: the DepthNet, PoseNet and FlowNet forward passes under
             bf16 autocast, their outputs cast to float32 before the geometry and losses (which,
@@ -81,6 +89,11 @@ class DCPIDepth(L.LightningModule):
         **legacy: the flat arguments of earlier versions (``cgdc=False``, ``lr=3e-4``,
             ``cpg_warmup_epochs=0``, ...): each goes to the dataclass that has a field of its name,
             so that old checkpoints and scripts keep working.
+
+    The module records itself: its hyper-parameters hold every argument, the three dataclasses as
+    dicts and each network as the ``class_path`` / ``init_args`` of the call that built it
+    (:func:`dcpi.models.record.network_config`), so ``DCPIDepth.load_from_checkpoint(path)`` and
+    ``dcpi test --ckpt_path`` rebuild a model built in Python as well as one built by the CLI.
     """
 
     def __init__(
@@ -106,15 +119,15 @@ class DCPIDepth(L.LightningModule):
         _precision.check_settings(cpu_precision, cpu_channels_last)
         loss, optim, schedule = _with_legacy(legacy, config_copy(LossConfig, loss), config_copy(OptimConfig, optim),
                                              config_copy(CPGSchedule, schedule))
-        # The networks are not hyper-parameters (their weights are in the state dict); LightningCLI
-        # adds their configs (dcpi.cli), which lets `test`/`predict` rebuild them from a checkpoint.
-        # The dataclasses are stored as plain dicts (a checkpoint loads with weights_only=True), the
-        # flat arguments of earlier versions inside them.
-        self.save_hyperparameters(ignore=["depth_net", "pose_net", "flow_net"])
+        # The networks' weights are in the state dict; the hyper-parameters hold how to build them
+        # (their configs, not the modules). The dataclasses are stored as plain dicts (a checkpoint
+        # loads with weights_only=True), the flat arguments of earlier versions inside them.
+        self.save_hyperparameters(ignore=list(NETWORKS))
         for key in legacy:
             self.hparams.pop(key, None)
         self.hparams.update(loss=asdict(loss), optim=asdict(optim), schedule=asdict(schedule),
                             cpu_precision=cpu_precision)
+        self._record_networks({"depth_net": depth_net, "pose_net": pose_net, "flow_net": flow_net})
         self.depth_net = depth_net
         self.pose_net = pose_net
         self.flow_net = flow_net
@@ -132,11 +145,26 @@ class DCPIDepth(L.LightningModule):
         self.val_evaluator = validation_evaluator(loss.min_depth, loss.max_depth)
         # what compute_losses applies (on CPU tensors only); setup("fit") checks the CPU first
         self.cpu_precision, self.cpu_channels_last = cpu_precision, cpu_channels_last
+        self.compile_networks = bool(compile)
+        self._own_callbacks: list = []
+
+    def _record_networks(self, nets: dict[str, Any]) -> None:
+        """Each network's config in the hyper-parameters, and what ``load_from_checkpoint`` needs
+        to parse them back (LightningCLI gives the last two already)."""
+        for name, net in nets.items():
+            try:
+                self.hparams[name] = None if net is None else network_config(net)
+            except NotRecordable as e:
+                self.hparams.pop(name, None)
+                log.warning("DCPIDepth: %s is left out of the hyper-parameters (%s): a checkpoint of this model "
+                            "reloads only with the network given, load_from_checkpoint(path, %s=...)", name, e, name)
+        self.hparams.setdefault("_class_path", f"{type(self).__module__}.{type(self).__qualname__}")
+        self.hparams.setdefault("_instantiator", INSTANTIATOR)
 
     def _fit_device(self) -> str:
         try:
             return self.trainer.strategy.root_device.type
-        except (RuntimeError, AttributeError):  # not attached to a trainer
+        except RuntimeError:  # not attached to a trainer
             return self.device.type
 
     def setup(self, stage: str) -> None:
@@ -150,19 +178,14 @@ class DCPIDepth(L.LightningModule):
                 _precision.check_cpu_precision(self.cpu_precision)
                 if self.cpu_channels_last:  # before compile: it specialises on the strides
                     _precision.set_memory_format(self._networks(), True)
-        if stage == "fit" and self.hparams.get("compile"):
-            from dcpi.models.compile import compile_losses, compile_networks
+        if stage == "fit" and self.compile_networks:
+            from dcpi.models.compile import compile_networks
 
             compile_networks(self)
-            compile_losses(True)
 
     def teardown(self, stage: str) -> None:
         if stage == "fit" and self.cpu_channels_last:
             _precision.set_memory_format(self._networks(), False)
-        if stage == "fit" and self.hparams.get("compile"):
-            from dcpi.models.compile import compile_losses
-
-            compile_losses(False)  # a process-global switch: leave later runs eager
 
     def _networks(self) -> list:
         return [self.depth_net, self.pose_net, self.flow_net]
@@ -189,14 +212,7 @@ class DCPIDepth(L.LightningModule):
     # ------------------------------------------------------------------ helpers
     def _set_flow_trainable(self, flag: bool) -> None:
         """BSCA on: the FlowNet is unfrozen and trained by L_b only. Off: frozen, eval mode."""
-        fn = self.flow_net
-        if hasattr(fn, "set_trainable"):
-            fn.set_trainable(flag)
-        else:
-            for p in fn.parameters():
-                p.requires_grad_(flag)
-            if not flag:
-                fn.eval()
+        self.flow_net.set_trainable(flag)
 
     def schedule(self) -> tuple[bool, bool]:
         """(cpg_on, dpc_on) in the current epoch."""
@@ -218,7 +234,7 @@ class DCPIDepth(L.LightningModule):
         if "frame_ids" in batch:
             # the dataset's ids carry its stride (e.g. [0,-2,2]); their order and signs must match
             ids = [int(i) for i in batch["frame_ids"][0].tolist()]
-            sign = lambda v: (v > 0) - (v < 0)  # noqa: E731
+            sign = lambda v: (v > 0) - (v < 0)
             if [sign(i) for i in ids] != [sign(i) for i in self.frame_ids]:
                 raise ValueError(f"batch frame_ids {ids} do not match the model's frame_ids {self.frame_ids}")
 
@@ -230,7 +246,7 @@ class DCPIDepth(L.LightningModule):
         on_cpu = frames.device.type == "cpu"
         cl = self.cpu_channels_last and on_cpu
         fast = cl or (self.cpu_precision != "32" and on_cpu)
-        img = (lambda x: _precision.image_format(x, cl)) if fast else (lambda x: x)  # noqa: E731
+        img = (lambda x: _precision.image_format(x, cl)) if fast else (lambda x: x)
         with _precision.network_autocast(self.cpu_precision, frames.device.type):
             target = img(aug[:, ti])
             disps = self.depth_net(target)
@@ -244,15 +260,17 @@ class DCPIDepth(L.LightningModule):
             disps, poses, flow = _precision.to_float32((disps, poses, flow))
         return disps, poses, flow
 
-    def compute_losses(self, batch: dict[str, Any], cpg_on: bool, dpc_on: bool) -> dict[str, Any]:
-        """Run the networks on a batch and evaluate the objective (no maths here)."""
+    def compute_losses(self, batch: dict[str, Any], cpg_on: bool, dpc_on: bool,
+                       return_maps: bool = False) -> dict[str, Any]:
+        """Run the networks on a batch and evaluate the objective (no maths here); ``return_maps``
+        asks :func:`dcpi.losses.dcpi_objective` for its per-pixel maps too (the diagnostics' pictures)."""
         self._check_batch(batch)
         frames, K = batch["frames"], batch["K"]
         cfg = self.loss_cfg
         need_flow = cpg_on and (cfg.cgdc or cfg.bsca or (cfg.dpc and dpc_on))
         disps, poses, flow = self.run_networks(batch, need_flow)
         return dcpi_objective(frames, self.frame_ids, disps, poses, K, cfg, flow=flow, cpg_on=cpg_on,
-                              dpc_on=dpc_on, pseudo_depth=batch.get("pseudo_depth"))
+                              dpc_on=dpc_on, pseudo_depth=batch.get("pseudo_depth"), return_maps=return_maps)
 
     def _log_out(self, out: dict[str, Any], stage: str, batch_size: int) -> None:
         on_step = stage == "train"
@@ -305,7 +323,7 @@ class DCPIDepth(L.LightningModule):
             attached = {id(cb) for cb in self.trainer.callbacks}
         except RuntimeError:  # not attached to a trainer
             attached = set()
-        own = getattr(self, "_own_callbacks", None)
+        own = self._own_callbacks
         if own and all(id(cb) in attached for cb in own):
             return []
         hp = self.hparams

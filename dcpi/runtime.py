@@ -14,14 +14,16 @@ with 1 fault per step at both sizes. The process's peak resident memory did not 
 between steps.
 
 Only glibc has ``mallopt``; elsewhere (macOS, musl, Windows) this does nothing and returns False.
-``DCPI_KEEP_FREED_MEMORY=0`` turns it off for ``dcpi`` commands.
+The ``dcpi`` command line applies it at start (:func:`apply_from_env`) unless the runtime setting
+``keep_freed_memory`` (:mod:`dcpi.settings`, environment override ``DCPI_KEEP_FREED_MEMORY=0``) is off.
 """
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import os
 import sys
+
+from dcpi import settings
 
 # <malloc.h>
 M_TRIM_THRESHOLD = -1
@@ -78,8 +80,9 @@ def applied() -> dict | None:
 
 
 def apply_from_env() -> bool:
-    """:func:`keep_freed_memory` unless ``DCPI_KEEP_FREED_MEMORY`` is ``0``/``false``/``no``/``off``
-    (what the ``dcpi`` command line calls at start)."""
-    if os.environ.get("DCPI_KEEP_FREED_MEMORY", "1").strip().lower() in ("0", "false", "no", "off"):
+    """:func:`keep_freed_memory` unless ``dcpi.settings.get().keep_freed_memory`` is off (the
+    settings read ``DCPI_KEEP_FREED_MEMORY`` from the environment); what the ``dcpi`` command line
+    calls at start. Returns whether the thresholds were set."""
+    if not settings.get().keep_freed_memory:
         return False
     return keep_freed_memory()

@@ -16,7 +16,7 @@ Per sample (``diagnostic_panels``):
   dpc, bsca, normal).
 
 Nothing is recomputed here: every map is the one ``dcpi_objective`` computed its losses from
-(returned under :func:`dcpi.losses.objective.collect_maps`). The CPG maps are computed with the
+(``DCPIDepth.compute_losses(..., return_maps=True)``). The CPG maps are computed with the
 CPG stream and DPC on, whatever the schedule says, so that the prior can be inspected during the
 warm-up too. One colour map serves the whole package:
 :func:`dcpi.eval.report.colorize` (magma).
@@ -37,7 +37,6 @@ import torch
 from torch import Tensor
 
 from dcpi.eval.report import colorize
-from dcpi.losses.objective import collect_maps
 
 __all__ = ["colorize", "colorize_rgb", "diagnostic_panels", "Diagnostics"]
 
@@ -74,15 +73,14 @@ def diagnostic_panels(model, batch: dict[str, Any]) -> list[dict[str, np.ndarray
     """The panels (name -> RGB uint8 (H,W,3)) of every sample of ``batch`` (a training/validation
     batch, docs/batch.md) under ``model`` (a :class:`dcpi.module.DCPIDepth`), in eval mode.
 
-    Every map is the objective's own (``dcpi_objective``'s maps, :func:`collect_maps`): the
+    Every map is the objective's own (``dcpi_objective``'s maps, asked for with ``return_maps``): the
     warped frame, the rigid flow and the error maps are those the losses were computed from."""
     from torchvision.utils import flow_to_image
 
     was_training = model.training
     model.eval()
     try:
-        with collect_maps():
-            out = model.compute_losses(batch, cpg_on=True, dpc_on=True)
+        out = model.compute_losses(batch, cpg_on=True, dpc_on=True, return_maps=True)
     finally:
         model.train(was_training)
     ids = model.frame_ids

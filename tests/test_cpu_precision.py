@@ -159,14 +159,14 @@ def test_combines_with_compile_channels_last_first(monkeypatch):
     calls = []
     monkeypatch.setattr(comp, "compile_networks", lambda m: calls.append(
         ("nets", m.depth_net.encoder.conv1.weight.is_contiguous(memory_format=torch.channels_last))))
-    monkeypatch.setattr(comp, "compile_losses", lambda on: calls.append(("losses", on)))
     model = _model(compile=True, cpu_precision="bf16-mixed", cpu_channels_last=True)
     assert (model.hparams.compile, model.hparams.cpu_precision, model.hparams.cpu_channels_last) == (
         True, "bf16-mixed", True)
     model.setup("fit")
-    assert calls == [("nets", True), ("losses", True)]
+    assert calls == [("nets", True)]
     model.teardown("fit")
-    assert calls[-1] == ("losses", False)
+    assert model.depth_net.encoder.conv1.weight.is_contiguous()  # back to contiguous, still compiled once
+    assert calls == [("nets", True)]
 
 
 def test_a_short_fit_with_bf16_and_channels_last(monkeypatch, tmp_path):

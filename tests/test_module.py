@@ -1,13 +1,44 @@
-"""DCPIDepth LightningModule: wiring, switches, optimisation, every backbone and flow net."""
+"""DCPIDepth LightningModule: wiring, switches, optimisation, every backbone and flow net, and the
+checkpoint of a model built in Python (it records its networks)."""
+import json
+
 import pytest
 import torch
+from torch import nn
+from torch.nn import functional as F
 
 from dcpi.geometry import rigid_flow
 from dcpi.losses import LossConfig
-from dcpi.models import DISFlowNet, PoseNet, create_depth_net, create_flow_net, list_depth_nets
+from dcpi.models import DepthNet, DISFlowNet, PoseNet, create_depth_net, create_flow_net, list_depth_nets
 from dcpi.module import DCPIDepth
 from dcpi.optim import CPGSchedule, OptimConfig
 from tests.analytic import make_scene
+
+
+class TinyDepthNet(DepthNet):
+    """Two convolutions: a DepthNet of a few hundred parameters (its sigmoid disparity at 4 scales)."""
+
+    def __init__(self, width: int = 4, bias: float = 0.0) -> None:
+        super().__init__()
+        self.encoder = nn.Conv2d(3, width, 3, padding=1)
+        self.decoder = nn.Conv2d(width, 1, 3, padding=1)
+        nn.init.constant_(self.decoder.bias, bias)
+
+    def _forward(self, x):
+        d = torch.sigmoid(self.decoder(torch.relu(self.encoder(x))))
+        return {s: F.avg_pool2d(d, 2**s) if s else d for s in range(self.num_scales)}
+
+
+class TinyPoseNet(PoseNet):
+    """A PoseNet of one strided convolution and a linear layer instead of the ResNet-18."""
+
+    def __init__(self, width: int = 4) -> None:
+        nn.Module.__init__(self)  # not PoseNet's ResNet-18
+        self.encoder = nn.Conv2d(6, width, 3, stride=4, padding=1)
+        self.decoder = nn.Linear(width, 6)
+
+    def forward(self, img_a, img_b):
+        return 0.01 * self.decoder(self.encoder(torch.cat([img_a, img_b], 1)).mean(dim=(2, 3)))
 
 
 def batch_from_scene(scene):
@@ -162,7 +193,11 @@ def test_settings_are_typed_dataclasses_stored_as_plain_dicts():
     assert m.loss_cfg.cpg_weight == 0.05 and m.optim_cfg.lr == 3e-4 and m.cpg_schedule.cpg_warmup_epochs == 0
     hp = dict(m.hparams)
     assert hp["loss"]["cpg_weight"] == 0.05 and hp["optim"]["lr"] == 3e-4 and hp["schedule"]["dpc_start_epoch"] is None
-    assert not {"depth_net", "pose_net", "flow_net"} & set(hp)
+    # the networks as their configs, not as modules
+    assert hp["depth_net"] == {"class_path": "dcpi.models.resnet.ResNet18DepthNet", "init_args": {
+        "pretrained": False, "weights_path": None, "strict_load": None, "upsample_mode": "bilinear",
+        "trust_pickled_weights": False}}
+    assert hp["flow_net"]["class_path"] == "dcpi.models.flow.DISFlowNet" and hp["flow_net"]["init_args"]["refine"] is True
     assert all(isinstance(v, (dict, list, int, float, str, type(None))) for v in hp.values())
     # dicts are accepted too (what a checkpoint's hyper-parameters hold)
     m2 = make_module(loss=hp["loss"], optim=hp["optim"], schedule=hp["schedule"])
@@ -184,26 +219,111 @@ def test_flat_arguments_of_earlier_versions_go_to_their_dataclass():
         make_module(no_such_setting=1)
 
 
-def test_compile_option_compiles_for_fit_only(monkeypatch):
-    """``compile: true`` compiles the DepthNet and PoseNet and the loss kernel when ``fit`` sets the
-    module up, restores the eager kernel at its teardown, and leaves test/predict eager."""
+def test_compile_option_compiles_the_networks_for_fit_only(monkeypatch):
+    """``compile: true`` compiles the DepthNet and PoseNet (in place) when ``fit`` sets the module
+    up, and leaves test/predict/validate eager; nothing else is switched (no teardown to undo)."""
     import dcpi.models.compile as comp
 
     calls = []
-    monkeypatch.setattr(comp, "compile_networks", lambda m: calls.append(("nets", m)))
-    monkeypatch.setattr(comp, "compile_losses", lambda on: calls.append(("losses", on)))
-    model = DCPIDepth(create_depth_net("resnet18", pretrained=False), PoseNet(pretrained=False), compile=True,
-                      loss=LossConfig(cgdc=False, dpc=False, bsca=False))
+    monkeypatch.setattr(comp, "compile_networks", lambda m: calls.append(m))
+    model = DCPIDepth(TinyDepthNet(), TinyPoseNet(), compile=True, loss=LossConfig(cgdc=False, dpc=False, bsca=False))
     assert model.hparams.compile is True
     for stage in ("test", "predict", "validate"):
         model.setup(stage)
         model.teardown(stage)
     assert calls == []
     model.setup("fit")
-    assert calls == [("nets", model), ("losses", True)]
     model.teardown("fit")
-    assert calls[-1] == ("losses", False)
-    eager = DCPIDepth(create_depth_net("resnet18", pretrained=False), PoseNet(pretrained=False),
-                      loss=LossConfig(cgdc=False, dpc=False, bsca=False))
+    assert calls == [model]
+    eager = DCPIDepth(TinyDepthNet(), TinyPoseNet(), loss=LossConfig(cgdc=False, dpc=False, bsca=False))
     eager.setup("fit")
-    assert len(calls) == 3
+    assert calls == [model]
+
+
+# ---------------------------------------------------------------------- a module that records itself
+def tiny_model() -> DCPIDepth:
+    torch.manual_seed(0)
+    return DCPIDepth(depth_net=TinyDepthNet(width=6, bias=-1.0), pose_net=TinyPoseNet(width=5),
+                     flow_net=DISFlowNet(refine=True), log_images_every_n_steps=0, diagnostics_samples=0,
+                     loss=LossConfig(cpg_weight=0.05), optim=OptimConfig(lr=3e-4),
+                     schedule=CPGSchedule(cpg_warmup_epochs=0))
+
+
+@pytest.fixture(scope="module")
+def python_checkpoint(tiny_synthetic, module_tmp):
+    """A DCPIDepth built in Python (no CLI), trained 2 steps on the tiny set by a plain Trainer and
+    saved: (the model, its DataModule, the checkpoint's path)."""
+    import lightning as L
+
+    from dcpi.data import SyntheticDataModule
+
+    out = module_tmp("python_built")
+    model = tiny_model()
+    dm = SyntheticDataModule(data_root=str(tiny_synthetic), batch_size=2, num_workers=0)
+    trainer = L.Trainer(max_steps=2, limit_val_batches=0, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=str(out),
+                        accelerator="cpu", devices=1)
+    trainer.fit(model, datamodule=dm)
+    path = out / "python_built.ckpt"
+    trainer.save_checkpoint(path)
+    return model, dm, path
+
+
+def test_a_model_built_in_python_records_its_networks(python_checkpoint):
+    model, _, path = python_checkpoint
+    hp = torch.load(path, map_location="cpu", weights_only=True)["hyper_parameters"]
+    here = TinyDepthNet.__module__
+    assert hp["depth_net"] == {"class_path": f"{here}.TinyDepthNet", "init_args": {"width": 6, "bias": -1.0}}
+    assert hp["pose_net"] == {"class_path": f"{here}.TinyPoseNet", "init_args": {"width": 5}}
+    assert hp["flow_net"] == {"class_path": "dcpi.models.flow.DISFlowNet", "init_args": {
+        "preset": "medium", "refine": True, "weights_path": None, "strict_load": None, "trust_pickled_weights": False}}
+    assert hp["loss"]["cpg_weight"] == 0.05 and hp["schedule"]["cpg_warmup_epochs"] == 0
+
+
+def test_a_model_built_in_python_reloads_with_load_from_checkpoint(python_checkpoint):
+    model, dm, path = python_checkpoint
+    loaded = DCPIDepth.load_from_checkpoint(path, map_location="cpu")
+    assert (type(loaded.depth_net), type(loaded.pose_net), type(loaded.flow_net)) == (TinyDepthNet, TinyPoseNet, DISFlowNet)
+    assert (loaded.loss_cfg, loaded.optim_cfg, loaded.cpg_schedule) == (model.loss_cfg, model.optim_cfg, model.cpg_schedule)
+    assert loaded.flow_net.trainable  # BSCA on: the refiner is trained, as in the saved model
+    trained = model.state_dict()
+    assert loaded.state_dict().keys() == trained.keys()
+    assert not all(torch.equal(v, tiny_model().state_dict()[k]) for k, v in trained.items())  # 2 steps moved it
+    model.eval()
+    loaded.eval()
+    dm.setup("fit")
+    batch = next(iter(dm.val_dataloader()))
+    with torch.no_grad():
+        image = batch["frames"][:, model.frame_ids.index(0)]
+        assert torch.equal(loaded(image), model(image))
+        a, b = (m.compute_losses(batch, cpg_on=True, dpc_on=True) for m in (model, loaded))
+    assert a["terms"].keys() == b["terms"].keys()
+    for k in a["terms"]:
+        assert torch.equal(a["terms"][k], b["terms"][k]), k
+    assert a["terms"]["cgdc"] > 0  # the flow net's output (through D^G, eq. 7) is in the comparison
+
+
+def test_a_model_built_in_python_is_tested_by_the_cli(python_checkpoint, tiny_synthetic, tmp_path, capsys):
+    """``dcpi test --ckpt_path`` on the Python-built checkpoint rebuilds the tiny networks from its
+    hyper-parameters (the config's ResNet18 is replaced) and scores what the model itself scores."""
+    import lightning as L
+
+    import dcpi.cli as cli
+    from tests.conftest import SYNTHETIC_CONFIG, synthetic_data_args
+
+    model, dm, path = python_checkpoint
+    own = L.Trainer(logger=False, enable_progress_bar=False, default_root_dir=str(tmp_path / "own"), accelerator="cpu",
+                    devices=1)
+    own.test(model, datamodule=dm, verbose=False)
+    expected = next(cb for cb in own.callbacks if hasattr(cb, "results") and cb.results).results
+    logs = tmp_path / "cli"
+    assert cli.main(["test", "--config", SYNTHETIC_CONFIG, *synthetic_data_args(tiny_synthetic),
+                     "--trainer.default_root_dir", str(logs), "--trainer.logger.init_args.save_dir", str(logs),
+                     "--ckpt_path", str(path)]) == 0
+    assert "Abs Rel" in capsys.readouterr().out
+    got = json.loads(next(logs.rglob("metrics.json")).read_text())
+    assert got["regions"].keys() == expected["regions"].keys()
+    for region, metrics in expected["regions"].items():
+        for k, v in metrics.items():
+            if isinstance(v, float):
+                assert got["regions"][region][k] == pytest.approx(v, rel=1e-6, abs=1e-9), (region, k)

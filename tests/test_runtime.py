@@ -1,5 +1,7 @@
 """dcpi.runtime.keep_freed_memory: glibc keeps the memory a step frees, so the next step does not
 fault it in again (issue 17). Each case runs in a fresh interpreter: the setting is process-wide."""
+import os
+import platform
 import subprocess
 import sys
 import textwrap
@@ -7,6 +9,7 @@ import textwrap
 import pytest
 
 import dcpi.runtime as rt
+from dcpi import settings
 
 # Allocate and touch 5 x 8 MiB, free it all, 20 times: with glibc's defaults the 40 MiB at the top
 # of the heap exceed the (dynamic) trim threshold and go back to the kernel every time, so every
@@ -26,7 +29,7 @@ _PROBE = textwrap.dedent("""
     print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
 """)
 
-glibc = pytest.mark.skipif(rt._libc() is None, reason="needs glibc's mallopt (Linux)")
+glibc = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="needs glibc's mallopt (Linux)")
 
 
 def _faults(mode: str) -> int:
@@ -59,16 +62,25 @@ def test_bad_thresholds_are_refused_by_name():
         rt.keep_freed_memory(trim_threshold=0)
 
 
-@pytest.mark.parametrize("value, on", [("0", False), ("off", False), ("1", True), (None, True)])
-def test_env_switch(monkeypatch, value, on):
+@pytest.mark.parametrize("on", [False, True])
+def test_the_setting_switches_it(monkeypatch, on):
     calls = []
     monkeypatch.setattr(rt, "keep_freed_memory", lambda: calls.append(1) or True)
-    if value is None:
-        monkeypatch.delenv("DCPI_KEEP_FREED_MEMORY", raising=False)
-    else:
-        monkeypatch.setenv("DCPI_KEEP_FREED_MEMORY", value)
-    assert rt.apply_from_env() is on
+    with settings.overridden(keep_freed_memory=on):
+        assert rt.apply_from_env() is on
     assert len(calls) == int(on)
+
+
+@glibc
+@pytest.mark.parametrize("value, on", [("0", False), ("off", False), ("1", True), (None, True)])
+def test_the_environment_override_reaches_it_through_the_settings(value, on):
+    """``DCPI_KEEP_FREED_MEMORY`` (read by dcpi.settings only) decides, in a fresh process."""
+    env = {k: v for k, v in os.environ.items() if k != "DCPI_KEEP_FREED_MEMORY"}
+    if value is not None:
+        env["DCPI_KEEP_FREED_MEMORY"] = value
+    code = "import dcpi.runtime as rt\nprint(rt.apply_from_env(), rt.applied() is not None)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    assert out.split() == [str(on), str(on)]
 
 
 def test_the_command_line_applies_it_before_dispatching(monkeypatch):

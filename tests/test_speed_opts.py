@@ -1,11 +1,11 @@
-"""Opt-in speed options of issue 17: torch.compile of the networks and of the photometric loss
-kernel, checked against eager on the CPU (slow: each compiles for tens of seconds)."""
+"""Speed options of issue 17: the opt-in torch.compile of the networks, checked against eager on the
+CPU (slow: it compiles for tens of seconds), and geometry's hand-written backwards against autograd."""
 
 import pytest
 import torch
 
 from dcpi.models import PoseNet, create_depth_net
-from dcpi.models.compile import compile_losses, compile_networks
+from dcpi.models.compile import compile_networks
 
 
 def _grad_errors(grads: list[torch.Tensor], oracle: list[torch.Tensor]) -> list[float]:
@@ -61,47 +61,6 @@ def test_compiled_networks_are_as_accurate_as_eager():
     assert not worse, f"compiled gradients less accurate than eager's (name, eager, compiled): {worse[:5]}"
 
 
-@pytest.mark.slow
-def test_compiled_loss_kernel_equals_the_reference(loss_references):
-    """With the compiled SSIM + L1 kernel the objective still matches the reference (c93a79c)."""
-    from tests.test_loss_equality import _equal_to_one, compare_case, run_case
-
-    compile_losses()
-    try:
-        for name in ("full", "full_variants"):
-            errs = _equal_to_one(run_case(name), [(lbl, r["cases"]) for lbl, r in loss_references], name, compare_case)
-            assert not errs, "\n".join(errs)
-    finally:
-        compile_losses(False)
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_hand_written_photometric_backward_equals_autograd_bit_for_bit(seed):
-    """The eager per-pair kernel (forward and hand-written backward) against autograd through
-    ``_ssim_l1``: the same bits, also where the prediction equals the target over a patch (SSIM
-    exactly 1, clamp at its bound: no gradient) and where it is constant."""
-    from dcpi.losses import photometric as ph
-
-    g = torch.Generator().manual_seed(seed)
-    y = torch.rand(2, 3, 20, 36, generator=g)
-    x0 = 0.7 * torch.rand(2, 3, 20, 36, generator=g) + 0.3 * y
-    x0[0, :, :5, :6] = y[0, :, :5, :6]
-    x0[1, :, 8:12, 10:20] = 0.5
-    st = ph.target_stats(y)
-    gout = torch.rand(2, 1, 20, 36, generator=g) * 1e-4
-    grads, outs = [], []
-    for fn in (ph._ssim_l1, ph._photometric_eager):
-        x = x0.clone().requires_grad_(True)
-        out = fn(x, *st, 0.85)
-        out.backward(gout)
-        outs.append(out.detach())
-        grads.append(x.grad)
-    assert torch.equal(outs[0], outs[1])
-    assert torch.equal(grads[0], grads[1])
-    with torch.no_grad():  # the forward-only path (identity errors)
-        assert torch.equal(ph._photometric_eager(x0, *st, 0.85), outs[0])
-
-
 def _warp_grid_reference(p):
     """geometry.warp's grid as it was written before the hand-written backward (autograd)."""
     H, W = p.shape[-2:]
@@ -120,26 +79,37 @@ def _project_reference(points, K, min_depth=1e-3):
 
 
 def test_hand_written_geometry_backwards_equal_autograd_bit_for_bit():
-    """geometry's sampling grid and projection (hand-written backwards) against the autograd
-    formulation, including NaN, infinite, out-of-range and exactly-on-the-clamp positions and
-    points behind the camera."""
+    """geometry.warp (its sampling grid has a hand-written backward) and geometry.project against
+    the autograd formulation, including NaN, infinite, out-of-range and exactly-on-the-clamp
+    positions and points behind the camera: values and gradients, bit for bit."""
     from dcpi import geometry as geo
 
     g = torch.Generator().manual_seed(3)
     H, W = 12, 21
+    base = geo.pixel_grid(2, H, W)
     p0 = torch.rand(2, 2, H, W, generator=g) * torch.tensor([W * 1.6, H * 1.6]).reshape(1, 2, 1, 1) - 4
     p0[0, 0, 0, :4] = torch.tensor([float("nan"), float("inf"), -float("inf"), 1e30])
     p0[1, 0, 3, 3] = 1.5 * (W - 1)  # 2 u / (W-1) - 1 == 2: exactly on the clamp's bound
     p0[1, 1, 4, 4] = -0.5 * (H - 1)  # exactly -2
-    gg = torch.rand(2, H, W, 2, generator=g)
+    flow0 = p0 - base
+    image = torch.rand(2, 3, H, W, generator=g)
+    gw = torch.rand(2, 3, H, W, generator=g)
+
+    def reference(image, flow):
+        return geo.sample(image, _warp_grid_reference(base + flow))
+
+    def warped(image, flow):
+        return geo.warp(image, flow, with_in_bounds=False)[0]
+
     res = []
-    for fn in (_warp_grid_reference, geo._SampleGrid.apply):
-        p = p0.clone().requires_grad_(True)
-        out = fn(p)
-        out.backward(gg)
-        res.append((out.detach(), p.grad))
+    for fn in (reference, warped):
+        flow = flow0.clone().requires_grad_(True)
+        out = fn(image, flow)
+        out.backward(gw)
+        res.append((out.detach(), flow.grad))
     assert torch.equal(res[0][0], res[1][0]) and torch.equal(res[0][1], res[1][1])
-    assert torch.equal(geo._sample_grid(p0)[0], res[0][0])
+    with torch.no_grad():  # the no-gradient path
+        assert torch.equal(warped(image, flow0), res[0][0])
 
     pts0 = torch.randn(2, 3, H, W, generator=g)
     pts0[:, 2] += 1.0  # most in front of the camera, some behind or at z = 0

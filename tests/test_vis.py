@@ -104,15 +104,13 @@ def test_panels_use_the_objectives_maps_which_match_a_recomputation(dm):
     asking for them changes no loss value (bit for bit)."""
     from dcpi import geometry as geo
     from dcpi.losses.cpg import bsca_loss, cgdc_loss
-    from dcpi.losses.objective import collect_maps
     from dcpi.losses.photometric import photometric_error
 
     batch = torch.utils.data.default_collate([dm.val_set[0], dm.val_set[1]])
     model = _model().eval()
     with torch.no_grad():
         plain = model.compute_losses(batch, cpg_on=True, dpc_on=True)
-        with collect_maps():
-            out = model.compute_losses(batch, cpg_on=True, dpc_on=True)
+        out = model.compute_losses(batch, cpg_on=True, dpc_on=True, return_maps=True)
         ids, cfg = model.frame_ids, model.loss_cfg
         aug = batch["frames_aug"]
         T = model.pose_net.pose(aug[:, ids.index(0)], aug[:, ids.index(1)], 1)

@@ -4,7 +4,7 @@ prior to unsupervised monocular depth estimation", IEEE TIP 2025).
 * Depth networks (``create_depth_net`` / ``list_depth_nets``): ``resnet18``, ``resnet50``
   (Monodepth2), ``diffnet`` (HRNet-18 + DIFFNet decoder), ``lite-mono``, ``lite-mono-small``,
   ``lite-mono-tiny``, ``lite-mono-8m``.  ``forward(x in [0,1]) -> {scale: sigmoid disparity}``;
-  :func:`disp_to_depth` turns disparity into depth.
+  :func:`dcpi.geometry.disp_to_depth` turns disparity into depth.
 * :class:`PoseNet` -- Monodepth2's two-frame ResNet-18 pose network; ``pose(target, source,
   frame_id)`` gives T_{t->s}.
 * Flow networks (``create_flow_net`` / ``list_flow_nets``): ``raft_large``, ``raft_small``
@@ -14,7 +14,7 @@ prior to unsupervised monocular depth estimation", IEEE TIP 2025).
   (``weights_path=<folder>``: ``encoder.pth`` + ``depth.pth``, ``pose_encoder.pth`` + ``pose.pth``,
   princeton-vl RAFT files), with load reports and ``strict_load``.
 """
-from .common import DepthNet, check_input_size, count_parameters, disp_to_depth
+from .common import DepthNet, check_input_size, count_parameters
 from .diffnet import DIFFNet
 from .flow import DISFlowNet, FlowNet, RAFTFlowNet
 from .litemono import LITE_MONO_VARIANTS, PUBLISHED_PARAMETERS, LiteMono
@@ -36,7 +36,6 @@ __all__ = [
     "FlowNet",
     "RAFTFlowNet",
     "DISFlowNet",
-    "disp_to_depth",
     "check_input_size",
     "count_parameters",
     "create_depth_net",

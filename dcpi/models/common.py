@@ -1,8 +1,5 @@
 """Pieces shared by the depth networks.
 
-* :func:`disp_to_depth` -- Monodepth2's conversion of the sigmoid output into depth
-  (Godard et al., "Digging into self-supervised monocular depth estimation", ICCV 2019, sec. 4):
-  ``scaled_disp = 1/max_depth + (1/min_depth - 1/max_depth) * disp``, ``depth = 1/scaled_disp``.
 * :class:`DepthNet` -- the base class.  ``forward(x)`` takes images (B,3,H,W) in [0,1] (any
   normalisation is done inside each network) and returns ``{s: disp_s}`` for
   ``s = 0 .. num_scales-1``, ``disp_s`` a sigmoid output (B,1,H/2^s,W/2^s).  H and W must be
@@ -28,15 +25,16 @@ import warnings
 import torch
 from torch import Tensor, nn
 
-from dcpi.geometry import disp_to_depth  # noqa: F401  (re-exported: dcpi.models.disp_to_depth)
+from dcpi.geometry import disp_to_depth
 
+from .record import RecordsInit
 from .weights import Conversion, LoadReport, WeightsPath, load_weights
 
 log = logging.getLogger("dcpi.models")
 
 _RELEASE_DECODER_KEY = re.compile(r"^(decoder|convs)\.([^.]+)\.(.+)$")
 
-__all__ = ["disp_to_depth", "DepthNet", "Conv3x3", "ConvBlock", "check_input_size", "count_parameters"]
+__all__ = ["DepthNet", "Conv3x3", "ConvBlock", "check_input_size", "count_parameters"]
 
 
 def check_input_size(x: Tensor, multiple: int = 32, name: str = "DepthNet") -> None:
@@ -80,8 +78,9 @@ class ConvBlock(nn.Module):
         return self.nonlin(self.conv(x))
 
 
-class DepthNet(nn.Module):
-    """Base class: an encoder (attribute ``encoder``) and a decoder (attribute ``decoder``).
+class DepthNet(RecordsInit):
+    """Base class: an encoder (attribute ``encoder``) and a decoder (attribute ``decoder``). It records
+    its constructor arguments (:mod:`dcpi.models.record`), so a checkpoint can rebuild it.
 
     Subclasses implement ``_forward(x)`` on size-checked [0,1] images, and set ``num_scales``.
     ``load_report`` holds the :class:`LoadReport` of the last ``weights_path`` / pretrained load

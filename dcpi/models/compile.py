@@ -1,13 +1,11 @@
-"""Opt-in ``torch.compile`` of the networks (and of the photometric loss kernel).
+"""Opt-in ``torch.compile`` of the networks.
 
 ``compile_networks(model)`` compiles the DepthNet and the PoseNet of a ``DCPIDepth`` (or any
 modules given) *in place* with ``nn.Module.compile``: the modules stay the same objects with the
 same ``state_dict`` keys, so checkpoints, ``weights_path`` loading, ``export`` and the
-optimizer's parameter groups are unaffected. The FlowNet is left alone by default (OpenCV DIS is
-not a torch graph; RAFT compiles, ask for it with ``names``).
-
-``compile_losses()`` switches the objective's per-pair SSIM + L1 kernel to a compiled one
-(``dcpi.losses.photometric.set_compiled``): its values are the eager ones bit for bit.
+optimizer's parameter groups are unaffected, and nothing outside those modules changes. The
+FlowNet is left alone by default (OpenCV DIS is not a torch graph; RAFT compiles, ask for it with
+``names``). ``DCPIDepth(compile=True)`` calls it when ``fit`` sets the module up.
 
 ``DCPIDepth(compile=True, cpu_channels_last=True)`` converts the networks to channels_last before
 it compiles them (compile specialises on the strides); ``cpu_precision="bf16-mixed"``'s autocast is
@@ -49,10 +47,3 @@ def compile_networks(model: nn.Module | Mapping[str, nn.Module] | Iterable[nn.Mo
     for net in nets:
         net.compile(mode=mode, dynamic=dynamic, backend=backend, **kwargs)
     return nets
-
-
-def compile_losses(enabled: bool = True, **kwargs) -> None:
-    """Compile (or, ``enabled=False``, restore to eager) the objective's SSIM + L1 kernel."""
-    from dcpi.losses.photometric import set_compiled
-
-    set_compiled(enabled, **kwargs)

@@ -49,6 +49,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from .record import RecordsInit
 from .weights import Conversion, LoadReport, download_or_explain, load_weights
 
 __all__ = ["FlowNet", "RAFTFlowNet", "DISFlowNet", "RAFT_DEFAULT_WEIGHTS", "DIS_PRESETS", "convert_princeton_raft",
@@ -149,8 +150,9 @@ def _check_pair(img_t: Tensor, img_s: Tensor, name: str) -> None:
                          f"{tuple(img_t.shape)} and {tuple(img_s.shape)}")
 
 
-class FlowNet(nn.Module):
-    """Base class; subclasses implement ``_flow(img_t, img_s)``. A subclass that sets
+class FlowNet(RecordsInit):
+    """Base class; subclasses implement ``_flow(img_t, img_s)``. It records its constructor arguments
+    (:mod:`dcpi.models.record`), so a checkpoint can rebuild it. A subclass that sets
     ``freeze_bn`` keeps its BatchNorm layers in eval mode while it trains (RAFT's recipe)."""
 
     freeze_bn: bool = False

@@ -41,6 +41,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from .record import RecordsInit
 from .resnet import build_resnet
 from .weights import Conversion, LoadReport, WeightsPath, load_weights
 
@@ -74,8 +75,9 @@ def _adapt_conv1(key: str, value: Tensor, target: Tensor) -> Tensor | None:
     return None
 
 
-class PoseNet(nn.Module):
-    """Two-frame ResNet-18 pose network (see the module docstring for the convention).
+class PoseNet(RecordsInit):
+    """Two-frame ResNet-18 pose network (see the module docstring for the convention). It records its
+    constructor arguments (:mod:`dcpi.models.record`), so a checkpoint can rebuild it.
 
     Args:
         pretrained: ImageNet ResNet-18 weights (torchvision ``IMAGENET1K_V1``), conv1 duplicated

@@ -216,7 +216,7 @@ def read_checkpoint(path: str, *, trust_pickled_weights: bool = False) -> tuple[
             obj = torch.load(path, map_location="cpu", weights_only=False)  # the documented opt-in
         except Exception as e2:
             raise ValueError(f"{path!r} cannot be read as a PyTorch checkpoint ({type(e2).__name__}: {e2})") from e2
-    except Exception as e:  # noqa: BLE001 - not a torch file, truncated, ...
+    except Exception as e:  # not a torch file, truncated, ...
         raise ValueError(f"{path!r} cannot be read as a PyTorch checkpoint ({type(e).__name__}: {e})") from e
     for key in ("state_dict", "model", "model_state_dict", "net"):
         if isinstance(obj, Mapping) and key in obj and isinstance(obj[key], Mapping):
