@@ -25,9 +25,9 @@ import logging
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
-from .base import lenient_index
+from .base import SequenceDataset, lenient_index
 from .io import DatasetError, collect_data_warnings, listing
 
 log = logging.getLogger(__name__)
@@ -41,10 +41,13 @@ class CheckedDataModule(Protocol):
     data_root: str
     val_off_reason: str | None
     test_batch_size: int
+    train_set: SequenceDataset | None  # the sets setup built (None before)
+    val_set: SequenceDataset | None
+    test_set: SequenceDataset | None
 
     def prepare_data(self) -> None: ...
 
-    def make_dataset(self, split: str) -> Any: ...
+    def make_dataset(self, split: str) -> SequenceDataset | None: ...
 
 
 #: The dataset splits each Lightning stage reads.
@@ -73,8 +76,8 @@ def _from_error(e: DatasetError, fallback: str, split: str) -> list[DataProblem]
     return [DataProblem(e.path or fallback, str(e))]
 
 
-def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], tuple | None]:
-    paths = ds.sample_paths(index) if hasattr(ds, "sample_paths") else []
+def _check_sample(ds: SequenceDataset, index: int) -> tuple[list[DataProblem], tuple | None]:
+    paths = ds.sample_paths(index)
     where = paths[0] if paths else f"sample {index}"
     out: list[DataProblem] = []
     gt_hw = None
@@ -86,8 +89,7 @@ def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], tuple | None]
             else:
                 item = ds._load_train(index)
                 ds.check_frame_sizes(item)
-            if hasattr(ds, "check_intrinsics"):
-                ds.check_intrinsics(item, once=False)  # a data warning (collected below) if K does not fit
+            ds.check_intrinsics(item, once=False)  # a data warning (collected below) if K does not fit
         except DatasetError as e:
             out += _from_error(e, where, ds.split)
         except Exception as e:  # anything a loader raises is a problem of this sample
@@ -96,7 +98,7 @@ def _check_sample(ds: Any, index: int) -> tuple[list[DataProblem], tuple | None]
     return out, gt_hw
 
 
-def check_dataset(ds: Any, num_workers: int = 2, batch_size: int = 1) -> list[DataProblem]:
+def check_dataset(ds: SequenceDataset, num_workers: int = 2, batch_size: int = 1) -> list[DataProblem]:
     """Load every sample of ``ds`` (a :class:`~dcpi.data.base.SequenceDataset`) in
     ``num_workers`` threads; the problems in dataset order. For a test set read in batches of
     ``batch_size``, GT maps of several sizes in one batch are a problem too."""
@@ -108,7 +110,7 @@ def check_dataset(ds: Any, num_workers: int = 2, batch_size: int = 1) -> list[Da
         with ThreadPoolExecutor(workers, thread_name_prefix="dcpi-check") as pool:
             results = list(pool.map(lambda i: _check_sample(ds, i), range(n), chunksize=max(1, min(64, n // (4 * workers) or 1))))
     problems = [p for r, _ in results for p in r]
-    if getattr(ds, "split", None) == "test" and batch_size > 1:
+    if ds.split == "test" and batch_size > 1:
         for start in range(0, n, batch_size):
             shapes = {i: results[i][1] for i in range(start, min(n, start + batch_size)) if results[i][1] is not None}
             if len(set(shapes.values())) > 1:
@@ -152,7 +154,7 @@ def check_data(datamodule: CheckedDataModule, stages: Sequence[str] = ("fit", "t
     except DatasetError as e:
         return _from_error(e, root, "")
     for split in splits:
-        ds = getattr(datamodule, f"{split}_set", None)
+        ds = getattr(datamodule, f"{split}_set")
         failed = False
         if ds is None:
             # a lenient index: bad scenes, dates or lines are recorded and left out, the rest is checked
