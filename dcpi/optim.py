@@ -8,7 +8,7 @@ warm-up), and driven by ``torch.optim.lr_scheduler.LambdaLR`` with one factor pe
 checks it against timm for a shared floor.
 
 :class:`OptimConfig` holds the optimiser and schedule settings of ``DCPIDepth`` (its ``optim``
-argument), :class:`CPGSchedule` when the CPG losses come on (its ``schedule`` argument).
+argument).
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from dcpi._checks import NON_NEGATIVE, POSITIVE, UNIT, check_field_types, check_ranges
+from dcpi._checks import NON_NEGATIVE, POSITIVE, check_field_types, check_ranges
 
 
 def cosine_restarts_lr(epoch: int, lr_max: float, lr_min: float, cycle_epochs: int, cycle_decay: float) -> float:
@@ -92,29 +92,3 @@ class OptimConfig:
         sched = cosine_restarts(opt, floors, self.lr_cycle_epochs, self.lr_cycle_decay)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch", "frequency": 1}}
 
-
-@dataclass
-class CPGSchedule:
-    """When the CPG losses come on (the official release's schedule).
-
-    Args:
-        cpg_warmup_epochs: CGDC, DPC and BSCA are off for this many epochs (the release: 1).
-        dpc_start_fraction: DPC starts at the first epoch ``e > fraction * max_epochs`` (the
-            release: epoch 21 of 30).
-        dpc_start_epoch: an explicit first (0-based) DPC epoch; overrides the fraction.
-    """
-
-    cpg_warmup_epochs: int = 1
-    dpc_start_fraction: float = 2.0 / 3.0
-    dpc_start_epoch: int | None = None
-
-    def __post_init__(self) -> None:
-        check_field_types(self)
-        check_ranges(self, {"cpg_warmup_epochs": NON_NEGATIVE, "dpc_start_fraction": UNIT,
-                            "dpc_start_epoch": NON_NEGATIVE})
-
-    def __call__(self, epoch: int, max_epochs: int | None) -> tuple[bool, bool]:
-        """(cpg_on, dpc_on) at a 0-based ``epoch`` of a run of ``max_epochs``."""
-        from dcpi.losses.objective import cpg_schedule
-
-        return cpg_schedule(epoch, max_epochs, self.cpg_warmup_epochs, self.dpc_start_fraction, self.dpc_start_epoch)

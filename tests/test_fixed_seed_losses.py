@@ -40,10 +40,9 @@ def _model():
     CPG stream and DPC on from the first step, and c93a79c's defaults: the paper's routing and the
     mean over valid pixels (today's defaults are the release's routing and Monodepth2's mean over
     all pixels, issue #14)."""
-    from dcpi.losses import LossConfig
+    from dcpi.losses import CPGSchedule, LossConfig
     from dcpi.models import DISFlowNet, PoseNet, ResNet18DepthNet
     from dcpi.module import DCPIDepth
-    from dcpi.optim import CPGSchedule
 
     nets = dict(depth_net=ResNet18DepthNet(), pose_net=PoseNet(), flow_net=DISFlowNet(refine=True))
     loss = LossConfig(cgdc_grad=["depth", "pose"], dpc_grad=["depth", "pose"], bsca_grad=["depth", "pose", "flow"],

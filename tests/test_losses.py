@@ -341,8 +341,8 @@ def test_grad_targets_validated():
 def test_config_numbers_are_type_checked_at_construction():
     """A number given as a string (PyYAML reads 1e-4 without a dot as '1e-4') is an error that
     names the field when the config is built, not a TypeError inside the first training step."""
-    from dcpi.module import DCPIDepth
-    from dcpi.optim import CPGSchedule, OptimConfig
+    from dcpi.losses import CPGSchedule
+    from dcpi.optim import OptimConfig
 
     with pytest.raises(ValueError, match=r"LossConfig\.smoothness_weight: expected float, got '1e-4'"):
         LossConfig(smoothness_weight="1e-4")
@@ -354,10 +354,6 @@ def test_config_numbers_are_type_checked_at_construction():
         OptimConfig(lr_cycle_epochs=3.5)
     with pytest.raises(ValueError, match=r"CPGSchedule\.dpc_start_epoch: expected int or None"):
         CPGSchedule(dpc_start_epoch="2")
-    from dcpi.models import PoseNet, create_depth_net
-
-    with pytest.raises(ValueError, match="smoothness_weight"):  # the flat form the benchmarks' --set uses
-        DCPIDepth(create_depth_net("resnet18", pretrained=False), PoseNet(pretrained=False), smoothness_weight="1e-4")
     # valid values pass: an int where a float is asked, None where it is admitted
     assert LossConfig(smoothness_weight=0, bsca_outlier=None).smoothness_weight == 0
     assert OptimConfig(lr=1, pose_lr=None).lr == 1

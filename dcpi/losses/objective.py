@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -137,30 +136,6 @@ class LossConfig:
                                  "each other; give one")
 
 
-def dpc_start_epoch(max_epochs: int | None, dpc_start_fraction: float = 2.0 / 3.0,
-                    start_epoch: int | None = None) -> int:
-    """The first 0-based epoch with DPC (eq. 15) on.
-
-    The paper says "after 2/3 of the epochs"; the release switches DPC on at the first epoch
-    ``e > fraction * max_epochs`` (epoch 21 of 30, 7 of 10, 61 of 90), which we follow.
-    ``start_epoch`` overrides the rule; ``max_epochs=None`` (step-based runs) gives 0."""
-    if start_epoch is not None:
-        if start_epoch < 0:
-            raise ValueError(f"dpc_start_epoch must be >= 0, got {start_epoch}")
-        return int(start_epoch)
-    if max_epochs is None or max_epochs < 0:
-        return 0
-    return math.floor(dpc_start_fraction * max_epochs) + 1
-
-
-def cpg_schedule(epoch: int, max_epochs: int | None, warmup_epochs: int = 1,
-                 dpc_start_fraction: float = 2.0 / 3.0, start_epoch: int | None = None) -> tuple[bool, bool]:
-    """(cpg_on, dpc_on) for a 0-based ``epoch``: CPG losses (L_c, L_d, L_b) are off during the
-    first ``warmup_epochs`` (1 in the release); DPC comes on from :func:`dpc_start_epoch`."""
-    cpg_on = epoch >= warmup_epochs
-    return cpg_on, cpg_on and epoch >= dpc_start_epoch(max_epochs, dpc_start_fraction, start_epoch)
-
-
 def _route(x: Tensor, who: str, allowed: list[str]) -> Tensor:
     return x if who in allowed else x.detach()
 
@@ -220,7 +195,7 @@ def dcpi_objective(
         poses: {frame_id: T_{t->s} (B,4,4)} for every non-zero frame id.
         K: (B,3,3) intrinsics at (H,W).
         flow: F^O_{t->t+1} (B,2,H,W) from the FlowNet (needed when a CPG loss is active).
-        cpg_on / dpc_on: the schedule (``cpg_schedule``); a loss is active only if its switch
+        cpg_on / dpc_on: the schedule (:class:`dcpi.losses.schedule.CPGSchedule`); a loss is active only if its switch
             in ``cfg`` and the schedule both allow it.
         return_maps: also return the per-pixel maps of the losses (below); ``None``: as the
             enclosing :func:`collect_maps` context says (off outside one). The loss values are
