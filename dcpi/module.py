@@ -12,7 +12,7 @@ Which network sees which frames (Monodepth2 / paper Sect. IV-B):
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from typing import Any, Literal
 
 import lightning as L
@@ -36,22 +36,6 @@ NETWORKS = ("depth_net", "pose_net", "flow_net")
 INSTANTIATOR = "lightning.pytorch.cli.instantiate_module"
 
 
-def _with_legacy(legacy: dict[str, Any], *configs: Any) -> tuple:
-    """Apply the flat keyword arguments of earlier versions to the dataclass with that field."""
-    if not legacy:
-        return configs
-    configs = list(configs)
-    for key, value in legacy.items():
-        for i, cfg in enumerate(configs):
-            if key in {f.name for f in fields(cfg)}:
-                configs[i] = type(cfg)(**{**asdict(cfg), key: value})
-                break
-        else:
-            raise TypeError(f"DCPIDepth got an unexpected argument {key!r} (not a field of "
-                            + ", ".join(type(c).__name__ for c in configs) + ")")
-    return tuple(configs)
-
-
 class DCPIDepth(L.LightningModule):
     """DCPI-Depth: DepthNet + PoseNet (PCG stream) and a FlowNet prior (CPG stream, BSCA).
 
@@ -65,7 +49,7 @@ class DCPIDepth(L.LightningModule):
         loss: the objective's settings (:class:`dcpi.losses.LossConfig`: switches, weights,
             outlier thresholds, triangulation, de-rotation, gradient routing).
         optim: AdamW and its cosine schedule with warm restarts (:class:`dcpi.optim.OptimConfig`).
-        schedule: when the CPG losses and DPC come on (:class:`dcpi.optim.CPGSchedule`).
+        schedule: when the CPG losses and DPC come on (:class:`dcpi.losses.CPGSchedule`).
         eval_protocol: protocol name for ``test`` (``dcpi.eval``); ``None`` asks the DataModule.
         log_images_every_n_steps: K, the interval of the diagnostics images during training (0: at
             validation only); see :mod:`dcpi.vis`.
@@ -86,9 +70,6 @@ class DCPIDepth(L.LightningModule):
             format on the CPU during ``fit`` (back to contiguous at its end). Both settings combine
             with each other and with ``compile``; on a GPU both are ignored (with a warning): the
             Trainer's ``precision`` sets the precision there.
-        **legacy: the flat arguments of earlier versions (``cgdc=False``, ``lr=3e-4``,
-            ``cpg_warmup_epochs=0``, ...): each goes to the dataclass that has a field of its name,
-            so that old checkpoints and scripts keep working.
 
     The module records itself: its hyper-parameters hold every argument, the three dataclasses as
     dicts and each network as the ``class_path`` / ``init_args`` of the call that built it
@@ -112,19 +93,16 @@ class DCPIDepth(L.LightningModule):
         compile: bool = False,
         cpu_precision: Literal["32", "bf16-mixed", 32] = "32",
         cpu_channels_last: bool = False,
-        **legacy: Any,
     ) -> None:
         super().__init__()
         cpu_precision = str(cpu_precision)  # 32: an unquoted YAML value
         _precision.check_settings(cpu_precision, cpu_channels_last)
-        loss, optim, schedule = _with_legacy(legacy, config_copy(LossConfig, loss), config_copy(OptimConfig, optim),
-                                             config_copy(CPGSchedule, schedule))
+        loss, optim = config_copy(LossConfig, loss), config_copy(OptimConfig, optim)
+        schedule = config_copy(CPGSchedule, schedule)
         # The networks' weights are in the state dict; the hyper-parameters hold how to build them
         # (their configs, not the modules). The dataclasses are stored as plain dicts (a checkpoint
-        # loads with weights_only=True), the flat arguments of earlier versions inside them.
+        # loads with weights_only=True).
         self.save_hyperparameters(ignore=list(NETWORKS))
-        for key in legacy:
-            self.hparams.pop(key, None)
         self.hparams.update(loss=asdict(loss), optim=asdict(optim), schedule=asdict(schedule),
                             cpu_precision=cpu_precision)
         self._record_networks({"depth_net": depth_net, "pose_net": pose_net, "flow_net": flow_net})
@@ -189,17 +167,6 @@ class DCPIDepth(L.LightningModule):
 
     def _networks(self) -> list:
         return [self.depth_net, self.pose_net, self.flow_net]
-
-    @staticmethod
-    def legacy_arguments() -> set[str]:
-        """The flat keyword arguments of earlier versions that ``**legacy`` accepts."""
-        return {f.name for c in (LossConfig, OptimConfig, CPGSchedule) for f in fields(c)}
-
-    @staticmethod
-    def setting_defaults() -> dict:
-        """The default of every setting (the fields of ``loss``, ``optim`` and ``schedule``) by
-        its flat name, as :meth:`legacy_arguments` names them."""
-        return {f.name: getattr(c(), f.name) for c in (LossConfig, OptimConfig, CPGSchedule) for f in fields(c)}
 
     @property
     def min_depth(self) -> float:

@@ -8,10 +8,10 @@ from torch import nn
 from torch.nn import functional as F
 
 from dcpi.geometry import rigid_flow
-from dcpi.losses import LossConfig
+from dcpi.losses import CPGSchedule, LossConfig
 from dcpi.models import DepthNet, DISFlowNet, PoseNet, create_depth_net, create_flow_net, list_depth_nets
 from dcpi.module import DCPIDepth
-from dcpi.optim import CPGSchedule, OptimConfig
+from dcpi.optim import OptimConfig
 from tests.analytic import make_scene
 
 
@@ -206,17 +206,6 @@ def test_settings_are_typed_dataclasses_stored_as_plain_dicts():
     a, b = make_module(), make_module()
     a.loss_cfg.cgdc_grad.append("flow")
     assert b.loss_cfg.cgdc_grad == ["depth", "pose_tz"] and LossConfig().cgdc_grad == ["depth", "pose_tz"]
-
-
-def test_flat_arguments_of_earlier_versions_go_to_their_dataclass():
-    """Old scripts and checkpoints (flat ``cgdc=False, lr=..., cpg_warmup_epochs=...``) still work."""
-    m = make_module(cgdc=False, lr=3e-4, cpg_warmup_epochs=0, pose_lr_min=1e-5)
-    assert m.loss_cfg == LossConfig(cgdc=False)
-    assert m.optim_cfg == OptimConfig(lr=3e-4, pose_lr_min=1e-5)
-    assert m.cpg_schedule == CPGSchedule(cpg_warmup_epochs=0)
-    assert "cgdc" not in m.hparams and m.hparams["loss"]["cgdc"] is False
-    with pytest.raises(TypeError, match="no_such_setting"):
-        make_module(no_such_setting=1)
 
 
 def test_compile_option_compiles_the_networks_for_fit_only(monkeypatch):

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from dcpi.data import SyntheticDataModule
+from dcpi.losses import CPGSchedule
 from dcpi.models import DISFlowNet, PoseNet, ResNet18DepthNet
 from dcpi.module import DCPIDepth
-from dcpi.optim import CPGSchedule
 from dcpi.vis import Diagnostics, diagnostic_panels
 
 PANELS = {"target", "warped_source", "disparity", "disparity_geo", "error_photometric", "error_cgdc", "error_bsca",
