@@ -45,7 +45,8 @@ PCG = "pcg"  # the family with no config of its own: the PCG stream of the data 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--protocol", choices=["staged", "scratch"], default="staged")
-    ap.add_argument("--config", nargs="+", default=["configs/synthetic.yaml"], help="the data set's config file(s)")
+    ap.add_argument("--config", nargs="+", default=["configs/synthetic.yaml"],
+                    help="the data set's config file(s) (default: %(default)s)")
     ap.add_argument("--families", nargs="+", default=[PCG],
                     help=f"staged: one family per item, {PCG!r} (the configs as they are) or a config file applied "
                          "after --config (e.g. configs/ablation/family/pcg+normal.yaml; its stem names it)")

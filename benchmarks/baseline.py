@@ -41,7 +41,8 @@ PROTOCOL = {f.name: f.default for f in dataclasses.fields(StagedProtocol)}
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", nargs="+", default=["configs/synthetic.yaml"], help="the data set's config file(s)")
+    ap.add_argument("--config", nargs="+", default=["configs/synthetic.yaml"],
+                    help="the data set's config file(s) (default: %(default)s)")
     ap.add_argument("--family", default=None, help="a family's config file, applied after --config")
     ap.add_argument("--rows-dir", default="configs/ablation", help=f"where the {BASELINE!r} row's config is")
     ap.add_argument("--steps", type=int, default=PROTOCOL["a_steps"], help="optimizer steps (default: %(default)s, "

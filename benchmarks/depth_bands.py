@@ -20,65 +20,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
-from collections.abc import Callable, Iterable
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from dcpi.eval.evaluate import evaluate_sample
-
-DEFAULT_BANDS = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 80.0)
-
-
-def band_stats(predict: Callable[[torch.Tensor], torch.Tensor], batches: Iterable[dict],
-               bands: tuple = DEFAULT_BANDS, protocol: str = "synthetic") -> list[dict]:
-    """``predict(images) -> depth (B,1,h,w)``; ``batches`` of the test sample contract (with
-    ``dynamic_mask``). One dict per band (``lo``, ``hi``, ``share``, ``abs_rel``, ``a1``,
-    ``pred_over_gt``, ``pixels``), then the pooled row (``lo`` = ``hi`` = None)."""
-    err: dict[int, list] = {i: [] for i in range(len(bands) - 1)}
-    ratio: dict[int, list] = {i: [] for i in range(len(bands) - 1)}
-    for batch in batches:
-        depth = predict(batch["image"])
-        for j in range(depth.shape[0]):
-            masks = {k: batch[k][j, 0] for k in ("eval_mask", "dynamic_mask") if k in batch}
-            if "dynamic_mask" not in masks:
-                raise ValueError("band_stats needs the test set's dynamic_mask (the static regions)")
-            r = evaluate_sample(depth[j, 0], batch["depth_gt"][j, 0], protocol, kind="depth", keep_maps=True,
-                                **masks)
-            if r.skipped:
-                continue
-            gt, pred = r.maps["gt"], r.maps["pred_depth"]
-            static = r.maps["valid"] & ~masks["dynamic_mask"].numpy().astype(bool)
-            for i in range(len(bands) - 1):
-                m = static & (gt >= bands[i]) & (gt < bands[i + 1])
-                err[i].append(np.abs(pred[m] - gt[m]) / gt[m])
-                ratio[i].append(pred[m] / gt[m])
-    rows, pooled_e, pooled_r = [], [], []
-    total = sum(sum(len(e) for e in err[i]) for i in err)
-    for i in err:
-        e, q = np.concatenate(err[i] or [np.zeros(0)]), np.concatenate(ratio[i] or [np.zeros(0)])
-        pooled_e.append(e), pooled_r.append(q)
-        rows.append(_row(bands[i], bands[i + 1], e, q, total))
-    rows.append(_row(None, None, np.concatenate(pooled_e), np.concatenate(pooled_r), total))
-    return rows
-
-
-def _row(lo, hi, e: np.ndarray, q: np.ndarray, total: int) -> dict:
-    n = int(e.size)
-    nan = float("nan")
-    return {"lo": lo, "hi": hi, "pixels": n, "share": n / total if total else nan,
-            "abs_rel": float(e.mean()) if n else nan,
-            "a1": float((np.maximum(q, 1 / np.maximum(q, 1e-12)) < 1.25).mean()) if n else nan,
-            "pred_over_gt": float(q.mean()) if n else nan}
-
-
-def table(rows: list[dict]) -> str:
-    out = ["| GT depth | share of static pixels | Abs Rel | δ1 | mean pred / GT |", "|---|---|---|---|---|"]
-    for r in rows:
-        name = "all (pooled)" if r["lo"] is None else f"{r['lo']:g}-{r['hi']:g} m"
-        out.append(f"| {name} | {r['share']:.3f} | {r['abs_rel']:.3f} | {r['a1']:.3f} | {r['pred_over_gt']:.3f} |")
-    return "\n".join(out)
+from dcpi.experiments.bands import DEFAULT_BANDS, band_stats, table
 
 
 def main(argv=None) -> int:
@@ -88,7 +34,8 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", required=True, help="a Stage A file of the staged ablation (stageA-<key>.pt) or a .ckpt")
-    ap.add_argument("--config", nargs="+", default=["configs/synthetic.yaml"], help="the data set's config file(s)")
+    ap.add_argument("--config", nargs="+", default=["configs/synthetic.yaml"],
+                    help="the data set's config file(s) (default: %(default)s)")
     ap.add_argument("--rows-dir", default="configs/ablation", help=f"where the {BASELINE!r} row's config is")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="dotted overrides of the configs")
     ap.add_argument("--bands", type=float, nargs="+", default=list(DEFAULT_BANDS))

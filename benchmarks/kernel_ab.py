@@ -42,7 +42,6 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     a = p.parse_args(argv)
-    sys.path.insert(0, str(ROOT))
     import torch
 
     from dcpi._kernels import CLAMP_GRAD_INCLUSIVE

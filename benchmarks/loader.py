@@ -17,12 +17,9 @@ Single process, one thread for torch and OpenCV (as in a DataLoader worker). Run
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 import cv2
 import numpy as np

@@ -28,12 +28,20 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE = "dcpi/losses/objective.py"
-sys.path.insert(0, str(ROOT))
 
 
 def _size(s: str) -> tuple[int, int]:
     h, w = s.lower().split("x")
     return int(h), int(w)
+
+
+def _module_from(path: Path, name: str):
+    """The Python file ``path`` as a module of its own named ``name`` (not a package import)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is built
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def _base_module(rev: str, tmp: Path):
@@ -43,11 +51,7 @@ def _base_module(rev: str, tmp: Path):
         raise FileNotFoundError(f"{SOURCE} at revision {rev!r}: {text.stderr.strip()}")
     path = tmp / "objective_base.py"
     path.write_text(text.stdout)
-    spec = importlib.util.spec_from_file_location("dcpi_objective_base", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is built
-    spec.loader.exec_module(mod)
-    return mod
+    return _module_from(path, "dcpi_objective_base")
 
 
 def _inputs(tle, H: int, W: int) -> dict:
@@ -126,7 +130,7 @@ def main(argv=None) -> int:
             return 2
         import torch
 
-        import tests.test_loss_equality as tle
+        tle = _module_from(ROOT / "tests" / "test_loss_equality.py", "dcpi_loss_equality_inputs")
         from dcpi.losses import objective as new
         from dcpi.runtime import keep_freed_memory
 

@@ -8,23 +8,21 @@ optimizer. Writes the top operators (by self CPU time) of each step to a Markdow
     python benchmarks/profile_steps.py [--backbone resnet18 --height 96 --width 320 --batch 2 --top 25
                                   --out benchmarks/results/profile.md]
 
-(Not named ``profile.py``: with ``benchmarks/`` first on ``sys.path`` that name would shadow the
-standard library's ``profile``, which ``torch._dynamo`` imports through ``cProfile``.)
+(Not named ``profile.py``: ``python benchmarks/profile.py`` would put its folder first on the
+import path, and that name would shadow the standard library's ``profile``, which
+``torch._dynamo`` imports through ``cProfile``.)
 """
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from speed import build_model, make_batch, networks_only_fn  # noqa: E402
-
-from dcpi.losses import dcpi_objective  # noqa: E402
+from dcpi.experiments.steps import build_model, make_batch, networks_only_fn
+from dcpi.losses import dcpi_objective
 
 
 def step(model, opt, batch, cpg: bool, regions: bool = True):

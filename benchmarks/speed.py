@@ -66,10 +66,10 @@ except ImportError:  # not on Windows: no fault counts
     resource = None
 
 from dcpi import precision
+from dcpi.experiments.steps import build_model, make_batch, networks_only_fn, step_fn
 from dcpi.losses import _fused_cpu as fused
-from dcpi.models import PoseNet, create_depth_net, create_flow_net, list_depth_nets
-from dcpi.models.compile import compile_losses, compile_networks
-from dcpi.module import DCPIDepth
+from dcpi.models import create_depth_net, list_depth_nets
+from dcpi.models.compile import compile_losses
 from dcpi.runtime import keep_freed_memory
 
 
@@ -138,75 +138,6 @@ def verdict(lo: float, hi: float, goal: float) -> str:
 def _timeit(fn, iters: int, warmup: int = 2) -> float:
     """Median seconds per call of one function."""
     return _interleaved({"fn": fn}, iters, warmup)["fn"]
-
-
-def make_batch(B: int, H: int, W: int) -> dict:
-    g = torch.Generator().manual_seed(0)
-    frames = torch.rand(B, 3, 3, H, W, generator=g)
-    frames = torch.nn.functional.avg_pool2d(frames.flatten(0, 1), 5, 1, 2).reshape(B, 3, 3, H, W)
-    K = torch.tensor([[0.58 * W, 0, W / 2], [0, 1.92 * H, H / 2], [0, 0, 1.0]]).expand(B, 3, 3).clone()
-    return {"frames": frames, "frames_aug": frames.clone(), "K": K, "frame_ids": torch.tensor([[0, -1, 1]] * B)}
-
-
-def build_model(backbone: str, seed: int = 0, cpu_precision: str = "32", channels_last: bool = False,
-                compiled: bool = False) -> DCPIDepth:
-    """The synthetic config's model with ``backbone`` as DepthNet (PoseNet, DIS + refiner), with the
-    networks' CPU precision and memory format (issue #40) and, ``compiled``, its networks compiled as
-    ``fit`` does (``compile: true``: channels_last first); the same weights for every setting."""
-    torch.manual_seed(seed)
-    model = DCPIDepth(create_depth_net(backbone), PoseNet(), create_flow_net("opencv_dis", refine=True),
-                      log_images_every_n_steps=0, cpu_precision=cpu_precision, cpu_channels_last=channels_last)
-    if channels_last:
-        precision.set_memory_format(model._networks(), True)
-    if compiled:
-        compile_networks(model)
-    return model.train()
-
-
-def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module, compiled_losses: bool | None = None):
-    """A training step as Lightning runs it: compute_losses, backward, AdamW. ``compiled_losses``
-    True / False: this step runs with / without the compiled loss kernel, whatever the other steps
-    of the round use (None: as set globally)."""
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-
-    def run():
-        model.flow_net = flow_net
-        if compiled_losses is not None:
-            from dcpi.losses import photometric
-
-            before = photometric._COMPILED
-            compile_losses(compiled_losses)
-        try:
-            out = model.compute_losses(batch, cpg_on=cpg, dpc_on=cpg)
-            opt.zero_grad(set_to_none=True)
-            out["loss"].backward()
-            opt.step()
-        finally:
-            if compiled_losses is not None:
-                photometric._COMPILED = before
-
-    return run
-
-
-def networks_only_fn(model: DCPIDepth, batch: dict, with_flow: bool = False):
-    """The floor: the same networks' forward (``DCPIDepth.run_networks``: the same inputs, precision
-    and memory format as ``compute_losses``), a trivial loss on the disparities and poses (and the
-    flow), backward and the same AdamW step."""
-    flow_net = model.flow_net  # a step_fn of the same round may have left another one in the model
-    nets = [model.depth_net, model.pose_net] + ([flow_net] if with_flow else [])
-    opt = torch.optim.AdamW([p for n in nets for p in n.parameters() if p.requires_grad], lr=1e-4)
-
-    def run():
-        model.flow_net = flow_net
-        disps, poses, flow = model.run_networks(batch, with_flow)
-        loss = sum(d.mean() for d in disps.values()) + sum(T.mean() for T in poses.values())
-        if with_flow:
-            loss = loss + flow.mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    return run
 
 
 def reference_loss_code(commit: str):

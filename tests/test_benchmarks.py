@@ -5,6 +5,7 @@ import importlib.util
 import json
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -30,45 +31,95 @@ def tiny_set(tmp_path_factory):
     return out
 
 
+def _tiny(root) -> list[str]:
+    """Dotted overrides that point configs/synthetic.yaml at a tiny set."""
+    return [f"data.init_args.data_root={root}", "data.init_args.num_workers=0", "data.init_args.batch_size=2",
+            "data.init_args.height=null", "data.init_args.width=null", "data.init_args.texture_contrast=null"]
+
+
+def _run(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """``python benchmarks/<script>.py ARGS`` as a user runs it (the package installed, no path edits)."""
+    res = subprocess.run([sys.executable, f"benchmarks/{script}.py", *args], cwd=ROOT, capture_output=True, text=True,
+                         timeout=600)
+    if check:
+        assert res.returncode == 0, res.stderr[-3000:]
+    return res
+
+
 @pytest.mark.slow
-def test_ablation_script_end_to_end(tiny_set, tmp_path):
-    abl = _load("ablation")
+def test_ablation_scratch_protocol_end_to_end(tiny_set, tmp_path):
+    """The scratch protocol: each row trained as `dcpi fit` trains it (4 epochs of one batch), the
+    report's table with the intervals and claims, the schedule (CPG off in epoch 0, DPC from the
+    first epoch > 2/3 * 4), the GT-flow control of the diagnosis, and a rerun that trains nothing."""
     out = tmp_path / "abl.md"
-    assert abl.main(["--data-root", str(tiny_set), "--steps", "4", "--epochs", "4", "--batch-size", "2",
-                     "--rows", "baseline", "full", "--diagnose", "--set", "derotation=homography",
-                     "--out", str(out)]) == 0
+    argv = ["--protocol", "scratch", "--rows", "baseline", "full", "--diagnose", "--out", str(out), "--set",
+            *_tiny(tiny_set), "trainer.max_epochs=4", "trainer.limit_train_batches=1",
+            "model.init_args.loss.derotation=subtract"]
+    _run("ablation", *argv)
     md = out.read_text()
     for row in ("baseline", "full"):
         for region in ("all", "static", "dynamic"):
-            assert f"| {row} | 0 | {region} |" in md  # each metric once: the table with the intervals
-    assert "| row | region |" not in md
-    assert "overrides {'derotation': 'homography'}" in md
+            assert f"| {row} | 0 | {region} |" in md
+    assert "model.init_args.loss.derotation=subtract" in md  # the command that made it
     assert {p.name for p in (tmp_path / "abl_rows").iterdir()} == {"baseline-seed0.json", "full-seed0.json"}
     res = json.loads(out.with_suffix(".json").read_text())
-    # the schedule: CPG off in epoch 0, on from epoch 1, DPC from the first epoch > 2/3 * 4 (the
-    # release's rule: epoch 3); the baseline's CPG terms are exactly 0 throughout
-    full, base = res["schedules"]["full"], res["schedules"]["baseline"]
-    assert [(e["cpg_on"], e["dpc_on"]) for e in full] == [(False, False), (True, False), (True, False), (True, True)]
-    assert full[0]["cgdc"] == 0 and full[1]["cgdc"] > 0 and full[1]["bsca"] > 0 and full[3]["dpc"] > 0
-    assert all(e["cgdc"] == e["dpc"] == e["bsca"] == 0 for e in base)
-    # depth triangulated from the GT flow and GT pose is the GT depth (the dataset's exact GT;
-    # float32 and JPEG-free flow files): the diagnostic's control row. This tiny validation
-    # scene barely moves (|t| of 2-16 mm per frame, flows of ~0.45 px), so near the epipole the
-    # triangulation is ill-conditioned: 86% of the valid static pixels fall within 10% here
-    # (99.7% on the default set, README), but the median error stays at float rounding
-    d = res["diagnostics"]
-    assert d["gt_flow_lsq_absrel_static_median"] < 1e-3 and d["gt_flow_lsq_within10pct_static"] > 0.8
-    assert d["gt_flow_lsq_valid_fraction_static"] > 0.1
-    assert d["dis_lsq_absrel_static_median"] > d["gt_flow_lsq_absrel_static_median"]
-    # the oracle prior: the GT flow stands in for the FlowNet
-    out = tmp_path / "oracle.md"
-    assert abl.main(["--data-root", str(tiny_set), "--steps", "2", "--epochs", "2", "--batch-size", "2",
-                     "--rows", "+CGDC", "--prior", "gt", "--out", str(out)]) == 0
-    assert "GT flow as the prior (oracle)" in out.read_text()
-    sched = json.loads(out.with_suffix(".json").read_text())["schedules"]["+CGDC"]
-    assert sched[1]["cpg_on"] and sched[1]["cgdc"] > 0 and 0 < sched[1]["valid_triangulation"] <= 1
-    with pytest.raises(SystemExit, match="not_an_arg"):
-        abl.main(["--data-root", str(tiny_set), "--rows", "--set", "not_an_arg=1", "--out", str(tmp_path / "x.md")])
+    full, base = res["rows"]["full"]["0"], res["rows"]["baseline"]["0"]
+    assert full["config"]["model"]["init_args"]["loss"]["derotation"] == "subtract"
+    assert [(e["cpg_on"], e["dpc_on"]) for e in full["schedule"]] == [(False, False), (True, False), (True, False),
+                                                                      (True, True)]
+    assert full["schedule"][0]["cgdc"] == 0 and full["schedule"][1]["cgdc"] > 0 and full["schedule"][3]["dpc"] > 0
+    assert all(e["cgdc"] == e["dpc"] == e["bsca"] == 0 for e in base["schedule"])
+    d = res["diagnostics"]  # depth from the GT flow and the GT pose is the GT depth (the control)
+    assert d["dg_gt_flow_gt_pose_abs_rel_metric_median"] < 1e-3 and d["dg_gt_flow_gt_pose_within10pct"] > 0.8
+    assert d["dg_dis_gt_pose_abs_rel_metric_median"] > d["dg_gt_flow_gt_pose_abs_rel_metric_median"]
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "abl_rows").iterdir()}
+    _run("ablation", *argv)
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "abl_rows").iterdir()} == before  # nothing retrained
+    bad = _run("ablation", "--protocol", "scratch", "--rows", "nope", "--out", str(tmp_path / "x.md"), check=False)
+    assert bad.returncode != 0 and "--rows: no nope in configs/ablation" in bad.stderr
+
+
+def test_benchmark_defaults_are_the_dataclass_and_config_values():
+    """No benchmark restates a default that a config or a dataclass holds: the staged protocol's
+    options print the StagedProtocol fields' defaults, baseline.py's curve options Stage A's, and
+    neither script has an option for a model, data or trainer value (those are dotted --set
+    overrides of the config files)."""
+    import dataclasses
+
+    from dcpi.experiments.staged import StagedProtocol
+
+    want = {f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            for f in dataclasses.fields(StagedProtocol)}
+    abl = _run("ablation", "--help").stdout
+    flat = " ".join(abl.split("options:", 1)[1].split())  # the options' entries, not the usage line
+    for name, value in want.items():
+        flag = "--" + name.replace("_", "-")
+        m = re.search(re.escape(flag) + r"[ ,].*?\(default: (.*?)\)", flat)
+        assert m and m.group(1) == str(value), (flag, m and m.group(1), value)
+    base = " ".join(_run("baseline", "--help").stdout.split("options:", 1)[1].split())
+    for flag, name in (("--steps", "a_steps"), ("--every", "a_every"), ("--anneal", "a_anneal")):
+        m = re.search(re.escape(flag) + r"[ ,].*?\(default: (.*?)[,)]", base)
+        assert m and m.group(1) == str(want[name]), (flag, m and m.group(1))
+    for text in (abl, base):
+        for restated in ("--lr", "--batch-size", "--height", "--width", "--clip", "--texture-contrast", "--stride",
+                         "--pose-init-tz", "--data-root", "--epochs"):
+            assert not re.search(re.escape(restated) + r"\b", text), restated
+    assert "configs/synthetic.yaml" in abl and "configs/synthetic.yaml" in base
+
+
+def test_no_benchmark_edits_sys_path_or_imports_another():
+    """The scripts import the installed package and the library, never each other or by path."""
+    import ast
+
+    scripts = sorted((ROOT / "benchmarks").glob("*.py"))
+    names = {p.stem for p in scripts}
+    for path in [*scripts, *sorted((ROOT / "dcpi" / "experiments").glob("*.py"))]:
+        text = path.read_text()
+        assert "sys.path" not in text and "legacy" not in text.lower(), path
+        for node in ast.walk(ast.parse(text)):
+            mods = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(m.split(".")[0] in names for m in mods), (path, mods)
 
 
 @pytest.mark.slow
@@ -174,28 +225,29 @@ def test_speed_paired_ratio_and_rotation():
 # the staged protocol's tests are in tests/test_staged.py
 
 
-def test_baseline_curve_script_resumes_and_stops_on_budget(tiny_set, tmp_path, capsys):
+@pytest.mark.slow
+def test_baseline_curve_script_resumes_and_stops_on_budget(tiny_set, tmp_path):
     """benchmarks/baseline.py: a curve point (and a resumable checkpoint) every --every steps; a
-    rerun with more steps continues from the checkpoint and keeps the earlier points; CSV/PNG."""
-    base = _load("baseline")
+    rerun with more steps continues from the checkpoint and keeps the earlier points; CSV/PNG; a
+    folder of another configuration is refused."""
+    from dcpi.experiments.curves import read_curve
+
     out = tmp_path / "curve"
-    args = ["--data-root", str(tiny_set), "--batch-size", "2", "--lr", "1e-4", "--clip", "1.0",
-            "--pose-init-tz", "-0.05", "--every", "2", "--threads", "1", "--out", str(out)]
-    assert base.main(args + ["--steps", "4"]) == 0
-    rows = base.read_curve(out)
-    assert [r["step"] for r in rows] == [2, 4]
+    args = ["--every", "2", "--out", str(out), "--set", *_tiny(tiny_set)]
+    _run("baseline", "--steps", "2", *args)
+    rows = read_curve(out)
+    assert [r["step"] for r in rows] == [2]
     assert all(0 < r["abs_rel_static"] < 10 and 0 <= r["a1_static"] <= 1 and r["t_pred"] > 0 for r in rows)
-    assert abs(rows[0]["t_pred"] - 0.05) < 0.03  # the pose prior is in effect
-    assert base.main(args + ["--steps", "6"]) == 0
-    assert "resuming from" in capsys.readouterr().out
-    rows2 = base.read_curve(out)
-    assert [r["step"] for r in rows2] == [2, 4, 6] and rows2[:2] == rows
-    assert (out / "curve.csv").read_text().count("\n") == 4 and (out / "curve.png").stat().st_size > 0
-    assert base.main(args + ["--steps", "10", "--budget-minutes", "0"]) == 0  # stops at the next point
-    assert "budget of 0.0 min reached at step 8" in capsys.readouterr().out
-    assert [r["step"] for r in base.read_curve(out)] == [2, 4, 6, 8]
-    with pytest.raises(SystemExit, match="another configuration"):
-        base.main([a if a != "1e-4" else "3e-4" for a in args] + ["--steps", "6"])
+    assert abs(rows[0]["t_pred"] - 0.05) < 0.03  # the config's pose prior is in effect
+    assert "resuming from" in _run("baseline", "--steps", "4", *args).stdout
+    rows2 = read_curve(out)
+    assert [r["step"] for r in rows2] == [2, 4] and rows2[:1] == rows
+    assert (out / "curve.csv").read_text().count("\n") == 3 and (out / "curve.png").stat().st_size > 0
+    res = _run("baseline", "--steps", "8", "--budget-minutes", "0", *args)  # stops at the next point
+    assert "budget of 0.0 min reached at step 6" in res.stdout
+    assert [r["step"] for r in read_curve(out)] == [2, 4, 6]
+    other = _run("baseline", "--steps", "8", *args, "model.init_args.optim.lr=1e-3", check=False)
+    assert other.returncode != 0 and "records another configuration" in other.stderr
 
 
 def test_compare_rows_is_the_paired_difference(tmp_path, capsys):
@@ -274,8 +326,8 @@ def test_depth_bands_split_the_protocols_static_scores_by_gt_depth(tiny_set):
     import torch
 
     from dcpi.data import SyntheticDataModule
+    from dcpi.experiments.bands import band_stats, table
 
-    bands = _load("depth_bands")
     dm = SyntheticDataModule(str(tiny_set), batch_size=2, num_workers=0, height=64, width=192)
     dm.setup("test")
     batches = list(dm.test_dataloader())
@@ -293,7 +345,7 @@ def test_depth_bands_split_the_protocols_static_scores_by_gt_depth(tiny_set):
         assert gt.shape[-2:] == images.shape[-2:] and gt.shape[0] == images.shape[0]
         return torch.where(gt > 0, gt.clamp(max=20.0), torch.ones_like(gt))
 
-    rows = bands.band_stats(predict, batches, (0.0, 10.0, 20.0, 40.0, 80.0))
+    rows = band_stats(predict, batches, (0.0, 10.0, 20.0, 40.0, 80.0))
     assert [r["lo"] for r in rows] == [0.0, 10.0, 20.0, 40.0, None]
     for r in rows[:4]:
         m = (static >= r["lo"]) & (static < r["hi"])
@@ -306,32 +358,24 @@ def test_depth_bands_split_the_protocols_static_scores_by_gt_depth(tiny_set):
             assert r["a1"] == pytest.approx(float(np.mean(static[m] < 25)))
             assert r["pred_over_gt"] == pytest.approx(float(np.mean(20 / static[m])), rel=1e-5)
     assert rows[-1]["share"] == 1.0 and rows[-1]["pixels"] == static.size
-    assert "| 20-40 m |" in bands.table(rows)
+    assert "| 20-40 m |" in table(rows)
 
 
-def test_depth_bands_script_end_to_end(tiny_set, tmp_path, capsys, monkeypatch):
-    """The documented command on a Stage A file of benchmarks/ablation.py's format; bad bands are
-    refused before anything loads."""
-    import sys
-
+@pytest.mark.slow
+def test_depth_bands_script_end_to_end(tiny_set, tmp_path):
+    """The documented command on a Stage A weights file; bad bands are refused before anything loads."""
     import torch
 
-    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
-    for name in ("ablation", "baseline"):
-        sys.modules.pop(name, None)
-    import ablation as ab
+    from dcpi.experiments.runs import build
 
-    model = ab.build(ab.ROWS["baseline"], 0, prior="none")
+    unit = build([str(ROOT / "configs" / "synthetic.yaml"), str(ROOT / "configs" / "ablation" / "baseline.yaml")],
+                 _tiny(tiny_set))
     weights = tmp_path / "stageA-x.pt"
-    torch.save({"depth_net": model.depth_net.state_dict(), "pose_net": model.pose_net.state_dict()}, weights)
-    bands = _load("depth_bands")
-    assert bands.main(["--weights", str(weights), "--data-root", str(tiny_set), "--bands", "0", "20", "80"]) == 0
-    out = capsys.readouterr().out
+    torch.save({"depth_net": unit.model.depth_net.state_dict(), "pose_net": unit.model.pose_net.state_dict()}, weights)
+    out = _run("depth_bands", "--weights", str(weights), "--bands", "0", "20", "80", "--set", *_tiny(tiny_set)).stdout
     assert "| 0-20 m |" in out and "| 20-80 m |" in out and "| all (pooled) | 1.000 |" in out
-    with pytest.raises(SystemExit, match="increasing"):
-        bands.main(["--weights", str(weights), "--data-root", str(tiny_set), "--bands", "20", "10"])
-    for name in ("ablation", "baseline"):
-        sys.modules.pop(name, None)
+    bad = _run("depth_bands", "--weights", str(weights), "--bands", "20", "10", check=False)
+    assert bad.returncode != 0 and "increasing" in bad.stderr
 
 
 def test_kernel_ab_names_a_revision_it_cannot_read(capsys):

@@ -25,7 +25,7 @@ import torch
 QUIET_TRAINER = ("trainer.enable_checkpointing=false", "trainer.enable_progress_bar=false",
                  "trainer.enable_model_summary=false", "trainer.limit_val_batches=0")
 #: keys of the resolved config that do not change a result (left out of the cache keys)
-NOT_IN_KEY = ("data.init_args.num_workers", "data.init_args.pin_memory", "trainer.default_root_dir",
+NOT_IN_KEY = ("config", "data.init_args.num_workers", "data.init_args.pin_memory", "trainer.default_root_dir",
               "trainer.enable_progress_bar", "trainer.enable_model_summary", "trainer.logger", "trainer.callbacks",
               "model.init_args.log_images_every_n_steps", "trainer.log_every_n_steps", "test_after_fit")
 
@@ -77,9 +77,15 @@ def resolved(config: Any) -> dict:
 
 
 def key_config(config: dict) -> dict:
-    """``config`` without the keys of :data:`NOT_IN_KEY` (where they are, how loudly, with how
-    many workers a unit runs does not change its result)."""
-    out = json.loads(json.dumps(config))
+    """``config`` without the keys of :data:`NOT_IN_KEY` and the paths of the config files it was
+    read from (``config``, ``__path__``): where they are, how loudly and with how many workers a
+    unit runs does not change its result."""
+    def strip(node: Any) -> Any:
+        if isinstance(node, dict):
+            return {k: strip(v) for k, v in node.items() if k != "__path__"}
+        return [strip(v) for v in node] if isinstance(node, list) else node
+
+    out = strip(json.loads(json.dumps(config)))
     for dotted in NOT_IN_KEY:
         node, *path = dotted.split(".")
         parent, name = out, node
