@@ -11,10 +11,6 @@ so that a drift of the machine's speed affects all alike and the ratios compare 
 * ``full``: a full DCPI step (PCG + CGDC + DPC + BSCA, FlowNet = OpenCV DIS + refiner);
 * ``noflow``: the same full step with the FlowNet's output precomputed (the flow net left out);
 * ``nets_flow``: the networks-only step with the FlowNet (its refiner) in it too;
-* ``pcg_compiled`` (``--compiled``): the PCG step with the opt-in compiled loss kernel
-  (``dcpi.models.compile.compile_losses``: the per-pair SSIM + L1 through ``torch.compile``), the
-  networks eager as in every other column, so ``PCG (compiled loss) / networks-only`` compares
-  like with like. Printed in a table of its own; the first (warm-up) rounds compile;
 * ``pcg_ref`` (``--ref COMMIT``): the PCG step with the loss code of an earlier commit
   (``dcpi/geometry.py``, ``dcpi/losses/photometric.py`` and ``common.py`` read with ``git show``,
   the objective of this tree), for before/after ratios measured interleaved in one run.
@@ -24,7 +20,7 @@ It prints ``PCG / networks-only`` (issue 17's goal: <= 1.10 for ResNet18 at B=2,
 (``torch.inference_mode``) and ONNX Runtime.
 
     python benchmarks/speed.py --backbones resnet18 --sizes 96x320 192x640 [--batch 2 --iters 15
-                               --compiled --ref e85ce1e --no-inference --out benchmarks/results/speed_run.md]
+                               --ref e85ce1e --no-inference --out benchmarks/results/speed_run.md]
 
 A size may carry its own batch, ``HxW:B``. The networks' CPU settings of issue #40
 (``DCPIDepth(cpu_precision=..., cpu_channels_last=...)``, ``compile``) are timed as a matrix: every
@@ -65,11 +61,10 @@ try:
 except ImportError:  # not on Windows: no fault counts
     resource = None
 
-from dcpi import precision
+from dcpi import precision, settings
 from dcpi.experiments.steps import build_model, make_batch, networks_only_fn, step_fn
 from dcpi.losses import _fused_cpu as fused
 from dcpi.models import create_depth_net, list_depth_nets
-from dcpi.models.compile import compile_losses
 from dcpi.runtime import keep_freed_memory
 
 
@@ -184,11 +179,11 @@ def reference_loss_code(commit: str):
     return active
 
 
-def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: bool = False,
-                  ref: str | None = None, full: bool = True) -> dict:
+def time_training(backbone: str, B: int, H: int, W: int, iters: int, ref: str | None = None,
+                  full: bool = True) -> dict:
     """Median seconds of each step kind over ``iters`` interleaved rounds, and every round's times
     (``rounds``). ``full=False`` times only the goal's steps (``pcg``, ``nets`` and the optional
-    ``pcg_compiled`` / ``pcg_ref``): shorter rounds, so more of them in the same time; the full-step
+    ``pcg_ref``): shorter rounds, so more of them in the same time; the full-step
     kinds are then NaN."""
     batch = make_batch(B, H, W)
     model = build_model(backbone)
@@ -199,8 +194,6 @@ def time_training(backbone: str, B: int, H: int, W: int, iters: int, compiled: b
             cached = _Cached(flow_net(batch["frames"][:, 0], batch["frames"][:, 2]))
         fns.update({"full": step_fn(model, batch, True, flow_net), "noflow": step_fn(model, batch, True, cached),
                     "nets_flow": networks_only_fn(model, batch, with_flow=True)})
-    if compiled:
-        fns["pcg_compiled"] = step_fn(model, batch, False, flow_net, compiled_losses=True)
     if ref:
         active, pcg_ref = reference_loss_code(ref), step_fn(model, batch, False, flow_net)
 
@@ -366,23 +359,17 @@ def main(argv=None) -> int:
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="cpu: process CPU time, steadier than wall time on a busy machine; only with --threads 1 "
                          "(with more threads it counts their spinning)")
-    ap.add_argument("--compile-losses", action="store_true",
-                    help="compile the photometric kernel (dcpi.models.compile.compile_losses; warm-up compiles) "
-                         "for every step of the run")
     ap.add_argument("--ref", default=None, metavar="COMMIT",
                     help="also time the PCG step with the loss code of COMMIT (before/after, interleaved)")
-    ap.add_argument("--compiled", action="store_true",
-                    help="also time the PCG step with the compiled loss kernel (networks eager), interleaved with "
-                         "the others, in a table of its own")
     ap.add_argument("--predict", type=Path, default=None, metavar="DIR",
                     help="also time predict on this folder of images (frames/s, eager and ONNX Runtime)")
     ap.add_argument("--predict-batch", type=int, default=8)
-    ap.add_argument("--kernel", choices=list(fused.KERNELS), default=None,
-                    help="the per-pair photometric kernel (dcpi.losses._fused_cpu.set_kernel; default: "
+    ap.add_argument("--kernel", choices=list(settings.KERNELS), default=None,
+                    help="the per-pair photometric kernel (dcpi.settings photometric_kernel; default: "
                          "DCPI_PHOTOMETRIC_KERNEL or auto)")
     ap.add_argument("--goal", type=float, default=1.10, help="the PCG / networks-only ratio to test (issue 17: 1.10)")
     ap.add_argument("--pcg-only", action="store_true",
-                    help="time only the goal's steps (PCG and networks-only, with --ref / --compiled): rounds of a "
+                    help="time only the goal's steps (PCG and networks-only, with --ref): rounds of a "
                          "third of the time, for more --iters on a noisy machine; the full-step columns are n/a")
     ap.add_argument("--malloc", choices=["keep", "default"], default="keep",
                     help="keep: glibc keeps freed memory for the next step (dcpi.runtime.keep_freed_memory, what the "
@@ -405,10 +392,8 @@ def main(argv=None) -> int:
     malloc = "glibc default"
     if args.malloc == "keep":
         malloc = "freed memory kept (keep_freed_memory)" if keep_freed_memory() else "glibc default (no mallopt here)"
-    if args.compile_losses:
-        compile_losses()
     if args.kernel:
-        fused.set_kernel(args.kernel)
+        settings.update(photometric_kernel=args.kernel)
     kernel = "fused C++" if fused.applies(torch.zeros(1, 3, 2, 2)) else "torch formulation"
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -425,8 +410,7 @@ def main(argv=None) -> int:
             f"{', '.join(f'{h}x{w} B={b}' for h, w, b in sizes)}, flow net opencv_dis+refiner, {args.iters} interleaved rounds, "
             f"medians of {args.clock} time, torch {torch.__version__}, photometric kernel: {kernel}"
             + f", malloc: {malloc}"
-            + (", PCG and networks-only steps only" if args.pcg_only else "")
-            + (", compiled photometric kernel" if args.compile_losses else "") + bf16)
+            + (", PCG and networks-only steps only" if args.pcg_only else "") + bf16)
     print(head, flush=True)
     rows, inf_rows, combo_rows = [], [], []
     for name in args.backbones:
@@ -438,21 +422,12 @@ def main(argv=None) -> int:
                     f"{k} {combo_label(c)} {v*1e3:.0f} ms" for (k, c), v in ct["median"].items()), flush=True)
             if args.matrix_only:
                 continue
-            try:
-                t = time_training(name, B, H, W, args.iters, compiled=args.compiled, ref=args.ref,
-                                  full=not args.pcg_only)
-            except Exception as e:  # no C++ compiler for inductor, say: report, time the rest
-                if not args.compiled:
-                    raise
-                print(f"[{name} {H}x{W}] compiled loss kernel: {type(e).__name__}: {e}", flush=True)
-                t = time_training(name, B, H, W, args.iters, ref=args.ref, full=not args.pcg_only)
+            t = time_training(name, B, H, W, args.iters, ref=args.ref, full=not args.pcg_only)
             rows.append((name, f"{H}x{W}", t))
             print(f"[{name} {H}x{W}] pcg {t['pcg']*1e3:.0f} ms, networks-only {t['nets']*1e3:.0f} ms "
                   f"(PCG / networks {t['pcg']/t['nets']:.3f}); full {t['full']*1e3:.0f} ms, full w/o flow net "
                   f"{t['noflow']*1e3:.0f} ms, networks+flow {t['nets_flow']*1e3:.0f} ms "
                   f"(full / (networks+flow) {t['full']/t['nets_flow']:.3f})"
-                  + (f"; PCG with the compiled loss kernel {t['pcg_compiled']*1e3:.0f} ms (/ networks "
-                     f"{t['pcg_compiled']/t['nets']:.3f})" if "pcg_compiled" in t else "")
                   + (f"; PCG with the loss code of {args.ref} {t['pcg_ref']*1e3:.0f} ms (/ networks "
                      f"{t['pcg_ref']/t['nets']:.3f})" if "pcg_ref" in t else "")
                   + "; minor page faults per step (median): "
@@ -471,8 +446,7 @@ def main(argv=None) -> int:
               "| backbone | size | step | PCG / networks-only, median of per-round ratios | 95% interval | goal |",
               "|---|---|---|---|---|---|"]
     for name, size, t in rows:
-        for key, label in (("pcg", "PCG, eager loss"), ("pcg_compiled", "PCG, compiled loss kernel"),
-                           ("pcg_ref", f"PCG, loss code of {args.ref}")):
+        for key, label in (("pcg", "PCG, eager loss"), ("pcg_ref", f"PCG, loss code of {args.ref}")):
             if key in t["rounds"]:
                 med, lo, hi = paired_ratio(t["rounds"][key], t["rounds"]["nets"])
                 lines.append(f"| {name} | {size} | {label} | {med:.3f} | [{lo:.3f}, {hi:.3f}] | "
@@ -483,16 +457,6 @@ def main(argv=None) -> int:
                   "|---|---|---|" + "---|" * len(rows[0][2]["faults"])]
     for name, size, t in rows:
         lines.append(f"| faults | {name} | {size} | " + " | ".join(f"{v:.0f}" for v in t["faults"].values()) + " |")
-    if args.compiled:
-        lines += ["", "PCG step with the opt-in compiled loss kernel (`compile_losses`; the networks eager in both "
-                  "PCG columns and in the floor), same interleaved rounds:", "",
-                  "| backbone | size | PCG step ms (eager loss) | PCG step ms (compiled loss kernel) | networks-only ms | "
-                  "PCG / networks-only | PCG (compiled loss) / networks-only |", "|---|---|---|---|---|---|---|"]
-        nan = float("nan")
-        for name, size, t in rows:
-            tc = t.get("pcg_compiled", nan)
-            lines.append(f"| {name} | {size} | {t['pcg']*1e3:.0f} | {tc*1e3:.0f} | {t['nets']*1e3:.0f} | "
-                         f"{t['pcg']/t['nets']:.3f} | {tc/t['nets']:.3f} |")
     if args.ref:
         lines += ["", f"PCG step with the loss code of {args.ref} (before) and of this tree (after), same interleaved "
                   "rounds:", "", f"| backbone | size | PCG step ms ({args.ref}) | PCG step ms (this tree) | "

@@ -179,14 +179,11 @@ def test_speed_times_each_cpu_precision_combination_against_float32(monkeypatch,
     built = []
     real_build = speed.build_model
     monkeypatch.setattr(speed, "build_model", lambda *a, **kw: built.append(kw) or real_build(*a, **kw))
-    from dcpi.losses import _fused_cpu as fused
+    from dcpi import settings
 
-    kernel = fused.get_kernel()  # --kernel torch: no build of the C++ kernel for a test of the table
-    try:
+    with settings.overridden():  # --kernel torch (no build of the C++ kernel for a test of the table), undone after
         assert speed.main(["--matrix-only", "--precision", "bf16-mixed", "--channels-last", "--sizes", "64x192:1",
                            "--iters", "2", "--backbones", "lite-mono-tiny", "--kernel", "torch"]) == 0
-    finally:
-        fused.set_kernel(kernel)
     labels = ["32", "32+channels_last", "bf16-mixed", "bf16-mixed+channels_last"]
     assert calls == [sorted((k, lb) for k in ("full", "nets") for lb in labels)]  # one call: interleaved
     assert [(b["cpu_precision"], b["channels_last"], b["compiled"]) for b in built] == [

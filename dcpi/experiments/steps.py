@@ -12,7 +12,7 @@ from torch import nn
 
 from dcpi import precision
 from dcpi.models import PoseNet, create_depth_net, create_flow_net
-from dcpi.models.compile import compile_losses, compile_networks
+from dcpi.models.compile import compile_networks
 from dcpi.module import DCPIDepth
 
 
@@ -39,27 +39,17 @@ def build_model(backbone: str, seed: int = 0, cpu_precision: str = "32", channel
     return model.train()
 
 
-def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module, compiled_losses: bool | None = None):
-    """A training step as Lightning runs it: compute_losses, backward, AdamW. ``compiled_losses``
-    True / False: this step runs with / without the compiled loss kernel, whatever the other steps
-    of the round use (None: as set globally)."""
+def step_fn(model: DCPIDepth, batch: dict, cpg: bool, flow_net: nn.Module):
+    """A training step as Lightning runs it: compute_losses, backward, AdamW (the FlowNet
+    ``flow_net`` put back into the model first: another step of the round may have swapped it)."""
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
 
     def run():
         model.flow_net = flow_net
-        if compiled_losses is not None:
-            from dcpi.losses import photometric
-
-            before = photometric._COMPILED
-            compile_losses(compiled_losses)
-        try:
-            out = model.compute_losses(batch, cpg_on=cpg, dpc_on=cpg)
-            opt.zero_grad(set_to_none=True)
-            out["loss"].backward()
-            opt.step()
-        finally:
-            if compiled_losses is not None:
-                photometric._COMPILED = before
+        out = model.compute_losses(batch, cpg_on=cpg, dpc_on=cpg)
+        opt.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        opt.step()
 
     return run
 
