@@ -83,11 +83,18 @@ def test_the_environment_override_reaches_it_through_the_settings(value, on):
     assert out.split() == [str(on), str(on)]
 
 
-def test_the_command_line_applies_it_before_dispatching(monkeypatch):
-    import dcpi.cli as cli
-
-    order = []
-    monkeypatch.setattr(cli, "apply_from_env", lambda: order.append("malloc") or True)
-    monkeypatch.setattr(cli, "_dispatch", lambda argv: order.append("dispatch") or 0)
-    assert cli.main(["fit", "--config", "x.yaml"]) == 0
-    assert order == ["malloc", "dispatch"]
+@glibc
+@pytest.mark.parametrize("value, on", [("0", False), (None, True)])
+def test_the_command_line_applies_it_at_start(tmp_path, value, on):
+    """``dcpi`` sets the thresholds before it runs a command (here one that fails on its config
+    file at once), unless the setting is off; in a fresh process, as the command line runs."""
+    env = {k: v for k, v in os.environ.items() if k != "DCPI_KEEP_FREED_MEMORY"}
+    if value is not None:
+        env["DCPI_KEEP_FREED_MEMORY"] = value
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model: [unclosed\n")
+    code = ("import sys, dcpi.cli as cli, dcpi.runtime as rt\n"
+            f"rc = cli.main(['fit', '--config', {str(bad)!r}])\n"
+            "print(rc, rt.applied() is not None)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    assert out.split() == ["2", str(on)]
