@@ -6,8 +6,7 @@ import math
 
 import torch
 
-from dcpi.losses import LossConfig
-from dcpi.optim import CPGSchedule
+from dcpi.losses import CPGSchedule, LossConfig
 from tests.analytic import make_scene
 from tests.conftest import bf16_autocast
 
