@@ -1,5 +1,6 @@
 """DCPIDepth LightningModule: wiring, switches, optimisation, every backbone and flow net, and the
 checkpoint of a model built in Python (it records its networks)."""
+import importlib
 import json
 
 import pytest
@@ -316,3 +317,27 @@ def test_a_model_built_in_python_is_tested_by_the_cli(python_checkpoint, tiny_sy
         for k, v in metrics.items():
             if isinstance(v, float):
                 assert got["regions"][region][k] == pytest.approx(v, rel=1e-6, abs=1e-9), (region, k)
+
+
+def _resolve(class_path: str) -> type:
+    module, _, name = class_path.rpartition(".")
+    return getattr(importlib.import_module(module), name)
+
+
+def test_the_recorded_configs_are_those_the_cli_builds_from(tiny_synthetic):
+    """What a network records is what the CLI's config says of it (the same class and every init
+    argument), so the module's own record serves the CLI's runs as well."""
+    import dcpi.cli as cli
+    from dcpi.models.record import network_config
+    from dcpi.module import NETWORKS
+    from tests.conftest import SYNTHETIC_CONFIG, synthetic_data_args
+
+    built = cli.DCPICLI(args=["--config", SYNTHETIC_CONFIG, *synthetic_data_args(tiny_synthetic)], run=False)
+    try:
+        dumped = built.config_dump["model"]["init_args"]
+        for name in NETWORKS:
+            recorded = network_config(getattr(built.model, name))
+            assert _resolve(recorded["class_path"]) is _resolve(dumped[name]["class_path"]), name
+            assert recorded["init_args"] == dumped[name]["init_args"], name
+    finally:
+        built.close()
