@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
-from torch.autograd.function import once_differentiable
+from torch.autograd.function import FunctionCtx, once_differentiable
 
 
 def _project_ops(points: Tensor, K: Tensor, min_depth: float) -> tuple[Tensor, Tensor, Tensor]:
@@ -34,7 +34,7 @@ class _Project(torch.autograd.Function):
     call as autograd's), so the gradient is the same bit for bit (``tests/test_loss_equality.py``)."""
 
     @staticmethod
-    def forward(ctx, points, K, min_depth):
+    def forward(ctx: FunctionCtx, points: Tensor, K: Tensor, min_depth: float) -> tuple[Tensor, Tensor]:
         pix, valid, z_safe = _project_ops(points, K, min_depth)
         ctx.mark_non_differentiable(valid)
         ctx.save_for_backward(K, pix, z_safe, valid)
@@ -42,8 +42,8 @@ class _Project(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, g, _g_valid):
-        K, pix, z_safe, valid = ctx.saved_tensors
+    def backward(ctx: FunctionCtx, g: Tensor, _g_valid: Tensor | None) -> tuple[Tensor, None, None]:
+        K, pix, z_safe, valid = ctx.saved_tensors  # type: ignore[attr-defined]  # set by save_for_backward
         B, _, H, W = pix.shape
         gx = pix.new_empty((B, 3, H, W))
         torch.div(g, z_safe, out=gx[:, :2])
@@ -58,6 +58,7 @@ def _clamp_grad_is_inclusive() -> bool:
     (:class:`_SampleGrid`, the photometric kernel's) follow it to stay equal to autograd's."""
     x = torch.tensor([0.0, 1.0], requires_grad=True)
     torch.clamp(x, 0, 1).sum().backward()
+    assert x.grad is not None
     return bool(x.grad.all())
 
 
@@ -90,15 +91,16 @@ class _SampleGrid(torch.autograd.Function):
     the clamp's mask passes it), the same operations in the same order, so the same bits."""
 
     @staticmethod
-    def forward(ctx, p):
+    def forward(ctx: FunctionCtx, p: Tensor) -> Tensor:
         grid, mask = _sample_grid(p, keep=True)
+        assert mask is not None  # keep=True gives it
         ctx.save_for_backward(mask)
         return grid
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, g):
-        (mask,) = ctx.saved_tensors
+    def backward(ctx: FunctionCtx, g: Tensor) -> Tensor:
+        (mask,) = ctx.saved_tensors  # type: ignore[attr-defined]  # set by save_for_backward
         gp = torch.where(mask, g.permute(0, 3, 1, 2), 0.0)
         H, W = gp.shape[-2:]
         gp[:, 0].div_(max(W - 1, 1)).mul_(2.0)

@@ -22,7 +22,8 @@ the mask is False, so that both the value and its gradient stay finite.
 from __future__ import annotations
 
 import functools
-from typing import Literal
+from collections.abc import Callable
+from typing import Literal, ParamSpec, TypeVar
 
 import kornia.geometry.conversions as KC
 import torch
@@ -30,7 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 # the hand-written autograd kernels (bit-identical to autograd; see each one's docstring)
-from dcpi._kernels import CLAMP_GRAD_INCLUSIVE, _Project, _project_ops, _sample_grid, _SampleGrid  # noqa: F401
+from dcpi._kernels import _Project, _project_ops, _sample_grid, _SampleGrid
 
 __all__ = [
     "pixel_grid",
@@ -54,14 +55,16 @@ __all__ = [
 ]
 
 _EPS = 1e-6
+P = ParamSpec("P")
+R = TypeVar("R")
 
 
-def _no_autocast(fn):
+def _no_autocast(fn: Callable[P, R]) -> Callable[P, R]:
     """Run ``fn`` with autocast disabled on the device of its first tensor argument: autocast
     would otherwise run every ``@`` (matmul) in fp16/bf16 even on float32 inputs."""
 
     @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
         dev = next((a.device.type for a in (*args, *kwargs.values()) if isinstance(a, Tensor)), "cpu")
         with torch.autocast(dev, enabled=False):
             return fn(*args, **kwargs)
@@ -74,7 +77,8 @@ def _f32(x: Tensor) -> Tensor:
     return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
 
 
-def pixel_grid(batch: int, height: int, width: int, *, device=None, dtype=torch.float32) -> Tensor:
+def pixel_grid(batch: int, height: int, width: int, *, device: torch.device | str | None = None,
+               dtype: torch.dtype = torch.float32) -> Tensor:
     """Pixel-centre coordinates (B,2,H,W): channel 0 = u (column), channel 1 = v (row)."""
     v, u = torch.meshgrid(
         torch.arange(height, device=device, dtype=dtype),
@@ -96,11 +100,11 @@ def _cached_grid(height: int, width: int, device: torch.device, dtype: torch.dty
     return grid, ph
 
 
-def _grid(batch: int, height: int, width: int, device, dtype) -> Tensor:
+def _grid(batch: int, height: int, width: int, device: torch.device, dtype: torch.dtype) -> Tensor:
     return _cached_grid(height, width, torch.device(device), dtype)[0].expand(batch, 2, height, width)
 
 
-def _homogeneous(batch: int, height: int, width: int, device, dtype) -> Tensor:
+def _homogeneous(batch: int, height: int, width: int, device: torch.device, dtype: torch.dtype) -> Tensor:
     return _cached_grid(height, width, torch.device(device), dtype)[1].expand(batch, 3, height * width)
 
 
@@ -380,7 +384,7 @@ def _central_diff(x: Tensor) -> tuple[Tensor, Tensor]:
     return du, dv
 
 
-def interior_mask(batch: int, height: int, width: int, device=None) -> Tensor:
+def interior_mask(batch: int, height: int, width: int, device: torch.device | str | None = None) -> Tensor:
     """(B,1,H,W) bool: pixels that have all four neighbours (eq. 8's stencil is defined)."""
     m = torch.zeros(batch, 1, height, width, dtype=torch.bool, device=device)
     m[..., 1:-1, 1:-1] = True

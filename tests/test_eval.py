@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from dcpi.data.gt import points_to_depth_map
 from dcpi.eval import (
     MAKE3D_METRICS,
     DepthEvaluator,
@@ -25,7 +26,6 @@ from dcpi.eval import (
     get_protocol,
     list_protocols,
     make3d_crop_box,
-    points_to_depth_map,
     write_reports,
 )
 from dcpi.eval.score import main as score_main

@@ -411,7 +411,7 @@ def test_ssim_matches_monodepth2_definition_with_opencv_as_the_oracle():
         for b in range(x.shape[0]):
             for c in range(x.shape[1]):
                 a, t = x[b, c].double().numpy(), y[b, c].double().numpy()
-                blur = lambda m: cv2.blur(m, (3, 3), borderType=border)  # noqa: E731
+                blur = lambda m: cv2.blur(m, (3, 3), borderType=border)
                 mx, my = blur(a), blur(t)
                 sx, sy, sxy = blur(a * a) - mx**2, blur(t * t) - my**2, blur(a * t) - mx * my
                 s = ((2 * mx * my + 1e-4) * (2 * sxy + 9e-4)) / ((mx**2 + my**2 + 1e-4) * (sx + sy + 9e-4))

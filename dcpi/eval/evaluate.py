@@ -32,7 +32,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .gt import is_point_list, points_to_depth_map
+from dcpi.data.gt import is_point_list, points_to_depth_map
+
 from .metrics import METRIC_NAMES, compute_depth_metrics, to_numpy
 from .protocols import EvalProtocol, crop_box, crop_mask, get_protocol
 
@@ -55,7 +56,7 @@ class SampleResult:
     constant: dict[str, dict[str, float]] = field(default_factory=dict)  # a constant prediction's metrics
 
 
-def _as_2d(x: Any, name: str, dtype=np.float64) -> np.ndarray:
+def _as_2d(x: Any, name: str, dtype: type[np.generic] | None = np.float64) -> np.ndarray:
     arr = to_numpy(x, dtype=dtype)
     while arr.ndim > 2 and arr.shape[0] == 1:
         arr = arr[0]
@@ -108,8 +109,9 @@ def check_prediction_shape(pred_hw: tuple[int, int], gt_hw: tuple[int, int], pro
     ph, pw = int(pred_hw[0]), int(pred_hw[1])
     gh, gw = int(gt_hw[0]), int(gt_hw[1])
     target = "GT"
-    if protocol.pred_covers_crop and protocol.crop is not None:
-        t, b, l, r = crop_box(protocol, gh, gw)
+    box = crop_box(protocol, gh, gw)  # None: the protocol has no crop
+    if protocol.pred_covers_crop and box is not None:
+        t, b, l, r = box
         gh, gw, target = b - t, r - l, "GT crop"
     ar_p, ar_g = pw / ph, gw / gh
     transposed = (ar_p > 1.2 and ar_g < 1 / 1.2) or (ar_p < 1 / 1.2 and ar_g > 1.2)
@@ -145,7 +147,7 @@ def evaluate_sample(
     Args:
         pred: (h, w) disparity or depth (``kind``) at any resolution (numpy or torch).
         gt: (Hg, Wg) GT depth, 0 = invalid; or an (N, 3) point list when the protocol has a
-            ``gt_resolution`` (rasterised with :func:`~dcpi.eval.gt.points_to_depth_map`).
+            ``gt_resolution`` (rasterised with :func:`~dcpi.data.gt.points_to_depth_map`).
         protocol: protocol or registry name.
         eval_mask: optional (Hg, Wg) bool, False pixels are never scored (e.g. sky).
         dynamic_mask: optional (Hg, Wg) bool marking dynamic pixels (enables static/dynamic).
@@ -167,8 +169,9 @@ def evaluate_sample(
             masks[name] = m
 
     hg, wg = gt.shape
-    if protocol.pred_covers_crop and protocol.crop is not None:
-        t, b, l, r = crop_box(protocol, hg, wg)
+    box = crop_box(protocol, hg, wg)  # None: the protocol has no crop
+    if protocol.pred_covers_crop and box is not None:
+        t, b, l, r = box
         gt = gt[t:b, l:r]
         masks = {k: v[t:b, l:r] for k, v in masks.items()}
         in_crop = np.ones(gt.shape, dtype=bool)
@@ -301,7 +304,7 @@ def _gt_range(gt: Any, protocol: EvalProtocol) -> str:
     return f"GT depths span {ok.min():.4g}..{ok.max():.4g}; {keep} inside its crop / eval mask"
 
 
-def _take(x: Any, i: int):
+def _take(x: Any, i: int) -> Any:
     return x[i] if x is not None else None
 
 
@@ -342,8 +345,8 @@ class DepthEvaluator:
         region_scaling: str = "shared",
         min_valid_pixels: int = 1,
         warn_skipped: bool = True,
-        **protocol_overrides,
-    ):
+        **protocol_overrides: Any,
+    ) -> None:
         if pred_kind not in PRED_KINDS:
             raise ValueError(f"pred_kind must be one of {PRED_KINDS}, got {pred_kind!r}")
         if region_scaling not in REGION_SCALINGS:
@@ -429,6 +432,9 @@ class DepthEvaluator:
         with repeated samples; every dcpi dataset puts ``index`` in its test samples)."""
         unique: dict[int, SampleResult] = {}
         for r in self.records:
+            if r.index is None:
+                raise ValueError("DepthEvaluator.dedupe: a test sample without its dataset index (the batch's 'index'); "
+                                 "the repeated samples of a DistributedSampler cannot be told apart")
             unique.setdefault(r.index, r)
         self.records = [unique[i] for i in sorted(unique)]
 

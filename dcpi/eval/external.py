@@ -9,9 +9,10 @@ from typing import Any
 
 import numpy as np
 
+from dcpi.data.gt import gt_problem, is_point_list, nonfinite_fraction
+
 from ..gt_file import GTFileError, read_gt_file
 from .evaluate import PRED_KINDS, DepthEvaluator, check_prediction_shape, check_prediction_values
-from .gt import gt_problem, is_point_list, nonfinite_fraction
 from .protocols import EvalProtocol, get_protocol
 
 
@@ -28,7 +29,7 @@ def load_predictions(pred: Any) -> np.ndarray:
             raise EvalInputError(f"predictions file not found: {name}")
         try:
             arr = np.load(name, allow_pickle=False)
-        except Exception as e:  # noqa: BLE001 - report any reader failure with the file name
+        except Exception as e:
             raise EvalInputError(f"cannot read predictions file {name} as .npy: {e}") from e
         if isinstance(arr, np.lib.npyio.NpzFile):
             keys = list(arr.files)
@@ -103,7 +104,7 @@ def load_gt_source(gt_source: Any, protocol: str | EvalProtocol) -> list[dict[st
             items = read_gt_file(path)
         except GTFileError as e:
             raise EvalInputError(str(e)) from e
-        except Exception as e:  # noqa: BLE001 - any reader failure: name the file
+        except Exception as e:
             raise EvalInputError(f"cannot read GT file {path}: {e}") from e
         source = path
     elif isinstance(gt_source, np.ndarray):
@@ -125,7 +126,7 @@ def evaluate_saved_predictions(
     region_scaling: str = "shared",
     out_dir: str | None = None,
     num_vis: int = 0,
-    **protocol_overrides,
+    **protocol_overrides: Any,
 ) -> dict[str, Any]:
     """Score a saved prediction array against GT under a protocol; returns the results dict.
 

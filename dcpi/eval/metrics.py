@@ -59,7 +59,7 @@ METRIC_LABELS = {
 HIGHER_IS_BETTER = frozenset({"a1", "a2", "a3"})
 
 
-def to_numpy(x: Any, dtype=np.float64) -> np.ndarray:
+def to_numpy(x: Any, dtype: type[np.generic] | None = np.float64) -> np.ndarray:
     """numpy / torch / sequence -> numpy array (torch tensors are detached and moved to CPU)."""
     if hasattr(x, "detach"):  # torch.Tensor, without importing torch
         x = x.detach().cpu().numpy()

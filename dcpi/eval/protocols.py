@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from dcpi.data.crops import GARG_CROP_FRACTIONS, garg_crop_box, make3d_crop_box  # noqa: F401 - re-exported
+from dcpi.data.crops import garg_crop_box, make3d_crop_box
 
 from .metrics import METRIC_NAMES
 
@@ -87,7 +88,7 @@ class EvalProtocol:
     pred_aspect_tol: float | None = 0.15
     description: str = ""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.crop not in CROPS:
             raise ValueError(f"EvalProtocol.crop must be one of {CROPS}, got {self.crop!r}")
         if self.scaling not in SCALINGS:
@@ -117,7 +118,7 @@ class EvalProtocol:
                     raise ValueError(f"{key} must be (H, W) with positive entries, got {val}")
                 object.__setattr__(self, key, val)
 
-    def replace(self, **changes) -> EvalProtocol:
+    def replace(self, **changes: Any) -> EvalProtocol:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
@@ -171,7 +172,7 @@ def list_protocols() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))
 
 
-def get_protocol(name: str | EvalProtocol, **overrides) -> EvalProtocol:
+def get_protocol(name: str | EvalProtocol, **overrides: Any) -> EvalProtocol:
     """Registered protocol by name (an :class:`EvalProtocol` passes through), with overrides.
 
     >>> get_protocol("kitti_eigen", scaling="none").scaling

@@ -58,13 +58,15 @@ def format_table(
         rows.append([REGION_LABELS.get(region, region), str(results.get("num_images", {}).get(region, ""))]
                     + [f"{vals[m]:.{digits}f}" for m in names])
     widths = [max(len(header[i]), *(len(r[i]) for r in rows)) if rows else len(header[i]) for i in range(len(header))]
-    if fmt == "markdown":
-        def line(cells):
-            return "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+    markdown = fmt == "markdown"
+
+    def line(cells: list[str]) -> str:
+        padded = [c.rjust(w) for c, w in zip(cells, widths, strict=True)]
+        return "| " + " | ".join(padded) + " |" if markdown else "  ".join(padded)
+
+    if markdown:
         sep = "|" + "|".join("-" * (w + 1) + ":" for w in widths) + "|"
         return "\n".join([line(header), sep] + [line(r) for r in rows])
-    def line(cells):
-        return "  ".join(c.rjust(w) for c, w in zip(cells, widths, strict=True))
     return "\n".join([line(header), "-" * len(line(header))] + [line(r) for r in rows])
 
 
@@ -98,7 +100,7 @@ def latex_row(values: Sequence[float], digits: int = 3) -> str:
     return " & ".join(f"{v:.{digits}f}" for v in values) + r" \\"
 
 
-def _json_safe(obj):
+def _json_safe(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): _json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -200,7 +202,7 @@ def save_qualitative_grid(
     map is abs rel |pred-gt|/gt on the scored pixels only, in
     [0, ``max_abs_rel``]. Sparse GT and error maps are dilated for visibility.
     """
-    rows = []
+    rows: list[np.ndarray] = []
     for s in samples:
         pred = np.asarray(s["pred_depth"], dtype=np.float64)
         gt = np.asarray(s["gt"], dtype=np.float64)
@@ -225,7 +227,7 @@ def save_qualitative_grid(
         inv_gt_d, gt_valid = _dilate_sparse(inv_gt, has_gt, scale)
         err_d, err_valid = _dilate_sparse(err, valid, scale)
 
-        def fit(a, interp, width=width, height=height):
+        def fit(a: np.ndarray, interp: int, width: int = width, height: int = height) -> np.ndarray:
             return cv2.resize(a, (width, height), interpolation=interp)
 
         if img is not None:

@@ -26,10 +26,10 @@ def paired_bootstrap(a: Sequence[float], b: Sequence[float], n_boot: int = 10_00
     with replacement, keeping the pairs. Non-finite pairs (an image without pixels of a region)
     are dropped; fewer than 2 pairs is an error.
     """
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if a.shape != b.shape or a.ndim != 1:
-        raise ValueError(f"paired_bootstrap: need two 1-D arrays of equal length, got {a.shape} and {b.shape}")
-    d = a - b
+    xa, xb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if xa.shape != xb.shape or xa.ndim != 1:
+        raise ValueError(f"paired_bootstrap: need two 1-D arrays of equal length, got {xa.shape} and {xb.shape}")
+    d = xa - xb
     d = d[np.isfinite(d)]
     if d.size < 2:
         raise ValueError(f"paired_bootstrap: {d.size} finite pair(s); need at least 2")

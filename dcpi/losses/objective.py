@@ -23,10 +23,9 @@ records paper vs release vs ours for each.
 """
 from __future__ import annotations
 
-import contextlib
-import contextvars
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -136,11 +135,11 @@ class LossConfig:
                                  "each other; give one")
 
 
-def _route(x: Tensor, who: str, allowed: list[str]) -> Tensor:
+def _route(x: Tensor, who: str, allowed: Sequence[str]) -> Tensor:
     return x if who in allowed else x.detach()
 
 
-def _route_pose(T: Tensor, allowed: list[str]) -> Tensor:
+def _route_pose(T: Tensor, allowed: Sequence[str]) -> Tensor:
     """``T`` with the gradient path that ``allowed`` names: the full ``T`` (``"pose"``), its
     forward translation ``t_z = T[:, 2, 3]`` only (``"pose_tz"``, the release's L_c), or none.
 
@@ -158,21 +157,6 @@ def _zero(ref: Tensor) -> Tensor:
     return ref.new_zeros(())
 
 
-_RETURN_MAPS = contextvars.ContextVar("dcpi_objective_return_maps", default=False)
-
-
-@contextlib.contextmanager
-def collect_maps(on: bool = True):
-    """Inside ``with collect_maps():`` :func:`dcpi_objective` returns its per-pixel maps (as with
-    ``return_maps=True``), also when it is called through ``DCPIDepth.compute_losses``: what the
-    diagnostics (:mod:`dcpi.vis`) draw is what the losses saw, with nothing recomputed."""
-    token = _RETURN_MAPS.set(bool(on))
-    try:
-        yield
-    finally:
-        _RETURN_MAPS.reset(token)
-
-
 def dcpi_objective(
     frames: Tensor,
     frame_ids: list[int],
@@ -184,8 +168,8 @@ def dcpi_objective(
     cpg_on: bool = True,
     dpc_on: bool = True,
     pseudo_depth: Tensor | None = None,
-    return_maps: bool | None = None,
-) -> dict[str, object]:
+    return_maps: bool = False,
+) -> dict[str, Any]:
     """Compute every loss term.
 
     Args:
@@ -197,9 +181,9 @@ def dcpi_objective(
         flow: F^O_{t->t+1} (B,2,H,W) from the FlowNet (needed when a CPG loss is active).
         cpg_on / dpc_on: the schedule (:class:`dcpi.losses.schedule.CPGSchedule`); a loss is active only if its switch
             in ``cfg`` and the schedule both allow it.
-        return_maps: also return the per-pixel maps of the losses (below); ``None``: as the
-            enclosing :func:`collect_maps` context says (off outside one). The loss values are
-            the same either way (the maps are references to what was computed, detached).
+        return_maps: also return the per-pixel maps of the losses (below), for diagnostics
+            (:mod:`dcpi.vis`). The loss values are the same either way (the maps are references
+            to what was computed, detached).
 
     Returns a dict with ``loss`` (total), ``terms`` {name: scalar}, ``masks`` {name: bool map},
     ``fractions`` {name: valid fraction} and ``maps`` (depth, depth_geo, flow_rigid, flow_opt)
@@ -210,8 +194,6 @@ def dcpi_objective(
     ``error_dpc``, ``error_bsca`` (B,1,H,W) of the active CPG losses (their masks are in
     ``masks``).
     """
-    if return_maps is None:
-        return_maps = _RETURN_MAPS.get()
     # Every loss runs in float32 even under autocast (the networks' outputs may be fp16/bf16).
     with torch.autocast(frames.device.type, enabled=False):
         return _dcpi_objective_f32(
@@ -221,8 +203,9 @@ def dcpi_objective(
             pseudo_depth=None if pseudo_depth is None else pseudo_depth.float(), return_maps=return_maps)
 
 
-def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_on=True, dpc_on=True,
-                        pseudo_depth=None, return_maps=False):
+def _dcpi_objective_f32(frames: Tensor, frame_ids: list[int], disps: dict[int, Tensor], poses: dict[int, Tensor],
+                        K: Tensor, cfg: LossConfig, flow: Tensor | None, cpg_on: bool, dpc_on: bool,
+                        pseudo_depth: Tensor | None, return_maps: bool) -> dict[str, Any]:
     H, W = frames.shape[-2:]
     target = frames[:, frame_ids.index(0)]
     sources = {fid: frames[:, i] for i, fid in enumerate(frame_ids) if fid != 0}
@@ -257,7 +240,9 @@ def _dcpi_objective_f32(frames, frame_ids, disps, poses, K, cfg, flow=None, cpg_
     }
 
 
-def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
+def _pcg_terms(target: Tensor, sources: dict[int, Tensor], disps: dict[int, Tensor], poses: dict[int, Tensor],
+               K: Tensor, cfg: LossConfig, rays: Tensor,
+               return_maps: bool) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Any]]:
     """PCG stream, eq. (2) + smoothness: every scale's disparity upsampled to full resolution,
     min-reprojection over the source frames with auto-masking. Returns (terms, masks, maps)
     with ``photometric``, ``smoothness``, the scale-0 ``automask`` and ``depth`` (scale 0), and
@@ -288,7 +273,7 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
     photo = _zero(target)
     smooth = _zero(target)
     masks: dict[str, Tensor] = {}
-    maps: dict[str, object] = {}
+    maps: dict[str, Any] = {}
     if return_maps:
         maps.update(pcg_warped={}, pcg_flow_rigid={}, pcg_error={})
     depth0 = None
@@ -312,6 +297,7 @@ def _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps=False):
         oob = None
         if cfg.mask_out_of_bounds:
             # out-of-view pixels cannot win the minimum
+            assert inb is not None  # geo.warp gives it with with_in_bounds
             seen = inb & rvalid
             err = torch.where(seen, err, torch.full_like(err, 1e3))
             oob = seen.unflatten(0, (S, B)).any(0)
@@ -334,7 +320,9 @@ def _rows(t: Tensor, stacked: list[int], B: int) -> dict[int, Tensor]:
     return dict(zip(stacked, t.split(B), strict=True))
 
 
-def _cpg_terms(depth0, T, flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps, return_maps=False):
+def _cpg_terms(depth0: Tensor, T: Tensor, flow: Tensor, K: Tensor, cfg: LossConfig, rays: Tensor, use_c: bool,
+               use_d: bool, use_b: bool, terms: dict[str, Tensor], masks: dict[str, Tensor], maps: dict[str, Any],
+               return_maps: bool) -> None:
     """CPG stream + BSCA on the pair (t, t+1): CGDC (eq. 7), DPC (eq. 15), BSCA (eq. 16), each
     with the gradient routing of ``cfg``. Fills ``terms``, ``masks`` and ``maps`` in place (with
     ``return_maps`` also each active loss's ``error_<name>``)."""
