@@ -1,10 +1,11 @@
-"""dcpi.data.loaders: what every DataModule's loaders share (validation switched off, GT sizes in a test batch)."""
+"""dcpi.data.loaders: what every DataModule's loaders share (validation switched off, GT sizes in a test batch,
+the training seed kept in checkpoints)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from dcpi.data import DatasetError, FolderDataModule
+from dcpi.data import DatasetError, FolderDataModule, SyntheticDataModule
 from tests.datatrees import FH, FW, make_folder
 
 
@@ -39,3 +40,14 @@ def test_gt_maps_of_different_sizes_in_one_batch_name_the_samples(tmp_path):
     dm1 = FolderDataModule(str(root), height=16, width=48, num_workers=0, test_intrinsics=[0.5, 1.6, 0.5, 0.5])
     dm1.setup("test")
     assert [b["depth_gt"].shape[-2:] for b in dm1.test_dataloader()] == [(FH, FW), (2 * FH, 2 * FW)]
+
+
+def test_datamodule_keeps_the_checkpoint_seed_across_loader_rebuilds(tiny_synthetic):
+    dm = SyntheticDataModule(str(tiny_synthetic), batch_size=2, num_workers=0, seed=3)
+    dm.setup("fit")
+    dm.train_dataloader()
+    assert dm.state_dict() == {"train_seed": 3}
+    other = SyntheticDataModule(str(tiny_synthetic), batch_size=2, num_workers=0, seed=8)
+    other.load_state_dict(dm.state_dict())  # what Lightning does on resume
+    other.setup("fit")
+    assert other.train_dataloader().sampler.seed == 3 and other.train_dataloader().sampler.seed == 3

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dcpi.data import SyntheticDataModule
+from dcpi.data.sampling import EpochSampler
 
 
 @pytest.fixture(scope="module")
@@ -131,8 +132,6 @@ def test_train_loader_seed_sources_and_order_mixing(resumable_root, monkeypatch)
     assert _keys(resumable_root, 3, 1) != _keys(resumable_root, 4, 0)
     # two replicas split one epoch: disjoint halves that together cover it (padded by repetition)
     ds = _train_loader(resumable_root).dataset.ds
-    from dcpi.data.sampling import EpochSampler
-
     r0, r1 = EpochSampler(ds, 3, num_replicas=2, rank=0), EpochSampler(ds, 3, num_replicas=2, rank=1)
     k0, k1 = [i for _, i in r0], [i for _, i in r1]
     assert len(k0) == len(k1) == (len(ds) + 1) // 2
@@ -145,17 +144,6 @@ def _keys(root, seed, epoch):
     s = _train_loader(root, seed=seed).sampler
     s.set_epoch(epoch)
     return [i for _, i in s]
-
-
-def test_datamodule_keeps_the_checkpoint_seed_across_loader_rebuilds(resumable_root):
-    dm = SyntheticDataModule(str(resumable_root), batch_size=2, num_workers=0, seed=3)
-    dm.setup("fit")
-    dm.train_dataloader()
-    assert dm.state_dict() == {"train_seed": 3}
-    other = SyntheticDataModule(str(resumable_root), batch_size=2, num_workers=0, seed=8)
-    other.load_state_dict(dm.state_dict())  # what Lightning does on resume
-    other.setup("fit")
-    assert other.train_dataloader().sampler.seed == 3 and other.train_dataloader().sampler.seed == 3
 
 
 def test_train_loader_rebuilt_by_lightning_with_its_own_sampler(resumable_root):
