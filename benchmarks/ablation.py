@@ -40,6 +40,8 @@ from dcpi.experiments.records import Budget, write_json
 from dcpi.experiments.runs import build
 
 PCG = "pcg"  # the family with no config of its own: the PCG stream of the data set's config
+#: the staged report's format: an earlier report at --out in another one is replaced, not merged
+REPORT_FORMAT = "dcpi.experiments.staged/1"
 
 
 def parser() -> argparse.ArgumentParser:
@@ -106,6 +108,9 @@ def main_staged(args: argparse.Namespace, argv: list[str]) -> int:
     proto, budget, t0 = staged.StagedProtocol.from_namespace(args), Budget(args.budget_minutes), time.perf_counter()
     out = Path(args.out)
     report = json.loads(out.read_text()) if out.is_file() else {}
+    if report and report.get("format") != REPORT_FORMAT:
+        print(f"{out}: a report of another format (an earlier driver's; git keeps it) is replaced", flush=True)
+        report = {}
     families = report.get("families", {})  # the families of earlier runs that this one does not touch stay
     complete = True
     for family in args.families:
@@ -121,7 +126,8 @@ def main_staged(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"budget of {args.budget_minutes} min reached: stopped before {fam['stopped_before']}. Finished "
                   f"units are in {args.results_dir}; rerun the same command to continue.", flush=True)
             break
-    report = {"families": families, "complete": complete, "wall_s_this_run": time.perf_counter() - t0}
+    report = {"format": REPORT_FORMAT, "families": families, "complete": complete,
+              "wall_s_this_run": time.perf_counter() - t0}
     write_json(out, report)
     out.with_suffix(".md").write_text("\n".join(f"## {name}\n\n{fam['table']}" for name, fam in families.items()))
     return 0

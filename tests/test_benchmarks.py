@@ -79,6 +79,25 @@ def test_ablation_scratch_protocol_end_to_end(tiny_set, tmp_path):
     assert bad.returncode != 0 and "--rows: no nope in configs/ablation" in bad.stderr
 
 
+@pytest.mark.slow
+def test_ablation_staged_driver_writes_its_report(tiny_set, tmp_path):
+    """The staged driver: one family's rows through the library, the report (JSON without the
+    per-image scores, which stay in the row files, and its markdown table); an earlier driver's
+    report at --out is replaced, not merged."""
+    out = tmp_path / "staged.json"
+    out.write_text(json.dumps({"families": {"pcg+normal": {"table": "old"}}, "args": {}}))
+    res = _run("ablation", "--rows", "baseline", "--seeds", "0", "--a-steps", "1", "--a-every", "1", "--b-steps", "1",
+               "--no-grids", "--cache-dir", str(tmp_path / "cache"), "--out", str(out), "--set", *_tiny(tiny_set))
+    assert "a report of another format" in res.stdout
+    rep = json.loads(out.read_text())
+    assert rep["format"] == "dcpi.experiments.staged/1" and rep["complete"] and list(rep["families"]) == ["pcg"]
+    rec = rep["families"]["pcg"]["rows"]["baseline"]["0"]
+    assert "per_image" not in rec and rec["regions"]["static"]["abs_rel"] > 0
+    assert "per_image" in json.loads((tmp_path / "staged_rows" / "pcg" / "baseline-seed0.json").read_text())
+    assert "| baseline | 0 | static |" in out.with_suffix(".md").read_text()
+    assert rep["families"]["pcg"]["command"][:2] == ["python", "benchmarks/ablation.py"]
+
+
 def test_benchmark_defaults_are_the_dataclass_and_config_values():
     """No benchmark restates a default that a config or a dataclass holds: the staged protocol's
     options print the StagedProtocol fields' defaults, baseline.py's curve options Stage A's, and

@@ -8,7 +8,10 @@
 * :mod:`dcpi.experiments.diagnostics`: test-scene scores, the CPG-input diagnosis, schedules.
 * :mod:`dcpi.experiments.curves`: learning curves with resumable checkpoints (Stage A).
 * :mod:`dcpi.experiments.claims`: the paper's Table V claims judged by paired intervals.
-* :mod:`dcpi.experiments.staged`: the staged protocol (Stage A, then Stage B per row).
+* :mod:`dcpi.experiments.staged`: the staged protocol (Stage A, then Stage B per row) and the
+  from-scratch one.
+* :mod:`dcpi.experiments.bands`: a DepthNet's static-region error by GT depth band.
+* :mod:`dcpi.experiments.steps`: one CPU training step and its networks-only floor (speed).
 
-``benchmarks/ablation.py`` and ``benchmarks/baseline.py`` are thin drivers of these modules.
+The scripts in ``benchmarks/`` are thin drivers of these modules.
 """
