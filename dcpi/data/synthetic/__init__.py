@@ -156,6 +156,7 @@ __all__ = [
     "CAMERA_HEIGHT",
     "FPS",
     "DYNAMIC_THRESHOLD_PX",
+    "INCOMPLETE_MARKER",
     "Scene",
     "make_scene",
     "render_frame",
