@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from dcpi.data import SyntheticDataModule
-from dcpi.data.sampling import EpochSampler
+from dcpi.data.sampling import EpochSampler, ResumableLoader
 
 
 @pytest.fixture(scope="module")
@@ -147,16 +147,36 @@ def _keys(root, seed, epoch):
 
 
 def test_train_loader_rebuilt_by_lightning_with_its_own_sampler(resumable_root):
-    """overfit_batches: Lightning rebuilds the loader with a SequentialSampler."""
-    from lightning.pytorch.utilities.data import _update_dataloader
+    """overfit_batches: Lightning rebuilds the loader with a SequentialSampler; the rebuilt loader
+    hands out the samples in order and keeps no position (restoring a state is a no-op)."""
+    import lightning as L
     from torch.utils.data import SequentialSampler
 
     dl = _train_loader(resumable_root)
-    seq = _update_dataloader(dl, sampler=SequentialSampler(dl.dataset))
-    idx = torch.cat([b["index"] for b in seq]).tolist()
-    assert idx == list(range(len(dl) * 2))
+
+    class Record(L.LightningModule):
+        def __init__(self) -> None:
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(()))
+            self.seen: list[int] = []
+
+        def training_step(self, batch, batch_idx):
+            self.seen += batch["index"].tolist()
+            return (self.w - 1) ** 2
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.1)
+
+    m = Record()
+    trainer = L.Trainer(overfit_batches=len(dl), max_epochs=1, limit_val_batches=0, logger=False, accelerator="cpu",
+                        devices=1, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.fit(m, train_dataloaders=dl)
+    seq = trainer.train_dataloader
+    assert isinstance(seq, ResumableLoader) and isinstance(seq.sampler, SequentialSampler)
+    assert m.seen == list(range(len(dl) * 2))
     assert seq.state_dict()["batches"] == 0
     seq.load_state_dict(dl.state_dict())  # no position to restore: a no-op
+    assert seq.state_dict() == {"seed": 3, "epoch": None, "batches": 0}
 
 
 def test_keyed_augment_leaves_the_cuda_generators_alone(resumable_root, monkeypatch):
