@@ -1,9 +1,9 @@
 """Hand-written autograd kernels of :mod:`dcpi.geometry` (projection, ``grid_sample``'s grid)
-and the clamp rule they share with the photometric kernel (:mod:`dcpi.losses.photometric`).
+and the clamp rule they share with the fused C++ kernels (:mod:`dcpi.losses._fused_cpu`).
 
 Each computes the same floating-point operations per element, in the same order, as autograd's
 backward of the plain formulation (issue #17: the same maths with less work), so losses and
-gradients are unchanged bit for bit (``tests/test_loss_equality.py``, ``tests/test_speed_opts.py``).
+gradients are unchanged bit for bit (``tests/test_speed_opts.py`` compares them with autograd's).
 They live apart from ``geometry.py`` so that it stays the readable statement of the convention.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ class _Project(torch.autograd.Function):
     ``x01 / z`` and negates a full tensor; this one computes the same floating-point operations
     per element (``g / z``; ``-g ((x01 / z) / z)`` summed over the two channels, the negation moved
     after the sum, where it is exact; ``where(valid, ., 0)``; ``K^T`` times it by the same ``bmm``
-    call as autograd's), so the gradient is the same bit for bit (``tests/test_loss_equality.py``)."""
+    call as autograd's), so the gradient is the same bit for bit (``tests/test_speed_opts.py``)."""
 
     @staticmethod
     def forward(ctx: FunctionCtx, points: Tensor, K: Tensor, min_depth: float) -> tuple[Tensor, Tensor]:

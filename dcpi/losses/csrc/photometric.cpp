@@ -3,12 +3,10 @@
 // + (1 - alpha) * mean_c |x - y|, with Monodepth2's SSIM (3x3 mean over a reflection-padded
 // image, C1 = 0.01^2, C2 = 0.03^2), and its gradient with respect to x (issue #17).
 //
-// Hand-written because eq. (2) must stay Monodepth2's exact SSIM and the loss values and
-// gradients are pinned to the reference (tests/test_loss_equality.py): every element goes
-// through the same float32 operations, in the same order, as the torch formulation of
-// dcpi/losses/photometric.py (_photometric_forward and _PhotometricError.backward), so the
-// results are the same bits (tests/test_speed_opts.py compares them). What changes is the memory
-// traffic: the torch formulation makes some thirty passes over (B,3,H,W) tensors in the forward
+// An accelerator of the one torch formulation of eq. (2), dcpi.losses.photometric.photometric_error
+// (the reference, differentiated by autograd): the same maths, Monodepth2's exact SSIM, tested against
+// it at stated tolerances on values and gradients (tests/test_fused_kernel.py). What changes is the
+// memory traffic: the torch formulation makes some thirty passes over (B,3,H,W) tensors in the forward
 // and sixty in the backward; here the forward is one pass and the backward three (the forward's
 // quantities are recomputed rather than stored). Build with -ffp-contract=off (no fused
 // multiply-add, which would round differently); loops are written so that the compiler
@@ -23,7 +21,7 @@
 
 namespace {
 
-// The nine-term 3x3 sum of dcpi.losses.photometric._sum9 at column j of three rows:
+// The nine-term 3x3 sum of dcpi.losses.photometric.box3 at column j of three rows:
 // ((((((((r0[j] + r0[j+1]) + r0[j+2]) + r1[j]) + r1[j+1]) + r1[j+2]) + r2[j]) + r2[j+1]) + r2[j+2]).
 #define SUM9(r0, r1, r2, j)                                                                     \
   ((((((((r0[j] + r0[j + 1]) + r0[j + 2]) + r1[j]) + r1[j + 1]) + r1[j + 2]) + r2[j]) + r2[j + 1]) + \
@@ -315,7 +313,7 @@ torch::Tensor photometric_backward(torch::Tensor g, torch::Tensor x, torch::Tens
 // product, also in one pass, the forward recomputed. Every element goes through the same float32
 // operations in the same order as there: the 3x3 products as torch.bmm computes them for a 3x3
 // left factor, (a0 b0 + a1 b1) + a2 b2 of separately rounded products, and a sum over three
-// channels left to right (tests/test_fused_kernel.py compares the bits). Only the reductions over
+// channels left to right (tests/test_fused_kernel.py compares them at a stated tolerance). Only the reductions over
 // pixels (the pose's gradient: bmm and sum) stay in torch, on the gX and P this writes.
 namespace {
 
