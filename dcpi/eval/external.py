@@ -90,7 +90,7 @@ def load_gt_source(gt_source: Any, protocol: str | EvalProtocol) -> list[dict[st
     * a ``.npz`` path in the layout ``export-gt`` writes, or with key ``'data'`` (Monodepth2's
       ``gt_depths.npz``: an object array of (H,W) maps, or an (N,H,W) array; entries may be (M,3)
       point lists for nuScenes/Waymo) -- read by :func:`dcpi.gt_file.read_gt_file`, which never
-      runs a pickle (a legacy object array is rebuilt only if it holds nothing but numpy arrays),
+      runs a pickle (an object array is rebuilt only if it holds nothing but numpy arrays),
     * a ``.npy`` path holding the same array,
     * an iterable of dicts (``depth_gt`` + optional ``eval_mask``, ``dynamic_mask``) or arrays.
     """
