@@ -45,7 +45,7 @@ def test_a_row_and_overrides_reach_the_model(tiny_synthetic):
     assert keyed["data"]["init_args"]["data_root"] == str(tiny_synthetic)
     assert cfg["data"]["init_args"]["num_workers"] == 0  # key_config copies
     base = runs.build([SYNTHETIC, ROW("baseline")], tiny(tiny_synthetic))
-    # the tiny set's 3 training samples (5 frames, the first and last lack a neighbour) in batches of 2
+    # one epoch is the training loader's length (the tiny set's: one batch of 2), under limit_train_batches (50)
     assert runs.is_pcg_only(base.config) and runs.train_batches(base) == len(base.datamodule.train_dataloader()) == 1
 
 
