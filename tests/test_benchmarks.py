@@ -266,14 +266,14 @@ def test_baseline_curve_script_resumes_and_stops_on_budget(tiny_set, tmp_path):
     assert other.returncode != 0 and "records another configuration" in other.stderr
 
 
-def test_compare_rows_is_the_paired_difference(tmp_path, capsys):
+def test_compare_rows_is_the_paired_difference(tmp_path):
     """benchmarks/compare_rows.py: A - B per region and metric, paired over the same images; an
     empty region gives no interval; records of different test sets are refused."""
     import numpy as np
 
     from dcpi.eval.stats import paired_bootstrap
+    from dcpi.experiments import compare as cmp
 
-    cmp = _load("compare_rows")
     rng = np.random.default_rng(0)
     metrics = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1"]
     per = {r: {m: rng.uniform(0.1, 0.3, 40).tolist() for m in metrics} for r in ("all", "static", "dynamic")}
@@ -289,29 +289,28 @@ def test_compare_rows_is_the_paired_difference(tmp_path, capsys):
     assert res["all"]["rmse"].mean == pytest.approx(0.01 + 0.001 * 19.5) and res["all"]["rmse"].lo > 0
     assert res["dynamic"]["abs_rel"] is None
     assert list(res) == ["all", "static", "dynamic"] and list(res["all"]) == metrics  # the records' own
-    with pytest.raises(SystemExit, match="no 'a2'"):
+    with pytest.raises(ValueError, match="no 'a2'"):
         cmp.compare(cmp.load_row(a), cmp.load_row(b), ["a2"])
-    assert cmp.main([str(a), str(b), "--metrics", "abs_rel"]) == 0
-    out = capsys.readouterr().out
+    out = _run("compare_rows", str(a), str(b), "--metrics", "abs_rel").stdout
     assert f"| static | {want.mean:+.4f} [{want.lo:+.4f}, {want.hi:+.4f}] |" in out and "| dynamic | - |" in out
     short = {r: {m: v[:39] for m, v in by.items()} for r, by in per.items()}
     b.write_text(json.dumps({"per_image": short}))
-    with pytest.raises(SystemExit, match="different test sets: 40 vs 39"):
+    with pytest.raises(ValueError, match="different test sets: 40 vs 39"):
         cmp.compare(cmp.load_row(a), cmp.load_row(b), names=(str(a), str(b)))
     b.write_text(json.dumps({"regions": {}}))
-    with pytest.raises(SystemExit, match="b.json: no per_image"):
+    with pytest.raises(ValueError, match="b.json: no per_image"):
         cmp.load_row(b)
 
 
-def test_compare_rows_averages_seeds_per_image(tmp_path, capsys):
+def test_compare_rows_averages_seeds_per_image(tmp_path):
     """Several records per side (one per seed, comma-separated) are averaged per test image
     before the paired difference, as the staged table's seeded rows are; unequal counts per side
     and records of another test set are refused."""
     import numpy as np
 
     from dcpi.eval.stats import paired_bootstrap
+    from dcpi.experiments import compare as cmp
 
-    cmp = _load("compare_rows")
     rng = np.random.default_rng(1)
     recs = {}
     for name in ("a0", "a1", "b0", "b1"):
@@ -325,11 +324,11 @@ def test_compare_rows_averages_seeds_per_image(tmp_path, capsys):
     assert res["static"]["abs_rel"].lo == pytest.approx(want.lo, abs=1e-12)
     single = cmp.compare(cmp.load_rows(str(tmp_path / "a0.json")), cmp.load_rows(str(tmp_path / "b0.json")))
     assert single["static"]["abs_rel"].mean != pytest.approx(want.mean, abs=1e-6)  # the average is not one seed
-    assert cmp.main([a_spec, b_spec]) == 0 and "| static |" in capsys.readouterr().out
-    with pytest.raises(SystemExit, match="A lists 2 records and B 1"):
-        cmp.main([a_spec, str(tmp_path / "b0.json")])
+    assert "| static |" in _run("compare_rows", a_spec, b_spec).stdout
+    bad = _run("compare_rows", a_spec, str(tmp_path / "b0.json"), check=False)
+    assert bad.returncode != 0 and "error: A lists 2 records and B 1" in bad.stderr
     (tmp_path / "b1.json").write_text(json.dumps({"per_image": {r: {"abs_rel": [0.2] * 29} for r in ("all", "static")}}))
-    with pytest.raises(SystemExit, match="b1.json: per_image.all.abs_rel"):
+    with pytest.raises(ValueError, match="b1.json: per_image.all.abs_rel"):
         cmp.load_rows(b_spec)
 
 
