@@ -1,27 +1,13 @@
 """dcpi-depth command line: ``dcpi`` (console script) or ``python cli.py`` (in the repository).
 
-Lightning's subcommands (model and data in subclass mode, any ``class_path``)::
-
-    dcpi fit      --config configs/synthetic.yaml
-    dcpi validate --config configs/synthetic.yaml --ckpt_path best
-    dcpi test     --config configs/synthetic.yaml --ckpt_path best|last|FILE
-
-The commands of :mod:`dcpi.commands`, each with its own options (``dcpi NAME --help``)::
-
-    dcpi predict   --config configs/synthetic.yaml --ckpt_path best [--stack depth.npy]
-    dcpi predict   --config CFG --ckpt_path CKPT --input DIR|IMG|VIDEO [--output OUT]
-    dcpi check     --config CFG
-    dcpi export    --config CFG --ckpt_path CKPT --output depth.onnx [--dynamic_batch]
-    dcpi export    --config CFG --ckpt_path CKPT --format pt --output weights/
-    dcpi score     --pred depth.npy --gt gt.npz --protocol synthetic --kind depth
-    dcpi export-gt --config configs/synthetic.yaml --out gt.npz
-    dcpi export-gt --data-root KITTI --split-file test_files.txt --out gt_depths.npz
-
+``fit``, ``validate`` and ``test`` are LightningCLI's subcommands (model and data in subclass mode,
+any ``class_path``); ``predict``, ``export``, ``export-gt``, ``score`` and ``check`` are the
+commands of :mod:`dcpi.commands`, parsed by :class:`DCPICLI` with their own options (``dcpi
+--help`` lists the commands, ``dcpi NAME --help`` the options of one; README and docs/usage.md).
 ``--ckpt_path best`` / ``last`` outside ``fit`` pick the checkpoint of the newest run of the
-config's logger (``<save_dir>/<name>/version_*/checkpoints/``). ``test``/``validate``/
-``predict`` with a checkpoint inside a run folder write into that run (``test/``,
-``validate/``, ``predict/`` subfolders). Errors of the project's own types end in one line
-(``--traceback`` or ``DCPI_DEBUG=1`` for the full trace).
+config's logger; ``test``/``validate``/``predict`` with a checkpoint inside a run folder write into
+that run. Errors of the project's own types end in one ``error:`` line (``--traceback`` or
+``DCPI_DEBUG=1``, :mod:`dcpi.settings`, for the full trace).
 """
 from __future__ import annotations
 
@@ -360,13 +346,6 @@ class DCPICLI(LightningCLI):
             raise CLIError("; ".join(problems)) from e
         if problems:
             raise CLIError("; ".join(problems))
-        if isinstance(self.model, DCPIDepth):
-            # the networks' configs (class_path/init_args) are the model's hyper-parameters of a
-            # CLI run: test/predict rebuild the networks from a checkpoint (DCPIDepth leaves them out)
-            model = self.config_dump.get("model") or {}
-            args = model.get("init_args") or {} if "class_path" in model else model
-            for key in ("depth_net", "pose_net", "flow_net"):
-                self.model.hparams[key] = args.get(key)
         strategy = self.trainer.strategy
         strategy.checkpoint_io = GuardedCheckpointIO(strategy.checkpoint_io)
         if self.checkpoint is not None and self.model is not None:

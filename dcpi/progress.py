@@ -1,6 +1,6 @@
 """Progress that reaches a log file: one plain line every N training steps.
 
-``LineProgress`` is used by ``cli.py`` when stdout is not a terminal (output redirected,
+``LineProgress`` is used by :mod:`dcpi.cli` when stdout is not a terminal (output redirected,
 ``nohup``, CI, a cluster job); on a terminal the rich progress bar is kept. A line reads::
 
     epoch 2/6  step 40/60  global 160/360  loss 0.0821  1.93 it/s  ETA 0:01:42
