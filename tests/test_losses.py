@@ -422,3 +422,21 @@ def test_ssim_matches_monodepth2_definition_with_opencv_as_the_oracle():
     torch.testing.assert_close(got, oracle(cv2.BORDER_REFLECT_101), atol=2e-6, rtol=0)
     # the border convention matters on the outer ring (BORDER_REFLECT repeats the edge pixel)
     assert (got - oracle(cv2.BORDER_REFLECT)).abs()[..., 0, :].max() > 1e-3
+
+
+def test_box3_is_avg_pool2d():
+    """eq. (2)'s 3x3 mean as shifted slices: avg_pool2d(xp, 3, 1)'s values (the same sum order, so
+    equal) and gradient, also on a strided view."""
+    import torch.nn.functional as F
+
+    from dcpi.losses.photometric import box3
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 3, 3, 11, 17, generator=g)[:, 1].requires_grad_(True)
+    gout = torch.rand(2, 3, 9, 15, generator=g)
+    ours = box3(x)
+    (gx,) = torch.autograd.grad(ours, x, gout)
+    ref = F.avg_pool2d(x, 3, 1)
+    (gref,) = torch.autograd.grad(ref, x, gout)
+    assert torch.equal(ours, ref)
+    torch.testing.assert_close(gx, gref, rtol=1e-6, atol=1e-7)

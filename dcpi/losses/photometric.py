@@ -33,12 +33,12 @@ def box3(xp: Tensor) -> Tensor:
     nine-term sum in the same raster order, then / 9, so the same values), written as shifted slices,
     many times faster on the CPU, where ``avg_pool2d`` with few channels is slow."""
     H, W = xp.shape[-2] - 2, xp.shape[-1] - 2
-    out = xp[..., :H, :W]
+    out = xp[..., :H, :W] + xp[..., :H, 1:W + 1]  # one new tensor, the other terms added in place
     for i in range(3):
         for j in range(3):
-            if i or j:
-                out = out + xp[..., i:i + H, j:j + W]
-    return out / 9.0
+            if 3 * i + j >= 2:
+                out.add_(xp[..., i:i + H, j:j + W])
+    return out.div_(9.0)
 
 
 def _pad(x: Tensor) -> Tensor:
