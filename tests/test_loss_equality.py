@@ -12,7 +12,8 @@ the networks' outputs themselves differ (not the loss code's doing).
 How the golden file was made: ``python tests/test_loss_equality.py --write --store`` at commit
 4b5b455 (the code before issue 37 item 6, which kept the values of c93a79c bit for bit: the
 hand-written photometric backward, the sources stacked in reverse, the fused C++ kernel on), on an
-AMD EPYC (AVX2), torch 2.14.1, 2 threads; the file's ``made`` field records this.
+AMD EPYC (AVX2), torch 2.14.1, 2 threads; the file's ``made`` field records this. Its cases equal,
+entry for entry, the c93a79c reference that 4b5b455 stored for this CPU (``tests/data/loss_reference.json``).
 
 Tolerances (not bits): float32 rounding differs between CPUs (an AVX2 EPYC and the earlier
 machine differed by ~4e-6 relative on the loss), between the fused kernel and the torch reference
