@@ -63,3 +63,25 @@ def test_one_colour_map_serves_the_package():
     root = Path(__file__).resolve().parents[1] / "dcpi"
     callers = sorted(str(p.relative_to(root)) for p in root.rglob("*.py") if "applyColorMap" in p.read_text())
     assert callers == ["eval/report.py"], callers
+
+
+def test_pre_commit_runs_the_linters_that_ci_runs():
+    """.pre-commit-config.yaml's hooks are, in order, the commands of .ci/run's LINT_CMD."""
+    import yaml
+
+    ci = (ROOT / ".ci" / "run").read_text()
+    m = re.search(r"^LINT_CMD='(.*)'$", ci, re.M)
+    assert m, ".ci/run must define LINT_CMD"
+    lint = [c.strip() for c in m.group(1).split("&&")]
+    assert lint[0] == "ruff check ." and lint[1].startswith("mypy "), lint
+    cfg = yaml.safe_load((ROOT / ".pre-commit-config.yaml").read_text())
+    hooks = [h for r in cfg["repos"] for h in r["hooks"]]
+    assert [h["entry"] for h in hooks] == lint
+    assert all(h["language"] == "system" and h["pass_filenames"] is False for h in hooks), hooks
+
+
+def test_ruff_selects_bugbear_pyupgrade_and_import_order():
+    import tomllib
+
+    lint = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["ruff"]["lint"]
+    assert {"B", "UP", "I"} <= set(lint["select"]), lint["select"]
