@@ -133,7 +133,7 @@ class Diagnostics(L.Callback):
     def _samples(self, trainer, pl_module) -> dict[str, Any] | None:
         if self._batch is not None:
             return self._batch
-        dm = getattr(trainer, "datamodule", None)
+        dm = trainer.datamodule
         ds = getattr(dm, "val_set", None) or getattr(dm, "train_set", None)
         if ds is None or len(ds) == 0:
             return None

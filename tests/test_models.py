@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from dcpi import models as M
+from dcpi.geometry import disp_to_depth
 from dcpi.models.litemono import LiteMonoEncoder, lite_mono_dilations
 
 torch.set_num_threads(2)
@@ -84,7 +85,7 @@ def test_depth_output_shapes_and_ranges(depth_nets, name):
 
 def test_disp_to_depth_monodepth2_scaling():
     disp = torch.tensor([0.0, 0.5, 1.0])
-    scaled, depth = M.disp_to_depth(disp, 0.1, 100.0)
+    scaled, depth = disp_to_depth(disp, 0.1, 100.0)
     assert torch.allclose(scaled, torch.tensor([0.01, 0.01 + 0.5 * 9.99, 10.0]))
     assert torch.allclose(depth, 1.0 / scaled)
     assert depth[0].item() == pytest.approx(100.0) and depth[2].item() == pytest.approx(0.1)

@@ -468,7 +468,8 @@ def test_cli_builds_predicts_and_exports_a_released_model_without_a_lightning_ch
     cli = _cli()
     args = _cli_args(tiny_root, folder, tmp_path)
     # the model the CLI builds carries the released weights
-    built = cli.make_cli(args, run=False)
+    built = cli.DCPICLI(args=args, run=False)
+    built.close()
     depth = built.model.depth_net
     assert depth.load_report.form == "release" and depth.load_report.clean
     assert torch.equal(depth.decoder.dispconv[3].conv.weight, net.decoder.dispconv[3].conv.weight)
