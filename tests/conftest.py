@@ -83,15 +83,6 @@ def _two_torch_threads():
     torch.set_num_threads(2)
 
 
-@pytest.fixture(scope="session")
-def loss_references(tmp_path_factory):
-    """The loss-equality references (computed live from commit c93a79c where git has it): see
-    ``tests/test_loss_equality.py``."""
-    from tests.test_loss_equality import load_references
-
-    return load_references(tmp_path_factory.mktemp("loss_reference"))
-
-
 @pytest.fixture(scope="module")
 def kitti_root(tmp_path_factory) -> Path:
     """A tiny KITTI raw tree (``tests.datatrees.make_kitti``), one per test module (read-only)."""

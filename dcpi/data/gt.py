@@ -1,6 +1,6 @@
 """Ground-truth helpers shared by the datasets and the evaluation: rasterising point-list GT
 (nuScenes, Waymo) into depth maps, and the protocol-free checks of a GT map. (They live in the
-data layer because the datasets use them; ``dcpi.eval.gt`` re-exports them.)"""
+data layer because the datasets use them; the evaluation imports them from here.)"""
 
 from __future__ import annotations
 

@@ -474,7 +474,7 @@ def warn_nonfinite(depth: np.ndarray, path: PathLike, what: str = "GT file") -> 
 
 def check_test_gt(depth: np.ndarray, path: PathLike) -> np.ndarray:
     """``depth`` if it can be test GT; otherwise a :class:`DatasetError` naming ``path``: no
-    valid depth at all, or values not in metres (see :func:`dcpi.eval.gt.gt_problem`)."""
+    valid depth at all, or values not in metres (see :func:`dcpi.data.gt.gt_problem`)."""
     from .gt import gt_problem
 
     why = gt_problem(depth)
@@ -486,7 +486,7 @@ def check_test_gt(depth: np.ndarray, path: PathLike) -> np.ndarray:
 def rasterize_points(points: np.ndarray, height: int, width: int) -> np.ndarray:
     """(N,3) ``(x, y, depth)`` -> (H,W) float32 depth map, 0 = invalid, nearest depth wins.
 
-    Uses :func:`dcpi.eval.gt.points_to_depth_map` (one convention for the whole project:
+    Uses :func:`dcpi.data.gt.points_to_depth_map` (one convention for the whole project:
     coordinates rounded to the nearest pixel centre, out-of-image and non-positive depths dropped).
     """
     from .gt import points_to_depth_map
