@@ -159,8 +159,6 @@ def main_scratch(args: argparse.Namespace, argv: list[str]) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(md)
-    if diag is not None:
-        diag.pop("per_image")
     rows = {row: {str(s): {k: v for k, v in rec.items() if k != "per_image"} for s, rec in by_seed.items()}
             for row, by_seed in res["rows"].items()}
     write_json(out.with_suffix(".json"), {"rows": rows, "claims": res["claims"], "diagnostics": diag,

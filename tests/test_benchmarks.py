@@ -69,9 +69,15 @@ def test_ablation_scratch_protocol_end_to_end(tiny_set, tmp_path):
                                                                       (True, True)]
     assert full["schedule"][0]["cgdc"] == 0 and full["schedule"][1]["cgdc"] > 0 and full["schedule"][3]["dpc"] > 0
     assert all(e["cgdc"] == e["dpc"] == e["bsca"] == 0 for e in base["schedule"])
-    d = res["diagnostics"]  # depth from the GT flow and the GT pose is the GT depth (the control)
-    assert d["dg_gt_flow_gt_pose_abs_rel_metric_median"] < 1e-3 and d["dg_gt_flow_gt_pose_within10pct"] > 0.8
-    assert d["dg_dis_gt_pose_abs_rel_metric_median"] > d["dg_gt_flow_gt_pose_abs_rel_metric_median"]
+    # depth from the GT flow and the GT pose is the GT depth (the control) where the camera moves at
+    # least 1 cm (this tiny validation scene moves 2-16 mm per frame; near no motion triangulation is ill-posed)
+    per = res["diagnostics"]["per_image"]
+    moving = [i for i, t in enumerate(per["gt_pose_t_norm"]) if t > 0.01]
+    assert moving, per["gt_pose_t_norm"]
+    for tag in ("dg_gt_flow_gt_pose", "dg_gt_flow_gt_pose_paper"):
+        assert max(per[f"{tag}_abs_rel_metric_median"][i] for i in moving) < 1e-3
+        assert min(per[f"{tag}_within10pct"][i] for i in moving) > 0.8
+    assert min(per["dg_dis_gt_pose_abs_rel_metric_median"][i] for i in moving) > 1e-3
     before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "abl_rows").iterdir()}
     _run("ablation", *argv)
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "abl_rows").iterdir()} == before  # nothing retrained

@@ -75,8 +75,9 @@ def read_curve(out: Path, upto: int | None = None) -> list[dict]:
 
 def train_curve(plan: Plan, out: Path, every: int, budget: Budget | None = None) -> dict:
     """Train (or resume) the planned unit (:func:`dcpi.experiments.runs.plan_steps`) with a curve
-    point every ``every`` steps in ``out``. ``out/config.json`` records the unit's resolved config:
-    a folder of another config is refused (naming it). Returns ``{"rows": curve points, "stopped":
+    point every ``every`` steps in ``out``. ``out/config.json`` records the unit's resolved config
+    but for its length (``trainer.max_steps`` / ``max_epochs``: a rerun with more steps continues
+    the run); a folder of another config is refused (naming it). Returns ``{"rows": curve points, "stopped":
     whether the budget stopped it, "config": the resolved config}``; the weights are ``out/last.ckpt``."""
     out = Path(out)
     unit = plan.build()
@@ -84,10 +85,14 @@ def train_curve(plan: Plan, out: Path, every: int, budget: Budget | None = None)
     cfg = key_config(unit.config)
     if cfg != plan.key_config:
         raise RuntimeError("train_curve: the unit built differs from its plan's key config")
+    # the folder's run: its config but for how far it goes (a rerun with more steps continues it)
+    run_cfg = json.loads(json.dumps(cfg))
+    for k in ("max_steps", "max_epochs"):
+        run_cfg["trainer"].pop(k, None)
     cfg_path = out / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != cfg:
+    if cfg_path.exists() and json.loads(cfg_path.read_text()) != run_cfg:
         raise ValueError(f"{cfg_path} records another configuration; use another output folder (or remove it)")
-    write_json(cfg_path, cfg)
+    write_json(cfg_path, run_cfg)
     ckpt = out / "last.ckpt"
     resume = str(ckpt) if ckpt.exists() else None
     # mmap: only the step is read here (the Trainer loads the checkpoint itself)
