@@ -15,7 +15,8 @@ from dcpi.clitools import CLIError, check_config_files, original_error
 from dcpi.data.paths import data_path_problems
 from dcpi.data.synthetic.write import LineCounter, progress_counter
 from dcpi.losses.objective import LossConfig
-from dcpi.optim import CPGSchedule, OptimConfig
+from dcpi.losses.schedule import CPGSchedule
+from dcpi.optim import OptimConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "synthetic.yaml")
