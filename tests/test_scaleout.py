@@ -35,8 +35,6 @@ PROBE = r'''
 import json, os, sys, time
 from pathlib import Path
 
-if os.environ.get("DCPI_ROOT"):
-    sys.path.insert(0, os.environ["DCPI_ROOT"])
 import torch
 from lightning.pytorch.callbacks import Callback
 
@@ -127,7 +125,7 @@ def probe(tmp_path_factory):
 
 def _env(probe_py):
     env = dict(os.environ)
-    env.update(DCPI_ROOT=str(ROOT), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
                PYTHONPATH=os.pathsep.join([str(probe_py.parent), str(ROOT), env.get("PYTHONPATH", "")]))
     for k in ("MASTER_ADDR", "MASTER_PORT", "WORLD_SIZE", "RANK", "LOCAL_RANK", "NODE_RANK"):
         env.pop(k, None)  # the DDP launcher picks a free port itself
