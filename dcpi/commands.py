@@ -33,9 +33,10 @@ def _positive(value: int, name: str) -> None:
 
 
 def _input_size(dm: Any) -> tuple[int, int]:
-    """The network input size a DataModule trains at (its resolved ``_size()`` if it has one)."""
-    if hasattr(dm, "_size"):
-        h, w = dm._size()
+    """The network input size a DataModule trains at (its ``input_size()``, the size it resolves from
+    its settings or data, where it has one: the DataModules of dcpi.data do)."""
+    if hasattr(dm, "input_size"):
+        h, w = dm.input_size()
         return int(h), int(w)
     return int(getattr(dm, "height", None) or 192), int(getattr(dm, "width", None) or 640)
 

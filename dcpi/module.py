@@ -155,7 +155,7 @@ class DCPIDepth(L.LightningModule):
             else:
                 _precision.check_cpu_precision(self.cpu_precision)
                 if self.cpu_channels_last:  # before compile: it specialises on the strides
-                    _precision.set_memory_format(self._networks(), True)
+                    _precision.set_memory_format(self.networks(), True)
         if stage == "fit" and self.compile_networks:
             from dcpi.models.compile import compile_networks
 
@@ -163,9 +163,10 @@ class DCPIDepth(L.LightningModule):
 
     def teardown(self, stage: str) -> None:
         if stage == "fit" and self.cpu_channels_last:
-            _precision.set_memory_format(self._networks(), False)
+            _precision.set_memory_format(self.networks(), False)
 
-    def _networks(self) -> list:
+    def networks(self) -> list:
+        """The DepthNet, the PoseNet and the FlowNet (None without the CPG stream)."""
         return [self.depth_net, self.pose_net, self.flow_net]
 
     @property

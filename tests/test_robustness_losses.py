@@ -84,7 +84,7 @@ def _disp_map(gen, cat, h, w):
 
 def make_cases(seed: int, n: int | None = None):
     """One batch of ``n`` (default B) fuzz cases, one category per element (each ~n/11)."""
-    from dcpi.models.common import disp_to_depth
+    from dcpi.geometry import disp_to_depth
 
     n = B if n is None else n
     gen = torch.Generator().manual_seed(seed)
@@ -373,7 +373,7 @@ def test_degenerate_geometry_fuzz_is_finite():
 def test_fuzz_covers_every_config_variant():
     """The fuzz's rounds exercise both triangulations, both derotations, with and without outlier
     masks, out-of-bounds masking and gradient routing, and the categories do what they say."""
-    from dcpi.models.common import disp_to_depth
+    from dcpi.geometry import disp_to_depth
 
     seen = {round_config(r)[1] for r in range(ROUNDS)}
     assert len(seen) == 32
@@ -448,7 +448,7 @@ def test_exact_degenerate_configurations_are_finite():
         for g in torch.autograd.grad(v, [depth, T, flow], torch.ones_like(v), retain_graph=True, allow_unused=True):
             assert g is None or torch.isfinite(g).all(), name
     # the objective on the same exact poses (disparity 0.25 -> depth -t3 for element 1)
-    from dcpi.models.common import disp_to_depth
+    from dcpi.geometry import disp_to_depth
 
     disp = torch.full((2, 1, Hh, Ww), 0.25, requires_grad=True)
     T2 = T.detach().clone()

@@ -209,7 +209,7 @@ class FolderDataModule(DataModuleBase):
         )
         self.val_has_depth_gt = bool(load_gt_extras)
 
-    def _size(self) -> tuple[int, int]:
+    def input_size(self) -> tuple[int, int]:
         return int(self.height), int(self.width)
 
     def make_dataset(self, split: str) -> Dataset | None:
@@ -225,7 +225,7 @@ class FolderDataModule(DataModuleBase):
             if not read_text_file(lists[0], "scene list").strip():
                 self.val_off_reason = f"empty scene list {lists[0]}"
                 return None
-        h, w = self._size()
+        h, w = self.input_size()
         if split == "test":
             return FolderTestDataset(self.data_root, h, w, split_file=split_file, **self.ds_kwargs)
         return FolderDataset(self.data_root, split, h, w, split_file=split_file, **self.ds_kwargs)
@@ -351,7 +351,7 @@ class SyntheticDataModule(FolderDataModule):
         self.prepare_data()  # no-op when the set exists
         super().setup(stage)
 
-    def _size(self) -> tuple[int, int]:
+    def input_size(self) -> tuple[int, int]:
         if self.height is not None and self.width is not None:
             return int(self.height), int(self.width)
         from .folder import find_scene_list, images_in

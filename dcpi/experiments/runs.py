@@ -27,7 +27,8 @@ QUIET_TRAINER = ("trainer.enable_checkpointing=false", "trainer.enable_progress_
 #: keys of the resolved config that do not change a result (left out of the cache keys)
 NOT_IN_KEY = ("config", "data.init_args.num_workers", "data.init_args.pin_memory", "trainer.default_root_dir",
               "trainer.enable_progress_bar", "trainer.enable_model_summary", "trainer.logger", "trainer.callbacks",
-              "model.init_args.log_images_every_n_steps", "trainer.log_every_n_steps", "test_after_fit")
+              "model.init_args.log_images_every_n_steps", "trainer.log_every_n_steps", "test_after_fit",
+              "ckpt_path", "weights_only")
 
 
 @dataclass

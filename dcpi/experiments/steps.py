@@ -33,7 +33,7 @@ def build_model(backbone: str, seed: int = 0, cpu_precision: str = "32", channel
     model = DCPIDepth(create_depth_net(backbone), PoseNet(), create_flow_net("opencv_dis", refine=True),
                       log_images_every_n_steps=0, cpu_precision=cpu_precision, cpu_channels_last=channels_last)
     if channels_last:
-        precision.set_memory_format(model._networks(), True)
+        precision.set_memory_format(model.networks(), True)
     if compiled:
         compile_networks(model)
     return model.train()
