@@ -120,12 +120,36 @@ def restated_defaults(cfg: Path) -> list[str]:
     return found
 
 
-@pytest.mark.parametrize("cfg", CONFIGS, ids=lambda p: str(p.relative_to(ROOT)))
+#: the rows of Table V: each states its three switches, defaults included (the next test)
+ROWS = sorted((ROOT / "configs" / "ablation").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("cfg", [c for c in CONFIGS if c not in ROWS], ids=lambda p: str(p.relative_to(ROOT)))
 def test_config_does_not_restate_a_code_default(cfg):
-    if cfg.parent.name == "ablation":
-        pytest.skip("a row of Table V states its three switches")
     found = restated_defaults(cfg)
     assert not found, f"{cfg.relative_to(ROOT)} restates defaults of the code (drop them): {found}"
+
+
+@pytest.mark.parametrize("row", ROWS, ids=lambda p: p.stem)
+def test_a_table_v_row_states_exactly_its_three_switches(row):
+    """A row of ``configs/ablation/`` sets the CGDC / DPC / BSCA switches and nothing else, so that
+    applying it on top of any dataset config changes only which losses run (paper Table V)."""
+    import yaml
+
+    doc = yaml.safe_load(row.read_text())
+    assert list(doc) == ["model"] and list(doc["model"]) == ["init_args"], row.name
+    assert list(doc["model"]["init_args"]) == ["loss"], row.name
+    loss = doc["model"]["init_args"]["loss"]
+    assert set(loss) == {"cgdc", "dpc", "bsca"} and all(isinstance(v, bool) for v in loss.values()), (row.name, loss)
+    # the paper's Sect. IV-D: the CPG stream with CGDC only and with DPC only (BSCA on), full without
+    # BSCA, full; the baseline has no CPG loss
+    want = {"baseline": (False, False, False), "cgdc": (True, False, True), "dpc": (False, True, True),
+            "no_bsca": (True, True, False), "full": (True, True, True)}
+    assert (loss["cgdc"], loss["dpc"], loss["bsca"]) == want[row.stem], row.name
+
+
+def test_the_table_v_rows_are_the_papers_five():
+    assert sorted(p.stem for p in ROWS) == ["baseline", "cgdc", "dpc", "full", "no_bsca"]
 
 
 def test_the_check_can_fail(tmp_path):
