@@ -56,7 +56,7 @@ from dcpi.commands import COMMANDS, Command
 from dcpi.data.paths import data_path_problems
 from dcpi.module import DCPIDepth
 from dcpi.progress import LineProgress
-from dcpi.runtime import apply_from_env
+from dcpi.runtime import apply_settings
 
 
 def default_callbacks() -> list:
@@ -451,7 +451,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = settings.get().debug or "--traceback" in argv
     argv = join_negative_numbers([a for a in argv if a != "--traceback"])
     quiet_third_party()
-    apply_from_env()  # glibc keeps freed memory between steps (dcpi.runtime, settings.keep_freed_memory)
+    apply_settings()  # glibc keeps freed memory between steps (dcpi.runtime, settings.keep_freed_memory)
     try:
         return _dispatch(argv)
     except TrainingInterrupted as e:

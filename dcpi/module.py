@@ -139,7 +139,8 @@ class DCPIDepth(L.LightningModule):
         self.hparams.setdefault("_class_path", f"{type(self).__module__}.{type(self).__qualname__}")
         self.hparams.setdefault("_instantiator", INSTANTIATOR)
 
-    def _fit_device(self) -> str:
+    def fit_device(self) -> str:
+        """The device type the fit runs on: the trainer's root device, else the module's own."""
         try:
             return self.trainer.strategy.root_device.type
         except RuntimeError:  # not attached to a trainer
@@ -147,7 +148,7 @@ class DCPIDepth(L.LightningModule):
 
     def setup(self, stage: str) -> None:
         if stage == "fit" and (self.cpu_precision != "32" or self.cpu_channels_last):
-            device = self._fit_device()
+            device = self.fit_device()
             if device != "cpu":
                 log.warning("cpu_precision=%s / cpu_channels_last=%s apply on the CPU only: ignored on %s "
                             "(the Trainer's precision sets the precision there)", self.cpu_precision,

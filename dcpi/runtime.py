@@ -14,7 +14,7 @@ with 1 fault per step at both sizes. The process's peak resident memory did not 
 between steps.
 
 Only glibc has ``mallopt``; elsewhere (macOS, musl, Windows) this does nothing and returns False.
-The ``dcpi`` command line applies it at start (:func:`apply_from_env`) unless the runtime setting
+The ``dcpi`` command line applies it at start (:func:`apply_settings`) unless the runtime setting
 ``keep_freed_memory`` (:mod:`dcpi.settings`, environment override ``DCPI_KEEP_FREED_MEMORY=0``) is off.
 """
 from __future__ import annotations
@@ -79,7 +79,7 @@ def applied() -> dict | None:
     return None if _applied is None else dict(_applied)
 
 
-def apply_from_env() -> bool:
+def apply_settings() -> bool:
     """:func:`keep_freed_memory` unless ``dcpi.settings.get().keep_freed_memory`` is off (the
     settings read ``DCPI_KEEP_FREED_MEMORY`` from the environment); what the ``dcpi`` command line
     calls at start. Returns whether the thresholds were set."""

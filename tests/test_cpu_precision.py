@@ -142,7 +142,7 @@ def test_settings_are_checked_at_construction():
 def test_a_gpu_run_ignores_the_cpu_settings_with_a_warning(monkeypatch, caplog):
     monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: False)
     model = _model(cpu_precision="bf16-mixed", cpu_channels_last=True)
-    monkeypatch.setattr(DCPIDepth, "_fit_device", lambda self: "cuda")
+    monkeypatch.setattr(DCPIDepth, "fit_device", lambda self: "cuda")
     with caplog.at_level(logging.WARNING, logger="dcpi.module"):
         model.setup("fit")  # no CPU check, no conversion
     assert "apply on the CPU only: ignored on cuda" in caplog.text

@@ -67,7 +67,7 @@ def test_the_setting_switches_it(monkeypatch, on):
     calls = []
     monkeypatch.setattr(rt, "keep_freed_memory", lambda: calls.append(1) or True)
     with settings.overridden(keep_freed_memory=on):
-        assert rt.apply_from_env() is on
+        assert rt.apply_settings() is on
     assert len(calls) == int(on)
 
 
@@ -78,7 +78,7 @@ def test_the_environment_override_reaches_it_through_the_settings(value, on):
     env = {k: v for k, v in os.environ.items() if k != "DCPI_KEEP_FREED_MEMORY"}
     if value is not None:
         env["DCPI_KEEP_FREED_MEMORY"] = value
-    code = "import dcpi.runtime as rt\nprint(rt.apply_from_env(), rt.applied() is not None)"
+    code = "import dcpi.runtime as rt\nprint(rt.apply_settings(), rt.applied() is not None)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
     assert out.split() == [str(on), str(on)]
 
