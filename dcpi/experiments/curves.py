@@ -96,7 +96,7 @@ def train_curve(plan: Plan, out: Path, every: int, budget: Budget | None = None)
     ckpt = out / "last.ckpt"
     resume = str(ckpt) if ckpt.exists() else None
     # mmap: only the step is read here (the Trainer loads the checkpoint itself)
-    done = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True)["global_step"] if resume else 0
+    done = torch.load(ckpt, map_location="cpu", weights_only=True, mmap=True)["global_step"] if resume else 0
     rows = read_curve(out, upto=done)
     (out / "curve.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))  # drop points past the checkpoint
     stopped = False

@@ -130,7 +130,7 @@ def train_batches(unit: Unit) -> int:
 def net_weights(ckpt: str | Path, nets: Sequence[str] = ("depth_net", "pose_net")) -> dict[str, dict]:
     """The state dicts of ``nets`` from a Lightning checkpoint or from a file of
     ``{net: state_dict}`` (the staged protocol's Stage A weights)."""
-    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)  # tensors and plain data only: no pickle code runs
     if "state_dict" in state:
         sd = state["state_dict"]
         return {n: {k.removeprefix(n + "."): v for k, v in sd.items() if k.startswith(n + ".")} for n in nets}
