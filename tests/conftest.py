@@ -98,6 +98,22 @@ def bf16_autocast():
     return torch.autocast("cpu", dtype=torch.bfloat16)
 
 
+def float32_term_mismatches(ref: dict, out: dict, rel: float, abs_: float, digits: int) -> dict:
+    """The loss and each term of ``out`` (a mixed-precision run) that is not a finite float32 or
+    differs from ``ref`` (the float32 run) by more than ``rel * |ref| + abs_``: {name: why}."""
+    import torch
+
+    bad = {}
+    for k in ("loss", *ref["terms"]):
+        r = ref["loss"] if k == "loss" else ref["terms"][k]
+        v = out["loss"] if k == "loss" else out["terms"][k]
+        if v.dtype != torch.float32 or not torch.isfinite(v):
+            bad[k] = f"{v.dtype} {v.item()}"
+        elif abs(v.item() - r.item()) > rel * abs(r.item()) + abs_:
+            bad[k] = f"{v.item():.{digits}g} vs float32 {r.item():.{digits}g}"
+    return bad
+
+
 @pytest.fixture(scope="module")
 def autocast_scene() -> dict:
     """The analytic scene of the mixed-precision tests (``tests.analytic.make_scene``: 2 samples at

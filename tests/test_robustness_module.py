@@ -8,7 +8,7 @@ import torch
 
 from dcpi.losses import CPGSchedule, LossConfig
 from tests.analytic import make_scene
-from tests.conftest import bf16_autocast
+from tests.conftest import bf16_autocast, float32_term_mismatches
 
 
 def _make_module(**kw):
@@ -41,14 +41,7 @@ def test_module_compute_losses_under_bf16_autocast(autocast_scene):
         ref = m.compute_losses(batch, cpg_on=True, dpc_on=True)
         with bf16_autocast():
             out = m.compute_losses(batch, cpg_on=True, dpc_on=True)
-    bad = {}
-    for k in ("loss", *ref["terms"]):
-        r = ref["loss"] if k == "loss" else ref["terms"][k]
-        v = out["loss"] if k == "loss" else out["terms"][k]
-        if v.dtype != torch.float32 or not torch.isfinite(v):
-            bad[k] = f"{v.dtype} {v.item()}"
-        elif abs(v.item() - r.item()) > 5e-2 * abs(r.item()) + 1e-6:
-            bad[k] = f"{v.item():.5g} vs float32 {r.item():.5g}"
+    bad = float32_term_mismatches(ref, out, rel=5e-2, abs_=1e-6, digits=5)
     assert not bad, bad
     assert all(ref["terms"][k] > 0 for k in ("photometric", "cgdc", "dpc", "bsca", "normal"))
     # and the backward pass under autocast is finite

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from dcpi import geometry as geo
 from dcpi.losses import LossConfig, dcpi_objective
-from tests.conftest import bf16_autocast
+from tests.conftest import bf16_autocast, float32_term_mismatches
 
 BF16 = torch.bfloat16
 
@@ -39,14 +39,7 @@ def test_objective_identical_inputs_autocast_matches_float32(autocast_scene, der
     with bf16_autocast():
         out = dcpi_objective(autocast_scene["frames"], autocast_scene["frame_ids"], disps, autocast_scene["poses"],
                              autocast_scene["K"], cfg, **kw)
-    bad = {}
-    for k in ("loss", *ref["terms"]):
-        r = ref["loss"] if k == "loss" else ref["terms"][k]
-        v = out["loss"] if k == "loss" else out["terms"][k]
-        if v.dtype != torch.float32 or not torch.isfinite(v):
-            bad[k] = f"{v.dtype} {v.item()}"
-        elif abs(v.item() - r.item()) > 1e-5 * abs(r.item()) + 1e-7:
-            bad[k] = f"{v.item():.6g} vs float32 {r.item():.6g}"
+    bad = float32_term_mismatches(ref, out, rel=1e-5, abs_=1e-7, digits=6)
     assert not bad, bad
     assert ref["terms"]["cgdc"] > 0 and ref["terms"]["bsca"] > 0 and ref["terms"]["dpc"] > 0
     assert out["maps"]["depth"].dtype == torch.float32
