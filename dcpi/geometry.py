@@ -46,6 +46,7 @@ __all__ = [
     "rigid_flow",
     "rotational_flow",
     "derotate_flow",
+    "release_flow_bias",
     "warp",
     "sample",
     "triangulate_depth",
@@ -245,6 +246,19 @@ def rotational_flow(K: Tensor, R: Tensor, height: int, width: int, min_depth: fl
     valid = z > min_depth
     z_safe = torch.where(valid, z, torch.full_like(z, min_depth))
     return x[:, :2] / z_safe - pix, valid
+
+
+def release_flow_bias(flow: Tensor) -> Tensor:
+    """The official release's pixel -> flow conversion, a release defect reproduced on request only.
+
+    Its Project3D normalises the projected pixel ``p' = p + F`` (eq. 1 or eq. 10) to [-1, 1] by
+    ``W-1`` and ``H-1`` and its flow multiplies back by ``W/2`` and ``H/2``, so its flow is
+    ``F + [u'/(W-1), v'/(H-1)]``: up to 1 px too large. Returns that biased flow (B,2,H,W)."""
+    H, W = flow.shape[-2:]
+    if H < 2 or W < 2:
+        raise ValueError(f"release_flow_bias needs H, W >= 2, got {H}x{W}")
+    proj = flow + _grid(flow.shape[0], H, W, flow.device, flow.dtype)
+    return flow + proj / flow.new_tensor([W - 1.0, H - 1.0]).view(1, 2, 1, 1)
 
 
 @_no_autocast

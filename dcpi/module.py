@@ -43,8 +43,10 @@ class DCPIDepth(L.LightningModule):
         depth_net: a DepthNet (``dcpi.models``), returns ``{scale: disparity}``.
         pose_net: a PoseNet with ``pose(img_t, img_s, frame_id) -> T_{t->s}``.
         flow_net: a FlowNet, ``forward(img_t, img_s) -> F_{t->s}`` in pixels; required when any
-            of ``loss.cgdc``, ``loss.dpc``, ``loss.bsca`` is on. With ``loss.bsca`` off the
-            FlowNet is frozen (eval mode, no gradient).
+            of ``loss.cgdc``, ``loss.dpc``, ``loss.bsca`` is on. It is trained when a loss may update
+            it (:meth:`dcpi.losses.LossConfig.trains_flow_net`: ``loss.bsca`` on, or ``flow`` in the
+            routing of an active L_c / L_d); otherwise it is frozen (eval mode, no gradient). Its
+            BatchNorm during training is the FlowNet's own setting (RAFT's ``freeze_bn``).
         frame_ids: frame offsets of a sample; 0 is the target, +1 is the CPG pair's source.
         loss: the objective's settings (:class:`dcpi.losses.LossConfig`: switches, weights,
             outlier thresholds, triangulation, de-rotation, gradient routing).
@@ -119,7 +121,7 @@ class DCPIDepth(L.LightningModule):
         if cpg and 1 not in self.frame_ids:
             raise ValueError(f"DCPIDepth: the CPG stream uses the pair (t, t+1); frame_ids {frame_ids} lacks +1")
         if flow_net is not None:
-            self._set_flow_trainable(loss.bsca)
+            self._set_flow_trainable(loss.trains_flow_net())
         self.val_evaluator = validation_evaluator(loss.min_depth, loss.max_depth)
         # what compute_losses applies (on CPU tensors only); setup("fit") checks the CPU first
         self.cpu_precision, self.cpu_channels_last = cpu_precision, cpu_channels_last
@@ -180,7 +182,8 @@ class DCPIDepth(L.LightningModule):
 
     # ------------------------------------------------------------------ helpers
     def _set_flow_trainable(self, flag: bool) -> None:
-        """BSCA on: the FlowNet is unfrozen and trained by L_b only. Off: frozen, eval mode."""
+        """True: the FlowNet is unfrozen (trained by the losses whose routing names ``flow``).
+        False: frozen, eval mode."""
         self.flow_net.set_trainable(flag)
 
     def schedule(self) -> tuple[bool, bool]:
@@ -308,6 +311,6 @@ class DCPIDepth(L.LightningModule):
     def configure_optimizers(self) -> Any:
         params = {"depth": [p for p in self.depth_net.parameters() if p.requires_grad],
                   "pose": [p for p in self.pose_net.parameters() if p.requires_grad]}
-        if self.loss_cfg.bsca and self.flow_net is not None:
+        if self.loss_cfg.trains_flow_net() and self.flow_net is not None:
             params["flow"] = [p for p in self.flow_net.parameters() if p.requires_grad]
         return self.optim_cfg.configure(params)

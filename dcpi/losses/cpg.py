@@ -7,7 +7,7 @@ they select pixels but carry no gradient. Every loss returns its mask.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
@@ -15,6 +15,7 @@ from torch import Tensor
 from dcpi.losses.common import masked_mean
 
 _EPS = 1e-6
+BscaError = Literal["per_pixel", "per_component"]
 
 
 class MaskedLoss(NamedTuple):
@@ -50,12 +51,28 @@ def dpc_loss(c_f: Tensor, c_d: Tensor, valid: Tensor, outlier: float | None = 0.
     return MaskedLoss(masked_mean(err, mask), mask, err)
 
 
-def bsca_loss(flow_rigid: Tensor, flow_opt: Tensor, valid: Tensor, outlier: float | None = 0.5) -> MaskedLoss:
-    """Eq. (16): ``||F^R - F^O||_1 / ||F^O||_1`` over valid pixels.
+def bsca_loss(flow_rigid: Tensor, flow_opt: Tensor, valid: Tensor, outlier: float | None = 0.5,
+              error: BscaError = "per_pixel") -> MaskedLoss:
+    """Eq. (16), the relative error between the rigid flow F^R (eq. 1) and F^O over valid pixels.
 
-    Both flows keep their gradients (BSCA adjusts both streams); pixels with
-    ``||F^O||_1 < 1e-6`` (no motion: the relative error is undefined) are left out.
+    ``error="per_pixel"`` (ours): ``||F^R - F^O||_1 / ||F^O||_1`` per pixel, the outlier mask on
+    that; pixels with ``||F^O||_1 < 1e-6`` (no motion: the relative error is undefined) are left
+    out. ``error="per_component"`` (the release): ``|F^R_c - F^O_c| / |F^O_c + 1e-5|`` for each
+    component c (u and v) on its own, each component masked by the outlier threshold on its own,
+    the loss the mean over the kept components; a component with ``|F^O_c + 1e-5| < 1e-6`` is left
+    out. Then ``mask`` marks the pixels with at least one kept component and ``error`` is the mean
+    of the two components' errors (for the maps).
+
+    Both flows keep their gradients (BSCA adjusts both streams; the caller routes them).
     """
+    if error == "per_component":
+        denom = (flow_opt + 1e-5).abs()
+        ok = denom.detach() > _EPS
+        err_c = (flow_rigid - flow_opt).abs() / torch.where(ok, denom, torch.ones_like(denom))
+        mask_c = _outlier(err_c, valid & ok, outlier)
+        return MaskedLoss(masked_mean(err_c, mask_c), mask_c.any(1, keepdim=True), err_c.mean(1, keepdim=True))
+    if error != "per_pixel":
+        raise ValueError(f"bsca_loss: error must be 'per_pixel' or 'per_component', got {error!r}")
     num = (flow_rigid - flow_opt).abs().sum(1, keepdim=True)
     denom = flow_opt.abs().sum(1, keepdim=True)
     ok = denom.detach() > _EPS

@@ -35,8 +35,8 @@ from dcpi import geometry as geo
 from dcpi._checks import NON_NEGATIVE, POSITIVE, UNIT, check_field_types, check_ranges
 from dcpi.losses import _fused_cpu as _fused
 from dcpi.losses.common import masked_mean, valid_fraction
-from dcpi.losses.cpg import bsca_loss, cgdc_loss, dpc_loss
-from dcpi.losses.normal import normal_loss
+from dcpi.losses.cpg import BscaError, bsca_loss, cgdc_loss, dpc_loss
+from dcpi.losses.normal import NormalReduction, PseudoResize, normal_loss
 from dcpi.losses.photometric import (
     edge_aware_smoothness,
     min_identity_error,
@@ -84,7 +84,26 @@ class LossConfig:
             ``pose`` (the full T), ``pose_tz`` (its t_z only, the release's L_c) and ``flow``.
             Defaults: the release's ``[depth, pose_tz]``, ``[depth, pose_tz]``, ``[flow]``; the
             paper's reading (both streams updated by every loss) is ``[depth, pose]``,
-            ``[depth, pose]``, ``[depth, pose, flow]``.
+            ``[depth, pose]``, ``[depth, pose, flow]``. ``flow`` in ``cgdc_grad`` / ``dpc_grad``
+            lets L_c / L_d train the FlowNet (the release does; the paper: "updated solely by"
+            eq. 16); the module then trains the FlowNet even with ``bsca`` off.
+        normal_reduction: the normal loss over the 3 normal channels, ``"sum"`` (ours: the L1 norm)
+            or ``"mean"`` (the release's and SC-DepthV3's ``(n - n^).abs().mean()``: a third).
+        pseudo_depth_resize: how a pseudo depth of another size than the depth is resized before
+            the normal loss: ``"nearest"`` (ours) or ``"bilinear"`` (the release's trainer).
+        bsca_error: eq. (16)'s relative error, ``"per_pixel"`` (ours: ``||F^R - F^O||_1 /
+            ||F^O||_1``) or ``"per_component"`` (the release: u and v each on its own, each masked
+            by ``bsca_outlier`` on its own; :func:`dcpi.losses.bsca_loss`).
+        bsca_scale: the scale whose (upsampled) depth makes L_b's rigid flow F^R (eq. 1): 0 (ours,
+            the full-resolution depth) or e.g. 2 (the release: the last scale of its loop over
+            [0, 1, 2]). The DepthNet must give that scale.
+        release_flow_bias: add the release's pixel -> flow bias ``[u'/(W-1), v'/(H-1)]`` (up to
+            1 px, a defect of the release: ``geometry.release_flow_bias``) to the flows it converts
+            that way and we compute: L_b's rigid flow (eq. 1) and, with ``derotation: subtract``,
+            F^Rot (eq. 10). Off by default; for reproducing the release only.
+
+    The last five reproduce the release where it differs from us (issue 38); their defaults are
+    ours, and none is measured yet (``docs/fidelity.md``, section 5).
     """
 
     ssim_alpha: float = 0.85
@@ -111,6 +130,12 @@ class LossConfig:
     cgdc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose_tz"])
     dpc_grad: list[GradTarget] = field(default_factory=lambda: ["depth", "pose_tz"])
     bsca_grad: list[GradTarget] = field(default_factory=lambda: ["flow"])
+    # the release's forms as options (issue 38; docs/fidelity.md, section 5); defaults are ours
+    normal_reduction: NormalReduction = "sum"
+    pseudo_depth_resize: PseudoResize = "nearest"
+    bsca_error: BscaError = "per_pixel"
+    bsca_scale: int = 0
+    release_flow_bias: bool = False
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -120,8 +145,12 @@ class LossConfig:
             "cpg_weight": NON_NEGATIVE, "dpc_weight": NON_NEGATIVE, "bsca_weight": NON_NEGATIVE,
             # 0 keeps no pixel (an empty mask; the losses stay finite), None switches the mask off
             "cgdc_outlier": NON_NEGATIVE, "dpc_outlier": NON_NEGATIVE, "bsca_outlier": NON_NEGATIVE,
-            "min_parallax": NON_NEGATIVE, "normal_weight": NON_NEGATIVE,
+            "min_parallax": NON_NEGATIVE, "normal_weight": NON_NEGATIVE, "bsca_scale": NON_NEGATIVE,
         })
+        for name, allowed in (("normal_reduction", ("sum", "mean")), ("pseudo_depth_resize", ("nearest", "bilinear")),
+                              ("bsca_error", ("per_pixel", "per_component"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"LossConfig.{name}: expected one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.max_depth <= self.min_depth:
             raise ValueError(f"LossConfig.max_depth ({self.max_depth}) must be larger than min_depth ({self.min_depth})")
         for name in ("cgdc_grad", "dpc_grad", "bsca_grad"):
@@ -133,6 +162,11 @@ class LossConfig:
             if {"pose", "pose_tz"} <= targets:
                 raise ValueError(f"LossConfig.{name}: 'pose' (full T) and 'pose_tz' (t_z only) exclude "
                                  "each other; give one")
+
+    def trains_flow_net(self) -> bool:
+        """Whether a loss may update the FlowNet: L_b whenever it is on (whatever ``bsca_grad``, as
+        before), L_c and L_d when they are on and their routing names ``flow``."""
+        return self.bsca or (self.cgdc and "flow" in self.cgdc_grad) or (self.dpc and "flow" in self.dpc_grad)
 
 
 def _route(x: Tensor, who: str, allowed: Sequence[str]) -> Tensor:
@@ -210,7 +244,7 @@ def _dcpi_objective_f32(frames: Tensor, frame_ids: list[int], disps: dict[int, T
     target = frames[:, frame_ids.index(0)]
     sources = {fid: frames[:, i] for i, fid in enumerate(frame_ids) if fid != 0}
     rays = geo.pixel_rays(K, H, W)  # K^{-1} p~, shared by every back-projection of this step
-    terms, masks, maps = _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps)
+    terms, masks, maps, depths = _pcg_terms(target, sources, disps, poses, K, cfg, rays, return_maps)
     depth0 = maps["depth"]
 
     use_c = cfg.cgdc and cpg_on
@@ -222,11 +256,14 @@ def _dcpi_objective_f32(frames: Tensor, frame_ids: list[int], disps: dict[int, T
             raise ValueError("the CPG stream needs frame id +1 in frame_ids (pair t, t+1)")
         if flow is None:
             raise ValueError("the CPG stream needs the FlowNet's flow F^O_{t->t+1}")
-        _cpg_terms(depth0, poses[1], flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps, return_maps)
+        if use_b and cfg.bsca_scale not in depths:
+            raise ValueError(f"LossConfig.bsca_scale ({cfg.bsca_scale}): the DepthNet gave the scales {sorted(depths)}")
+        _cpg_terms(depths, poses[1], flow, K, cfg, rays, use_c, use_d, use_b, terms, masks, maps, return_maps)
 
     terms["normal"] = _zero(target)
     if cfg.normal_weight > 0 and pseudo_depth is not None:
-        terms["normal"], masks["normal"] = normal_loss(depth0, pseudo_depth, K)
+        terms["normal"], masks["normal"] = normal_loss(depth0, pseudo_depth, K, cfg.normal_reduction,
+                                                       cfg.pseudo_depth_resize)
 
     total = (terms["photometric"] + terms["smoothness"]
              + cfg.cpg_weight * (terms["cgdc"] + cfg.dpc_weight * terms["dpc"] + cfg.bsca_weight * terms["bsca"])
@@ -242,11 +279,12 @@ def _dcpi_objective_f32(frames: Tensor, frame_ids: list[int], disps: dict[int, T
 
 def _pcg_terms(target: Tensor, sources: dict[int, Tensor], disps: dict[int, Tensor], poses: dict[int, Tensor],
                K: Tensor, cfg: LossConfig, rays: Tensor,
-               return_maps: bool) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Any]]:
+               return_maps: bool) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Any], dict[int, Tensor]]:
     """PCG stream, eq. (2) + smoothness: every scale's disparity upsampled to full resolution,
-    min-reprojection over the source frames with auto-masking. Returns (terms, masks, maps)
-    with ``photometric``, ``smoothness``, the scale-0 ``automask`` and ``depth`` (scale 0), and
-    with ``return_maps`` the scale-0 ``pcg_warped``, ``pcg_flow_rigid``, ``pcg_error``.
+    min-reprojection over the source frames with auto-masking. Returns (terms, masks, maps,
+    depths) with ``photometric``, ``smoothness``, the scale-0 ``automask`` and ``depth`` (scale 0),
+    with ``return_maps`` the scale-0 ``pcg_warped``, ``pcg_flow_rigid``, ``pcg_error``, and
+    ``depths`` {scale: its full-resolution depth} (L_b's ``bsca_scale``).
 
     Shared across scales and sources (same values, less work): the target's SSIM statistics,
     the identity errors' minimum (auto-mask) and the back-projection rays. The source frames
@@ -277,11 +315,13 @@ def _pcg_terms(target: Tensor, sources: dict[int, Tensor], disps: dict[int, Tens
     if return_maps:
         maps.update(pcg_warped={}, pcg_flow_rigid={}, pcg_error={})
     depth0 = None
+    depths: dict[int, Tensor] = {}
     for s in sorted(disps):
         disp = disps[s]
         full = disp.shape[-2:] == (H, W)
         disp_up = disp if full else F.interpolate(disp, (H, W), mode="bilinear", align_corners=False)
         _, depth = geo.disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
+        depths[s] = depth
         if s == 0:
             depth0 = depth
         depth_all = depth.repeat(S, 1, 1, 1)
@@ -312,7 +352,7 @@ def _pcg_terms(target: Tensor, sources: dict[int, Tensor], disps: dict[int, Tens
         img_s = target if full else F.interpolate(target, disp.shape[-2:], mode="area")
         smooth = smooth + cfg.smoothness_weight / (2**s) * edge_aware_smoothness(disp, img_s)
     n = len(disps)
-    return {"photometric": photo / n, "smoothness": smooth / n}, masks, {"depth": depth0, **maps}
+    return {"photometric": photo / n, "smoothness": smooth / n}, masks, {"depth": depth0, **maps}, depths
 
 
 def _rows(t: Tensor, stacked: list[int], B: int) -> dict[int, Tensor]:
@@ -320,12 +360,14 @@ def _rows(t: Tensor, stacked: list[int], B: int) -> dict[int, Tensor]:
     return dict(zip(stacked, t.split(B), strict=True))
 
 
-def _cpg_terms(depth0: Tensor, T: Tensor, flow: Tensor, K: Tensor, cfg: LossConfig, rays: Tensor, use_c: bool,
-               use_d: bool, use_b: bool, terms: dict[str, Tensor], masks: dict[str, Tensor], maps: dict[str, Any],
-               return_maps: bool) -> None:
-    """CPG stream + BSCA on the pair (t, t+1): CGDC (eq. 7), DPC (eq. 15), BSCA (eq. 16), each
-    with the gradient routing of ``cfg``. Fills ``terms``, ``masks`` and ``maps`` in place (with
-    ``return_maps`` also each active loss's ``error_<name>``)."""
+def _cpg_terms(depths: dict[int, Tensor], T: Tensor, flow: Tensor, K: Tensor, cfg: LossConfig, rays: Tensor,
+               use_c: bool, use_d: bool, use_b: bool, terms: dict[str, Tensor], masks: dict[str, Tensor],
+               maps: dict[str, Any], return_maps: bool) -> None:
+    """CPG stream + BSCA on the pair (t, t+1): CGDC (eq. 7) and DPC (eq. 15) on the scale-0 depth,
+    BSCA (eq. 16) on the depth of ``cfg.bsca_scale``, each with the gradient routing of ``cfg``.
+    Fills ``terms``, ``masks`` and ``maps`` in place (with ``return_maps`` also each active loss's
+    ``error_<name>``)."""
+    depth0 = depths[0]
     H, W = depth0.shape[-2:]
     if use_c:
         D = _route(depth0, "depth", cfg.cgdc_grad)
@@ -348,6 +390,8 @@ def _cpg_terms(depth0: Tensor, T: Tensor, flow: Tensor, K: Tensor, cfg: LossConf
         R = T[:, :3, :3].detach()
         if cfg.derotation == "subtract":
             frot, rot_valid = geo.rotational_flow(K, R, H, W)
+            if cfg.release_flow_bias:
+                frot = geo.release_flow_bias(frot)
             ftra, t_tra = Fo - frot, Td[:, :3, 3]
         else:
             ftra, rot_valid = geo.derotate_flow(Fo, K, R)
@@ -359,11 +403,13 @@ def _cpg_terms(depth0: Tensor, T: Tensor, flow: Tensor, K: Tensor, cfg: LossConf
         if return_maps:
             maps["error_dpc"] = r.error.detach()
     if use_b:
-        D = _route(depth0, "depth", cfg.bsca_grad)
+        D = _route(depths[cfg.bsca_scale], "depth", cfg.bsca_grad)
         Tb = _route_pose(T, cfg.bsca_grad)
         Fo = _route(flow, "flow", cfg.bsca_grad)
         frig, rvalid = geo.rigid_flow(D, K, Tb, rays=rays)
-        r = bsca_loss(frig, Fo, rvalid, cfg.bsca_outlier)
+        if cfg.release_flow_bias:
+            frig = geo.release_flow_bias(frig)
+        r = bsca_loss(frig, Fo, rvalid, cfg.bsca_outlier, cfg.bsca_error)
         terms["bsca"] = r.loss
         masks["bsca"] = r.mask
         maps["flow_rigid"] = frig.detach()
