@@ -48,7 +48,6 @@ printed with the times.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -56,13 +55,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-try:
-    import resource
-except ImportError:  # not on Windows: no fault counts
-    resource = None
-
 from dcpi import precision, settings
+from dcpi.experiments import timing
 from dcpi.experiments.steps import build_model, make_batch, networks_only_fn, step_fn
+from dcpi.experiments.timing import paired_ratio, verdict
 from dcpi.losses import _fused_cpu as fused
 from dcpi.models import create_depth_net, list_depth_nets
 from dcpi.runtime import keep_freed_memory
@@ -82,57 +78,14 @@ class _Cached(nn.Module):
 CLOCK = time.perf_counter
 
 
-def _minor_faults() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt if resource is not None else 0
-
-
-def _interleaved(fns: dict, iters: int, warmup: int = 2, rounds: dict | None = None,
-                 faults: dict | None = None) -> dict:
-    """Median seconds per call of each function, timed in rounds (one call of each per round, the
-    order rotated by one each round). ``rounds``, if given, receives every round's seconds;
-    ``faults`` the median minor page faults per call of each function (0 where not counted)."""
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    ts = {k: [] for k in fns}
-    pf = {k: [] for k in fns}
-    keys = list(fns)
-    for r in range(iters):
-        for k in keys[r % len(keys):] + keys[:r % len(keys)]:
-            f0 = _minor_faults()
-            t = CLOCK()
-            fns[k]()
-            ts[k].append(CLOCK() - t)
-            pf[k].append(_minor_faults() - f0)
-    if rounds is not None:
-        rounds.update(ts)
-    if faults is not None:
-        faults.update({k: statistics.median(v) for k, v in pf.items()})
-    return {k: statistics.median(v) for k, v in ts.items()}
-
-
-def paired_ratio(num: list[float], den: list[float], n_boot: int = 4000, seed: int = 0) -> tuple[float, float, float]:
-    """(median, lo, hi): the median over rounds of ``num[i] / den[i]`` and its 95% percentile
-    bootstrap interval (rounds resampled with replacement). Pairing by round removes the drift of
-    the machine's speed that both calls of a round share."""
-    import random
-
-    if len(num) != len(den) or not num:
-        raise ValueError(f"paired_ratio needs rounds of equal, nonzero count, got {len(num)} and {len(den)}")
-    ratios = [a / b for a, b in zip(num, den, strict=True)]
-    rng = random.Random(seed)
-    boots = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(n_boot))
-    return statistics.median(ratios), boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1]
-
-
-def verdict(lo: float, hi: float, goal: float) -> str:
-    """Whether an interval shows a ratio at most ``goal``."""
-    return "met" if hi <= goal else "not met" if lo > goal else "undecided"
+def _interleaved(fns: dict, iters: int, **kw) -> dict:
+    """:func:`dcpi.experiments.timing.interleaved` on this run's clock (``--clock``)."""
+    return timing.interleaved(fns, iters, clock=CLOCK, **kw)
 
 
 def _timeit(fn, iters: int, warmup: int = 2) -> float:
     """Median seconds per call of one function."""
-    return _interleaved({"fn": fn}, iters, warmup)["fn"]
+    return _interleaved({"fn": fn}, iters, warmup=warmup)["fn"]
 
 
 def reference_loss_code(commit: str):

@@ -24,6 +24,9 @@ warm-up too. One colour map serves the whole package:
 :class:`Diagnostics` logs them to the Lightning logger: TensorBoard images (``diag/<i>/<panel>``),
 or PNG files under ``<log_dir>/diagnostics/step<step>/`` for a logger that takes no images
 (CSV). Nothing is written under ``fast_dev_run`` or without a logger.
+
+:func:`write_curve` writes a learning curve as CSV and as a PNG plot (the staged protocol's depth
+curves, the flow job's EPE curve).
 """
 from __future__ import annotations
 
@@ -38,7 +41,7 @@ from torch import Tensor
 
 from dcpi.eval.report import colorize
 
-__all__ = ["colorize", "colorize_rgb", "diagnostic_panels", "Diagnostics"]
+__all__ = ["colorize", "colorize_rgb", "diagnostic_panels", "Diagnostics", "ABS_REL_SERIES", "write_curve"]
 
 
 def colorize_rgb(values: np.ndarray, valid: np.ndarray | None, vmin: float, vmax: float) -> np.ndarray:
@@ -180,3 +183,39 @@ class Diagnostics(L.Callback):
                 path = out / f"{i}_{name}.png"
                 cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]))
                 self.written.append(str(path))
+
+
+#: the depth curves' plotted series: (key, label, BGR colour)
+ABS_REL_SERIES = (("abs_rel_static", "static", (200, 60, 0)), ("abs_rel_all", "full image", (0, 120, 220)))
+
+
+def write_curve(curve: list[dict], path: Path, series: tuple = ABS_REL_SERIES, y_max: float = 1.0,
+                what: str = "Abs Rel") -> None:
+    """The learning curve as CSV (``step``, the series, then every other key) and as a PNG plot of
+    ``series`` ((key, label, BGR colour), values clipped to [0, ``y_max``]) against the step (OpenCV:
+    no plotting dependency)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keys = ["step", *(k for k, _, _ in series)]
+    keys += sorted({k for r in curve for k in r} - set(keys))
+    path.with_suffix(".csv").write_text(",".join(keys) + "\n" + "".join(
+        ",".join(f"{r.get(k, '')}" for k in keys) + "\n" for r in curve))
+    W, H, m = 640, 360, 50
+    img = np.full((H, W, 3), 255, np.uint8)
+    smax = max(max([r["step"] for r in curve] or [0]), 1)
+    cv2.rectangle(img, (m, m // 2), (W - m // 2, H - m), (0, 0, 0), 1)
+    for y in (0.2, 0.4, 0.6, 0.8):
+        py = int(H - m - y * (H - 1.5 * m))
+        cv2.line(img, (m, py), (W - m // 2, py), (220, 220, 220), 1)
+        cv2.putText(img, f"{y * y_max:.3g}", (8, py + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    for key, _, colour in series:
+        pts = np.array([[int(m + r["step"] / smax * (W - 1.5 * m)),
+                         int(H - m - min(max(float(r[key]), 0.0), y_max) / y_max * (H - 1.5 * m))]
+                        for r in curve if np.isfinite(float(r.get(key, np.nan)))], np.int32)
+        if len(pts):
+            cv2.polylines(img, [pts], False, colour, 2)
+    names = {(200, 60, 0): "blue", (0, 120, 220): "orange", (0, 160, 0): "green", (0, 0, 200): "red"}
+    legend = ", ".join(f"{names.get(tuple(c), str(c))}: {label}" for _, label, c in series)
+    cv2.putText(img, f"{what} vs step (0..{smax}); {legend}", (m, H - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    if not cv2.imwrite(str(path.with_suffix(".png")), img):
+        raise OSError(f"could not write {path.with_suffix('.png')}")

@@ -226,8 +226,9 @@ def test_speed_times_each_cpu_precision_combination_against_float32(monkeypatch,
 
 
 def test_speed_paired_ratio_and_rotation():
-    """The per-round ratio's median and bootstrap interval, the verdict, and the rotated order."""
-    speed = _load("speed")
+    """The per-round ratio's median and bootstrap interval, the verdict, and the rotated order
+    (dcpi.experiments.timing, which speed.py times with)."""
+    from dcpi.experiments import timing as speed
     den = [1.0, 2.0, 1.5, 1.0, 3.0, 2.5, 1.2, 1.8]
     med, lo, hi = speed.paired_ratio([1.2 * d for d in den], den)
     assert abs(med - 1.2) < 1e-12 and abs(lo - 1.2) < 1e-12 and abs(hi - 1.2) < 1e-12  # exact pairs: no spread
@@ -239,7 +240,7 @@ def test_speed_paired_ratio_and_rotation():
     with pytest.raises(ValueError, match="equal, nonzero"):
         speed.paired_ratio([1.0], [1.0, 2.0])
     calls, rounds = [], {}
-    med = speed._interleaved({k: (lambda k=k: calls.append(k)) for k in "abc"}, iters=3, warmup=0, rounds=rounds)
+    med = speed.interleaved({k: (lambda k=k: calls.append(k)) for k in "abc"}, iters=3, warmup=0, rounds=rounds)
     assert calls == list("abcbcacab") and sorted(rounds) == ["a", "b", "c"] and all(len(v) == 3 for v in rounds.values())
     assert set(med) == {"a", "b", "c"}
 

@@ -64,3 +64,39 @@ def test_weights_file_loads_strictly_into_the_flow_nets(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(dis.state_dict().values(), d.flow_net.state_dict().values(), strict=True))
     with pytest.raises(ValueError, match="no trainable"):
         FlowTraining(DISFlowNet())
+
+
+class _ZoomRAFT(torch.nn.Module):
+    """Stands in for the torchvision RAFT inside RAFTLevelsFlowNet: the flow of a zoom by 1 + c
+    about the pixel (x0, y0) of the *original* frame, written in the pixels of the image it gets."""
+
+    def __init__(self, c: float, x0: float, y0: float, s: float) -> None:
+        super().__init__()
+        self.c, self.x0, self.y0, self.s = c, x0, y0, s
+        self.sizes: list[tuple[int, int]] = []
+
+    def forward(self, image1, image2, num_flow_updates=12):
+        b, _, h, w = image1.shape
+        self.sizes.append((h, w))
+        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+        # original pixel x = (x' + 0.5) / s - 0.5; the flow c (x - x0) in original pixels is s times that in these
+        u = self.s * self.c * ((xs + 0.5) / self.s - 0.5 - self.x0)
+        v = self.s * self.c * ((ys + 0.5) / self.s - 0.5 - self.y0)
+        return [torch.stack([u, v])[None].expand(b, 2, h, w)] * num_flow_updates
+
+
+@pytest.mark.parametrize(("s", "tol"), [(2.0, 1e-4), (1.5, 2e-3)])  # 1.5: antialiasing taps off-centre, < 0.001 px
+def test_input_scale_runs_raft_on_resized_frames_and_returns_the_flow_in_the_frames_pixels(s, tol):
+    net = RAFTLevelsFlowNet(corr_levels=3, num_flow_updates=2, input_scale=s).eval()
+    net.model = _ZoomRAFT(0.05, 40.0, 20.0, s)
+    x = torch.rand(2, 3, 64, 96)
+    seq = flow_predictions(net, x, x)
+    assert net.model.sizes == [(round(64 * s), round(96 * s))] and len(seq) == 2 and seq[-1].shape == (2, 2, 64, 96)
+    ys, xs = torch.meshgrid(torch.arange(64.0), torch.arange(96.0), indexing="ij")
+    want = torch.stack([0.05 * (xs - 40.0), 0.05 * (ys - 20.0)])
+    err = (seq[-1][0] - want).abs()[:, 2:-2, 2:-2]  # a linear field survives the resize away from the border
+    assert err.max() < tol, err.max()
+    with pytest.raises(ValueError, match=r"x0.5 = 32x48"):
+        RAFTLevelsFlowNet(corr_levels=3, input_scale=0.5)(x, x)
+    with pytest.raises(ValueError, match="input_scale"):
+        RAFTLevelsFlowNet(input_scale=0)

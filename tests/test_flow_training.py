@@ -71,12 +71,46 @@ def test_a_short_fit_lowers_the_validation_epe_and_its_checkpoint_ships_the_prio
     assert all(v == v for v in test.values()) and test["test/pixels_all"] > 0
     back = FlowTraining.load_from_checkpoint(str(ckpt), map_location="cpu", weights_only=True)
     assert back.hparams["flow_net"] == {"class_path": "dcpi.flow.nets.RAFTLevelsFlowNet", "init_args": {
-        "variant": "raft_small", "corr_levels": 3, "corr_radius": 3, "num_flow_updates": 4, "freeze_bn": True,
+        "variant": "raft_small", "corr_levels": 3, "corr_radius": 3, "num_flow_updates": 4, "input_scale": 1.0,
+        "freeze_bn": True,
         "weights_path": None}}
     prior = RAFTLevelsFlowNet(corr_levels=3, num_flow_updates=4, weights_path=str(export_flow_weights(ckpt, tmp_path / "p.pth")))
     b = next(iter(dm.val_dataloader()))
     with torch.no_grad():
         assert torch.equal(prior.eval()(b["img_t"], b["img_s"]), m.flow_net.eval()(b["img_t"], b["img_s"]))
+
+
+class _Trainer:
+    """What FlowCurve reads of a trainer."""
+
+    def __init__(self, log_dir, step: int, metrics: dict, sanity: bool = False) -> None:
+        self.log_dir, self.default_root_dir, self.global_step = str(log_dir), None, step
+        self.callback_metrics = {k: torch.tensor(v) for k, v in metrics.items()}
+        self.sanity_checking, self.is_global_zero = sanity, True
+
+
+def test_flow_curve_writes_a_row_per_validation_and_a_resumed_run_replaces_the_later_rows(tmp_path):
+    from dcpi.flow import FlowCurve
+
+    def val(cb, step, epe, sanity=False):
+        cb.on_validation_end(_Trainer(tmp_path, step, {"val/epe": epe, "val/epe_all": epe, "val/epe_static": epe / 2,
+                                                       "val/pixels_all": 100.0, "train/loss": 1.0}, sanity), None)
+
+    cb = FlowCurve()
+    val(cb, 0, 9.0, sanity=True)  # the sanity check writes nothing
+    assert not (tmp_path / "flow_curve.csv").exists()
+    for step, epe in ((10, 4.0), (20, 3.0), (30, 2.5)):
+        val(cb, step, epe)
+    rows = FlowCurve.read(tmp_path / "flow_curve.csv")
+    assert [(r["step"], r["epe_all"], r["epe_static"]) for r in rows] == [(10, 4.0, 2.0), (20, 3.0, 1.5), (30, 2.5, 1.25)]
+    assert set(rows[0]) == {"step", "epe_all", "epe_static"} and (tmp_path / "flow_curve.png").stat().st_size > 0
+    val(FlowCurve(), 20, 2.0)  # resumed from step 20's checkpoint: the rows from 20 on are this run's
+    assert [(r["step"], r["epe_all"]) for r in FlowCurve.read(tmp_path / "flow_curve.csv")] == [(10, 4.0), (20, 2.0)]
+    (tmp_path / "bad.csv").write_text("step,epe_all\n1,abc\n")
+    with pytest.raises(ValueError, match="bad.csv"):
+        FlowCurve.read(tmp_path / "bad.csv")
+    with pytest.raises(ValueError, match="y_max"):
+        FlowCurve(y_max=0)
 
 
 def test_the_flow_config_parses_as_lightningcli_arguments(capsys):
@@ -110,6 +144,8 @@ def test_the_flow_job_runs_through_the_cli(flow_sets, tmp_path, capsys):
                      "--trainer.logger.init_args.save_dir", str(logs), "--model.init_args.train_flow_updates", "2",
                      "--model.init_args.eval_flow_updates", "2"]) == 0
     run = logs / "flow_synthetic" / "version_0"
+    curve = (run / "flow_curve.csv").read_text().splitlines()  # the config's FlowCurve: one validation, one row
+    assert curve[0].startswith("step,epe_static,epe_all,epe_dynamic") and len(curve) == 2 and (run / "flow_curve.png").is_file()
     best = [p.name for p in (run / "checkpoints").glob("*.ckpt") if p.name != "last.ckpt"]
     assert len(best) == 1 and "epe" in best[0], best
     capsys.readouterr()

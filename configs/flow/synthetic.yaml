@@ -15,6 +15,8 @@ trainer:
   gradient_clip_val: 1.0
   log_every_n_steps: 10
   default_root_dir: logs/flow_synthetic
+  callbacks:
+    - class_path: dcpi.flow.FlowCurve  # <log_dir>/flow_curve.csv and .png after each validation
   logger:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args:

@@ -20,6 +20,7 @@ from dcpi.experiments.diagnostics import evaluate
 from dcpi.experiments.oracles import OracleFeed, pair_indices, uses_oracle
 from dcpi.experiments.records import Budget, write_json
 from dcpi.experiments.runs import Plan, key_config
+from dcpi.vis import write_curve
 
 
 class CurvePoints(L.Callback):
@@ -116,35 +117,6 @@ def train_curve(plan: Plan, out: Path, every: int, budget: Budget | None = None)
         rows = read_curve(out)
     write_curve(rows, out / "curve")
     return {"rows": rows, "stopped": stopped, "config": cfg}
-
-
-def write_curve(curve: list[dict], path: Path) -> None:
-    """The learning curve as CSV and as a PNG plot (OpenCV: no plotting dependency)."""
-    import cv2
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    keys = ["step", "abs_rel_all", "abs_rel_static", "a1_static"]
-    keys += sorted({k for r in curve for k in r} - set(keys))
-    path.with_suffix(".csv").write_text(",".join(keys) + "\n" + "".join(
-        ",".join(f"{r.get(k, '')}" for k in keys) + "\n" for r in curve))
-    W, H, m = 640, 360, 50
-    img = np.full((H, W, 3), 255, np.uint8)
-    smax = max(max([r["step"] for r in curve] or [0]), 1)
-    cv2.rectangle(img, (m, m // 2), (W - m // 2, H - m), (0, 0, 0), 1)
-    for y in (0.2, 0.4, 0.6, 0.8):
-        py = int(H - m - y * (H - 1.5 * m))
-        cv2.line(img, (m, py), (W - m // 2, py), (220, 220, 220), 1)
-        cv2.putText(img, f"{y:.1f}", (8, py + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    for key, colour in (("abs_rel_static", (200, 60, 0)), ("abs_rel_all", (0, 120, 220))):
-        pts = np.array([[int(m + r["step"] / smax * (W - 1.5 * m)), int(H - m - min(r[key], 1.0) * (H - 1.5 * m))]
-                        for r in curve if np.isfinite(r.get(key, np.nan))], np.int32)
-        if len(pts):
-            cv2.polylines(img, [pts], False, colour, 2)
-    cv2.putText(img, f"Abs Rel vs step (0..{smax}); blue: static, orange: full image", (m, H - 15),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    if not cv2.imwrite(str(path.with_suffix(".png")), img):
-        raise OSError(f"could not write {path.with_suffix('.png')}")
 
 
 @torch.no_grad()

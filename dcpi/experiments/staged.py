@@ -32,13 +32,14 @@ import torch
 import yaml
 
 from dcpi.experiments import claims as cl
-from dcpi.experiments.curves import read_curve, save_row_grid, train_curve, write_curve
+from dcpi.experiments.curves import read_curve, save_row_grid, train_curve
 from dcpi.experiments.diagnostics import ScheduleLog, diagnose, diagnosis_table, evaluate
 from dcpi.experiments.oracles import OracleFeed, OraclePose, posenet_scale, uses_oracle
 from dcpi.experiments.records import Budget, config_key, data_fingerprint, load_done, write_json
 from dcpi.experiments.runs import build, is_pcg_only, key_config, load_nets, lookup, net_weights, plan_steps
 from dcpi.losses import LossConfig
 from dcpi.optim import OptimConfig
+from dcpi.vis import write_curve
 
 
 @dataclass

@@ -11,10 +11,13 @@
   :class:`ChairsFlowDataModule`; exact augmentation (``dcpi.flow.augment``); the file formats
   (``dcpi.flow.formats``: KITTI 16-bit png, ``.flo``); losses and metrics (``dcpi.flow.metrics``).
 
+* :class:`FlowCurve` (``dcpi.flow.curve``): the learning curve of a run, CSV + PNG.
+
 ``docs/flow.md`` describes the job. The flow convention is the project's: ``F_{t->s}`` in pixels,
 ``p_s = p_t + F(p_t)``, channel 0 = u (column).
 """
 from .augment import FlowAugmentation
+from .curve import FlowCurve
 from .data import (
     ChairsFlowDataModule,
     FlowDataModule,
@@ -33,5 +36,5 @@ __all__ = [
     "flow_predictions", "weights_module", "FlowAugmentation", "FlowDataModule", "FlowPairDataset",
     "SyntheticFlowDataModule", "KittiFlowDataModule", "SintelFlowDataModule", "ChairsFlowDataModule",
     "read_flo", "write_flo", "read_kitti_flow", "write_kitti_flow", "read_flow", "FlowMetrics", "flow_metrics",
-    "sequence_loss",
+    "sequence_loss", "FlowCurve",
 ]

@@ -62,6 +62,10 @@ class RAFTLevelsFlowNet(FlowNet):
         weights_path: a file of this network's weights (torchvision RAFT layout, e.g. written by
             ``FlowTraining.save_flow_weights``).
         num_flow_updates: GRU iterations of ``forward`` (24 = the official RAFT KITTI evaluation).
+        input_scale: the images are resized by this factor before RAFT (bilinear) and the flow is
+            resized back (bilinear, antialiased) and divided by it: RAFT's 1/8 grid on a 64x224
+            frame is 8x28 cells, at 2 it is 16x56 (issue #36's "run it on upsampled inputs"). The
+            pixel-centre convention ``u' = (u + 0.5) s - 0.5`` makes the flow scale by exactly s.
         trainable: allow gradients (BSCA; ``FlowTraining`` switches it on).
         freeze_bn: keep BatchNorm layers in eval mode when training (raft_large's context encoder;
             raft_small has none).
@@ -70,7 +74,8 @@ class RAFTLevelsFlowNet(FlowNet):
     """
 
     def __init__(self, variant: str = "raft_small", corr_levels: int = 3, corr_radius: int | None = None,
-                 weights_path: str | None = None, num_flow_updates: int = 24, trainable: bool = False,
+                 weights_path: str | None = None, num_flow_updates: int = 24, input_scale: float = 1.0,
+                 trainable: bool = False,
                  freeze_bn: bool = True, strict_load: bool | None = True, trust_pickled_weights: bool = False) -> None:
         super().__init__(trainable)
         from torchvision.models import optical_flow as of
@@ -88,7 +93,10 @@ class RAFTLevelsFlowNet(FlowNet):
         self.corr_radius = int(default_radius if corr_radius is None else corr_radius)
         if self.corr_radius < 1:
             raise ValueError(f"corr_radius must be >= 1, got {corr_radius}")
+        if not input_scale > 0:
+            raise ValueError(f"input_scale must be > 0, got {input_scale}")
         self.num_flow_updates, self.freeze_bn = int(num_flow_updates), bool(freeze_bn)
+        self.input_scale = float(input_scale)
         self.min_size = 8 * 2 ** self.corr_levels
         self.model = build(weights=None, progress=False,
                            corr_block=CorrBlock(num_levels=self.corr_levels, radius=self.corr_radius))
@@ -102,10 +110,22 @@ class RAFTLevelsFlowNet(FlowNet):
         """Every iteration's flow ``F_{t->s}`` (B,2,H,W), first to last (with gradients when they
         are enabled)."""
         h, w = img_t.shape[-2:]
-        if h < self.min_size or w < self.min_size:
+        s = self.input_scale
+        hs, ws = (h, w) if s == 1.0 else (round(h * s), round(w * s))
+        if hs < self.min_size or ws < self.min_size:
             raise ValueError(f"RAFTLevelsFlowNet with {self.corr_levels} correlation levels needs images of at least "
-                             f"{self.min_size}x{self.min_size} px, got {h}x{w}")
-        return raft_sequence(self.model, img_t, img_s, num_flow_updates or self.num_flow_updates)
+                             f"{self.min_size}x{self.min_size} px, got {h}x{w}"
+                             + (f" (x{s:g} = {hs}x{ws})" if s != 1.0 else ""))
+        if s == 1.0:
+            return raft_sequence(self.model, img_t, img_s, num_flow_updates or self.num_flow_updates)
+
+        def up(x: Tensor) -> Tensor:
+            return F.interpolate(x.float(), size=(hs, ws), mode="bilinear", align_corners=False)
+
+        flows = raft_sequence(self.model, up(img_t), up(img_s), num_flow_updates or self.num_flow_updates)
+        scale = flows[0].new_tensor([w / ws, h / hs]).view(1, 2, 1, 1)
+        return [F.interpolate(f, size=(h, w), mode="bilinear", align_corners=False, antialias=True) * scale
+                for f in flows]
 
     def _flow(self, img_t: Tensor, img_s: Tensor) -> Tensor:
         return self.flow_sequence(img_t, img_s)[-1]
@@ -154,7 +174,7 @@ def flow_net_spec(net: nn.Module) -> dict[str, Any] | None:
     t = type(net)
     if t is RAFTLevelsFlowNet:
         init = {"variant": net.variant, "corr_levels": net.corr_levels, "corr_radius": net.corr_radius,
-                "num_flow_updates": net.num_flow_updates, "freeze_bn": net.freeze_bn}
+                "num_flow_updates": net.num_flow_updates, "input_scale": net.input_scale, "freeze_bn": net.freeze_bn}
     elif t is RAFTFlowNet:
         init = {"variant": net.variant, "weights": None, "num_flow_updates": net.num_flow_updates,
                 "freeze_bn": net.freeze_bn}
