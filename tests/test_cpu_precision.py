@@ -61,7 +61,8 @@ def test_bf16_networks_inside_float32_objective_loss_masks_and_optimiser(monkeyp
     seen = _record_outputs(model)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     out = model.compute_losses(batch, cpg_on=True, dpc_on=True)
-    assert seen == {"depth": torch.bfloat16, "pose": torch.bfloat16, "flow_refiner": torch.bfloat16}
+    # the FlowNet runs in float32 under any autocast (issue #38: the release's RAFT is fp32; dcpi.models.FlowNet.forward)
+    assert seen == {"depth": torch.bfloat16, "pose": torch.bfloat16, "flow_refiner": torch.float32}
     assert handed == {"disps": {torch.float32}, "poses": {torch.float32}, "flow": torch.float32,
                       "frames": torch.float32}
     assert out["loss"].dtype == torch.float32 and torch.isfinite(out["loss"])

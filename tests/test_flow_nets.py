@@ -100,3 +100,18 @@ def test_input_scale_runs_raft_on_resized_frames_and_returns_the_flow_in_the_fra
         RAFTLevelsFlowNet(corr_levels=3, input_scale=0.5)(x, x)
     with pytest.raises(ValueError, match="input_scale"):
         RAFTLevelsFlowNet(input_scale=0)
+
+
+def test_a_flow_net_runs_in_float32_under_autocast():
+    """issue #38: the trainer's mixed precision does not reach the FlowNet (the release runs RAFT in
+    fp32; its flow feeds the geometry): under bf16 autocast, and given bf16 frames, RAFT returns the
+    float32 flow it computes without autocast, bit for bit."""
+    torch.manual_seed(0)
+    net = RAFTLevelsFlowNet(corr_levels=3, num_flow_updates=2).eval()
+    x = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
+    want = net(*x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = net(*x)
+        from_bf16 = net(x[0].bfloat16(), x[1].bfloat16())
+    assert got.dtype == torch.float32 and torch.equal(got, want)
+    assert from_bf16.dtype == torch.float32 and torch.equal(from_bf16, net(x[0].bfloat16().float(), x[1].bfloat16().float()))

@@ -186,11 +186,17 @@ class FlowNet(RecordsInit):
         return self
 
     def forward(self, img_t: Tensor, img_s: Tensor) -> Tensor:
+        """``F_{t->s}`` (B,2,H,W) float32, computed in float32 whatever the trainer's precision:
+        autocast is off inside and the frames are cast to float32. The release runs RAFT in fp32
+        (its mixed precision off), and the flow feeds the geometry (eqs. 3-7, 16), where a 16-bit
+        flow loses the sub-pixel precision that triangulation needs."""
         _check_pair(img_t, img_s, type(self).__name__)
-        if self.trainable and torch.is_grad_enabled():
-            return self._flow(img_t, img_s)
-        with torch.no_grad():
-            return self._flow(img_t, img_s)
+        with torch.autocast(img_t.device.type, enabled=False):
+            img_t, img_s = img_t.float(), img_s.float()
+            if self.trainable and torch.is_grad_enabled():
+                return self._flow(img_t, img_s).float()
+            with torch.no_grad():
+                return self._flow(img_t, img_s).float()
 
     def _flow(self, img_t: Tensor, img_s: Tensor) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
