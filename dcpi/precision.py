@@ -3,10 +3,10 @@ cpu_channels_last=...)``.
 
 * ``cpu_precision="bf16-mixed"``: the DepthNet's and the PoseNet's forward passes run under
   ``torch.autocast("cpu", dtype=torch.bfloat16)`` (the FlowNet turns autocast off inside and
-  runs in float32 under any precision, as the release runs RAFT: ``dcpi.models.FlowNet.forward``); what they return is cast to float32
-  before the geometry and the losses (the project's autocast rule: geometry, triangulation, the
-  losses and the optimiser state stay float32; the parameters and their gradients stay float32,
-  autocast only changes the dtype that the operations compute in).
+  runs in float32 under any precision, as the release runs RAFT: ``dcpi.models.FlowNet.forward``);
+  what they return is cast to float32 before the geometry and the losses (the project's autocast
+  rule: geometry, triangulation, the losses and the optimiser state stay float32; the parameters
+  and their gradients stay float32, autocast only changes the dtype that the operations compute in).
 * ``cpu_channels_last=True``: the networks' parameters and their image inputs in
   ``torch.channels_last`` memory format (the same values; oneDNN's convolutions prefer it).
 
