@@ -400,6 +400,22 @@ def test_depth_bands_script_end_to_end(tiny_set, tmp_path):
     assert bad.returncode != 0 and "increasing" in bad.stderr
 
 
+def test_flow_prior_script_end_to_end(tiny_set, tmp_path):
+    """benchmarks/flow_prior.py as documented (docs/flow.md): DIS and a flow-net YAML (the shipped
+    prior's config) on the tiny set's validation scenes, with --cost; a bad prior is refused."""
+    out_md = tmp_path / "report.md"
+    net = tmp_path / "net.yaml"
+    net.write_text(f"class_path: dcpi.flow.RAFTLevelsFlowNet\ninit_args:\n  num_flow_updates: 2\n  input_scale: 2.0\n"
+                   f"  weights_path: {ROOT / 'weights' / 'flow-synthetic-64x224.pt'}\n")
+    res = _run("flow_prior", "--prior", "dis", f"mine={net}", "--cost", "--iters", "1", "--out", str(out_md),
+               "--set", *_tiny(tiny_set))
+    text = out_md.read_text()
+    assert text in res.stdout and "| gt_flow | 0.000 | 0.000 | 0.0 |" in text and "| mine |" in text and "| dis |" in text
+    assert "/ networks-only step" in text and "D^G (metric, GT pose) Abs Rel by GT depth band" in text
+    bad = _run("flow_prior", "--prior", "x=no/such.ckpt", check=False)
+    assert bad.returncode != 0 and "no/such.ckpt" in bad.stderr
+
+
 def test_kernel_ab_names_a_revision_it_cannot_read(capsys):
     """benchmarks/kernel_ab.py: a base revision without the kernel's source is exit status 2 with
     a line that names the file and the revision (before anything is built)."""

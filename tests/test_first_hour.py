@@ -354,6 +354,7 @@ RULES = [
     (r"benchmarks/speed\.py", "elsewhere:tests/test_benchmarks.py::test_speed_script_end_to_end"),
     (r"benchmarks/baseline\.py", "elsewhere:tests/test_benchmarks.py::test_baseline_curve_script_resumes_and_stops_on_budget"),
     (r"benchmarks/depth_bands\.py", "elsewhere:tests/test_benchmarks.py::test_depth_bands_script_end_to_end"),
+    (r"benchmarks/flow_prior\.py", "elsewhere:tests/test_benchmarks.py::test_flow_prior_script_end_to_end"),
     (r"cli\.py (fit|test) --config configs/flow/synthetic\.yaml",
      "elsewhere:tests/test_flow_training.py::test_the_flow_job_runs_through_the_cli"),
     (r"cli\.py fit --config configs/synthetic\.yaml$", "job"),
@@ -406,6 +407,8 @@ def test_documented_command_parses(cmd, monkeypatch, capsys):
 @pytest.mark.parametrize("cmd", [c for c in documented_commands() if _kind(c) == "fast"])
 def test_documented_fit_command_fast_dev_run(cmd, job, monkeypatch):
     monkeypatch.chdir(job["dir"])  # the reduced set in data_cache/synthetic
+    if not (job["dir"] / "weights").exists():  # a documented command runs at the repository root, where weights/ is
+        (job["dir"] / "weights").symlink_to(ROOT / "weights")
     args = [a if not a.startswith("configs/") else str(ROOT / a) for a in _cli_args(cmd)]
     assert cli.main([*args, "--data.init_args.num_workers", "0", "--data.init_args.batch_size", "2",
                      "--trainer.fast_dev_run", "1"]) == 0
