@@ -22,12 +22,18 @@ def _alternatives(tp) -> tuple:
 def check_field_types(obj) -> None:
     """Raise ``ValueError`` naming the field when a ``bool``, ``int`` or ``float`` field of the
     dataclass ``obj`` holds a value of another type (an ``int`` is a valid ``float``; a ``bool`` is
-    not a number here; ``None`` only where the annotation admits it). Other fields are left alone."""
+    not a number here; ``None`` only where the annotation admits it), or a ``Literal[...]`` field a
+    value it does not list. Other fields are left alone."""
     hints = typing.get_type_hints(type(obj))
     for f in dataclasses.fields(obj):
         alts = _alternatives(hints[f.name])
         value = getattr(obj, f.name)
         if value is None and type(None) in alts:
+            continue
+        literals = [v for a in alts if typing.get_origin(a) is typing.Literal for v in typing.get_args(a)]
+        if literals:
+            if value not in literals:
+                raise ValueError(f"{type(obj).__name__}.{f.name}: expected one of {literals}, got {value!r}")
             continue
         if bool in alts:
             ok = isinstance(value, bool)

@@ -354,8 +354,14 @@ def test_config_numbers_are_type_checked_at_construction():
         OptimConfig(lr_cycle_epochs=3.5)
     with pytest.raises(ValueError, match=r"CPGSchedule\.dpc_start_epoch: expected int or None"):
         CPGSchedule(dpc_start_epoch="2")
+    # a Literal field takes only the values it lists (checked at construction, not at the first use)
+    with pytest.raises(ValueError, match=r"LossConfig\.triangulation: expected one of \['lsq', 'paper'\], got 'median'"):
+        LossConfig(triangulation="median")
+    with pytest.raises(ValueError, match=r"LossConfig\.derotation: expected one of"):
+        LossConfig(derotation="none")
     # valid values pass: an int where a float is asked, None where it is admitted
     assert LossConfig(smoothness_weight=0, bsca_outlier=None).smoothness_weight == 0
+    assert LossConfig(triangulation="paper", photometric_mean="valid").triangulation == "paper"
     assert OptimConfig(lr=1, pose_lr=None).lr == 1
 
 

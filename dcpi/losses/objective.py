@@ -147,10 +147,6 @@ class LossConfig:
             "cgdc_outlier": NON_NEGATIVE, "dpc_outlier": NON_NEGATIVE, "bsca_outlier": NON_NEGATIVE,
             "min_parallax": NON_NEGATIVE, "normal_weight": NON_NEGATIVE, "bsca_scale": NON_NEGATIVE,
         })
-        for name, allowed in (("normal_reduction", ("sum", "mean")), ("pseudo_depth_resize", ("nearest", "bilinear")),
-                              ("bsca_error", ("per_pixel", "per_component"))):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"LossConfig.{name}: expected one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.max_depth <= self.min_depth:
             raise ValueError(f"LossConfig.max_depth ({self.max_depth}) must be larger than min_depth ({self.min_depth})")
         for name in ("cgdc_grad", "dpc_grad", "bsca_grad"):
