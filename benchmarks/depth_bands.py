@@ -19,12 +19,11 @@ default ``configs/synthetic.yaml``; its data, resolution and depth range), with 
 from __future__ import annotations
 
 import argparse
-import itertools
 from pathlib import Path
 
 import torch
 
-from dcpi.experiments.bands import DEFAULT_BANDS, band_stats, table
+from dcpi.experiments.bands import DEFAULT_BANDS, band_stats, check_bands, table
 
 
 def main(argv=None) -> int:
@@ -41,8 +40,10 @@ def main(argv=None) -> int:
     ap.add_argument("--bands", type=float, nargs="+", default=list(DEFAULT_BANDS))
     args = ap.parse_args(argv)
     bands = tuple(args.bands)
-    if len(bands) < 2 or any(b >= a for b, a in itertools.pairwise(bands)):
-        raise SystemExit(f"--bands must be at least two increasing edges, got {list(bands)}")
+    try:
+        check_bands(bands)
+    except ValueError as e:
+        raise SystemExit(f"--{e}") from None
     unit = build([*args.config, rows_in(args.rows_dir)[BASELINE]], args.set)
     load_nets(unit.model, net_weights(Path(args.weights)))
     unit.datamodule.setup("test")

@@ -10,6 +10,7 @@ differs from the protocol's per-image mean.
 """
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Iterable
 
 import numpy as np
@@ -18,6 +19,12 @@ import torch
 from dcpi.eval.evaluate import evaluate_sample
 
 DEFAULT_BANDS = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 80.0)
+
+
+def check_bands(bands: tuple | list) -> None:
+    """Raise ``ValueError`` unless ``bands`` are at least two strictly increasing edges (m)."""
+    if len(bands) < 2 or any(hi <= lo for lo, hi in itertools.pairwise(bands)):
+        raise ValueError(f"bands must be at least two increasing edges, got {list(bands)}")
 
 
 def band_stats(predict: Callable[[torch.Tensor], torch.Tensor], batches: Iterable[dict],

@@ -25,10 +25,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dcpi.experiments.bands import DEFAULT_BANDS
+from dcpi.experiments.bands import DEFAULT_BANDS, check_bands
 from dcpi.experiments.diagnostics import masked_abs_rel
 from dcpi.experiments.oracles import pair_indices
-from dcpi.flow.metrics import OUTLIER_PX, OUTLIER_REL
+from dcpi.flow.metrics import endpoint_error, outliers, region_masks
 
 __all__ = ["prior_quality", "quality_table", "bands_table"]
 
@@ -36,13 +36,11 @@ Prior = Callable[[Tensor, Tensor], Tensor]
 GT_FLOW = "gt_flow"
 
 
-def _median(x: list[np.ndarray]) -> float:
-    a = np.concatenate(x) if x else np.zeros(0)
+def _median(a: np.ndarray) -> float:
     return float(np.median(a)) if a.size else float("nan")
 
 
-def _mean(x: list[np.ndarray]) -> float:
-    a = np.concatenate(x) if x else np.zeros(0)
+def _mean(a: np.ndarray) -> float:
     return float(a.mean()) if a.size else float("nan")
 
 
@@ -61,8 +59,7 @@ def prior_quality(batches: Iterable[dict], priors: Mapping[str, Prior], bands: t
 
     if GT_FLOW in priors:
         raise ValueError(f"prior_quality: {GT_FLOW!r} is the control's name; give the prior another")
-    if len(bands) < 2 or any(b >= a for b, a in zip(bands, bands[1:], strict=False)):
-        raise ValueError(f"prior_quality: bands must be at least two increasing edges, got {list(bands)}")
+    check_bands(bands)
     names = [GT_FLOW, *priors]
     acc: dict[str, dict[str, list]] = {n: {} for n in names}
 
@@ -79,8 +76,8 @@ def prior_quality(batches: Iterable[dict], priors: Mapping[str, Prior], bands: t
         ti, si = pair_indices(batch)
         img_t, img_s, K, gt = batch["frames"][:, ti], batch["frames"][:, si], batch["K"], batch["depth_gt"]
         flow_gt, T = batch["flow_gt"].float(), batch["pose_gt"].float()
-        dynamic = batch["dynamic_mask"].bool() & (gt > 0) & (gt < 100)
-        static = ~batch["dynamic_mask"].bool() & (gt > 0) & (gt < 100)
+        regions = region_masks((gt > 0) & (gt < 100), batch["dynamic_mask"])
+        static, dynamic = regions["static"], regions["dynamic"]
         n_images += img_t.shape[0]
         t_norms.extend(T[:, :3, 3].norm(dim=-1).tolist())
         for name in names:
@@ -88,12 +85,10 @@ def prior_quality(batches: Iterable[dict], priors: Mapping[str, Prior], bands: t
             if flow.shape != flow_gt.shape:
                 raise ValueError(f"prior_quality: prior {name!r} returned a flow of shape {tuple(flow.shape)}, "
                                  f"the GT flow is {tuple(flow_gt.shape)}")
-            epe = (flow - flow_gt).norm(dim=1, keepdim=True)
-            mag = flow_gt.norm(dim=1, keepdim=True)
-            out = (epe > OUTLIER_PX) & (epe > OUTLIER_REL * mag)
+            epe = endpoint_error(flow, flow_gt)
             add(name, "epe_static", epe[static].numpy())
             add(name, "epe_dynamic", epe[dynamic].numpy())
-            add(name, "out_static", out[static].numpy())
+            add(name, "out_static", outliers(epe, flow_gt)[static].numpy())
             d, valid = triangulate_depth(flow, K.float(), T, method="lsq")
             m = valid & static
             acc[name].setdefault("dg_scaled", []).extend(masked_abs_rel(d, gt, m, median_scale=True, stat="median"))
@@ -112,22 +107,21 @@ def prior_quality(batches: Iterable[dict], priors: Mapping[str, Prior], bands: t
         valid_total = sum(a["valid"])
         band_rows = []
         for b in range(len(bands) - 1):
-            e = a[f"band{b}"]
-            n = int(sum(x.size for x in e))
+            e = np.concatenate(a[f"band{b}"])
+            n = int(e.size)
             band_rows.append({"lo": bands[b], "hi": bands[b + 1], "pixels": n,
                               "share": n / valid_total if valid_total else float("nan"),
                               "abs_rel_median": _median(e), "abs_rel_mean": _mean(e)})
-        out_static = np.concatenate(a["out_static"])
+        e_static, e_dynamic = np.concatenate(a["epe_static"]), np.concatenate(a["epe_dynamic"])
         res[name] = {
-            "epe_static_mean": _mean(a["epe_static"]), "epe_static_median": _median(a["epe_static"]),
-            "fl_static": float(out_static.mean() * 100) if out_static.size else float("nan"),
-            "epe_dynamic_mean": _mean(a["epe_dynamic"]), "epe_all_mean": _mean(a["epe_static"] + a["epe_dynamic"]),
+            "epe_static_mean": _mean(e_static), "epe_static_median": _median(e_static),
+            "fl_static": _mean(np.concatenate(a["out_static"]).astype(np.float64)) * 100,
+            "epe_dynamic_mean": _mean(e_dynamic), "epe_all_mean": _mean(np.concatenate([e_static, e_dynamic])),
             "dg_abs_rel_median": float(np.nanmean(a["dg_scaled"])) if np.isfinite(a["dg_scaled"]).any() else float("nan"),
             "dg_abs_rel_metric_median": (float(np.nanmean(a["dg_metric"])) if np.isfinite(a["dg_metric"]).any()
                                          else float("nan")),
             "dg_valid_static": valid_total / max(sum(a["static"]), 1),
-            "pixels_static": int(sum(x.size for x in a["epe_static"])),
-            "pixels_dynamic": int(sum(x.size for x in a["epe_dynamic"])),
+            "pixels_static": int(e_static.size), "pixels_dynamic": int(e_dynamic.size),
             "n_images": n_images, "bands": band_rows,
             "per_image": {"dg_abs_rel_median": a["dg_scaled"], "dg_abs_rel_metric_median": a["dg_metric"],
                           "gt_pose_t_norm": t_norms}}
